@@ -1,0 +1,19 @@
+"""``rig config check [FILE]``: load a configuration and print "ok" or the error."""
+
+from __future__ import annotations
+
+from rig.config import load_config
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("config", help="check a configuration file")
+    s = p.add_subparsers(dest="config_cmd", metavar="ACTION", required=True, parser_class=type(p))
+    c = s.add_parser("check", help='load FILE and print "ok" or the error (exit 0 or 2)')
+    c.add_argument("file", nargs="?", help="configuration file (default: config/rig.toml)")
+    c.set_defaults(func=run_check)
+
+
+def run_check(args) -> int:
+    load_config(args.file)
+    print("ok")
+    return 0

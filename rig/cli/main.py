@@ -1,0 +1,81 @@
+"""Entry point of the ``rig`` command.
+
+Every module in :mod:`rig.cli` (other than this one and names starting with ``_``) is a
+subcommand: it exports ``add_subparser(subparsers)``, which adds its parser and sets
+``func=handler`` with ``handler(args) -> int``.
+
+Errors: a :class:`rig.errors.RigError` prints one ``error: ...`` line and exits 2 (``--debug``
+shows the traceback); bad arguments exit 2 with one line as well; Ctrl-C exits 130 cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+import traceback
+
+import rig
+from rig.errors import RigError
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one ``error: ...`` line and exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        prog = self.prog
+        sys.stderr.write(f"error: {prog}: {message}\n")
+        raise SystemExit(2)
+
+
+def subcommand_modules() -> list[str]:
+    import rig.cli as pkg
+
+    names = [m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name != "main" and not m.name.startswith("_")]
+    return sorted(names)
+
+
+def build_parser() -> OneLineParser:
+    parser = OneLineParser(
+        prog="rig",
+        description="vce-hil-rig: a software hardware-in-the-loop rig for distributed engine control over CAN.",
+    )
+    parser.add_argument("--version", action="version", version=f"vce-hil-rig {rig.__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    for name in subcommand_modules():
+        mod = importlib.import_module(f"rig.cli.{name}")
+        mod.add_subparser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help(sys.stderr)
+            return 2
+        return int(args.func(args) or 0)
+    except RigError as exc:
+        if debug:
+            traceback.print_exc()
+        msg = str(exc).replace("\n", " ")
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # stdout closed by a pager or `head`: not an error of ours
+        try:
+            sys.stdout = None  # type: ignore[assignment]
+        finally:
+            return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
