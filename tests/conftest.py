@@ -1,0 +1,77 @@
+"""Shared fixtures. The autouse ``no_leaks`` fixture fails any test that leaves a process behind.
+
+Every test gets its own run root (``$RIG_RUN_ROOT``) and a unique rig name (``$RIG_NAME``), so
+brokers, sockets and pid files of one test can never meet another's. Processes are found by
+that run root in their environment, which catches daemonised brokers too.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _procs_with_env(marker: bytes) -> list[int]:
+    found = []
+    me = os.getpid()
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) == me:
+            continue
+        try:
+            with open(f"/proc/{d}/environ", "rb") as f:
+                env = f.read()
+            with open(f"/proc/{d}/stat", "rb") as f:
+                st = f.read()
+        except OSError:
+            continue
+        if b") Z " in st:  # zombie: already dead, only waiting for its parent
+            continue
+        if marker in env:
+            found.append(int(d))
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return "?"
+
+
+@pytest.fixture(autouse=True)
+def no_leaks(tmp_path_factory, monkeypatch, request):
+    """Unique run root and rig name per test; fail if a process started under them survives."""
+    root = Path(tmp_path_factory.mktemp("runroot"))
+    name = "t" + uuid.uuid4().hex[:10]
+    monkeypatch.setenv("RIG_RUN_ROOT", str(root))
+    monkeypatch.setenv("RIG_NAME", name)
+    marker = f"RIG_RUN_ROOT={root}".encode()
+    yield root
+    deadline = time.monotonic() + 5.0
+    left = _procs_with_env(marker)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)
+        left = _procs_with_env(marker)
+    if left:
+        desc = "; ".join(f"{p}: {_cmdline(p)}" for p in left)
+        for p in left:
+            try:
+                os.kill(p, 9)
+            except OSError:
+                pass
+        pytest.fail(f"test leaked {len(left)} process(es): {desc}")
+    socks = [str(p) for p in root.rglob("*.sock")]
+    if socks:
+        pytest.fail(f"test leaked socket file(s): {', '.join(socks)}")
+
+
+@pytest.fixture
+def project_root() -> Path:
+    return ROOT
