@@ -1,0 +1,411 @@
+"""DBC access for the rig: encode and decode by message name, end-to-end protection, validity.
+
+Parser, database and codec stay apart, as in cantools: cantools parses the DBC file and owns the
+signal scaling; this module adds what a node's communication stack adds on top:
+
+- **E2E protection.** A message with signals ``COUNTER`` and ``CRC`` is protected: the encoder
+  fills the alive counter (+1 per transmission) and a CRC-8 (SAE J1850: polynomial 0x1D, init
+  0xFF, final xor 0xFF) over the 16-bit data id (the CAN id, little endian) and every payload
+  byte except the CRC byte. A message with only ``COUNTER`` gets the counter.
+- **Authentication.** A message with ``FRESHNESS`` and ``MAC`` signals is signed with
+  :class:`rig.secoc.SecOC` (see there).
+- **Validity.** :class:`RxTracker` is the receive side in the opendbc manner: time is an input
+  (``update(t, frame)``), so validity is deterministic and testable. Per message it checks the
+  CRC, the alive counter with hysteresis, and a timeout after N periods (GenMsgCycleTime).
+
+An unknown message or signal name raises :class:`rig.errors.DbcError` when an encoder is built,
+never at run time. At run time nothing raises per frame: problems are counted and flagged.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import can
+import cantools
+from cantools.database.can import Message as DbcMessage
+
+from rig.errors import DbcError
+from rig.secoc import SecOC
+
+# --------------------------------------------------------------------------- CRC-8 SAE J1850
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for b in range(256):
+        crc = b
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc8_j1850(data: bytes | bytearray | Iterable[int], crc: int = 0xFF) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF).
+
+    >>> hex(crc8_j1850(b"123456789"))
+    '0x4b'
+    """
+    t = _CRC_TABLE
+    for b in data:
+        crc = t[crc ^ b]
+    return crc ^ 0xFF
+
+
+def e2e_crc(frame_id: int, payload: bytes | bytearray, crc_byte: int) -> int:
+    """The E2E CRC of a payload: data id (2 bytes, little endian) then the payload without its CRC byte."""
+    body = bytes((frame_id & 0xFF, (frame_id >> 8) & 0xFF)) + bytes(payload[:crc_byte]) + bytes(payload[crc_byte + 1:])
+    return crc8_j1850(body)
+
+
+# --------------------------------------------------------------------------- database
+
+
+@lru_cache(maxsize=16)
+def load_dbc(path: str | Path) -> cantools.database.can.Database:
+    """Load a DBC file with strict checking (cached per path)."""
+    p = Path(path)
+    try:
+        return cantools.database.load_file(str(p), strict=True)
+    except FileNotFoundError:
+        raise DbcError(f"{p}: no such DBC file") from None
+    except Exception as exc:  # cantools raises several parser error types
+        raise DbcError(f"{p}: cannot load: {exc}") from None
+
+
+def _did_you_mean(name: str, choices: Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+@dataclass
+class Decoded:
+    """A decoded frame: message name, physical signal values and check status."""
+
+    name: str
+    signals: dict[str, float]
+    status: str = "ok"  # ok | crc | counter | length | auth | replay | stale | unknown
+    frame_id: int = 0
+
+
+class Encoder:
+    """Encoder of one message: built once, so unknown names fail at construction.
+
+    Parameters
+    ----------
+    codec : Codec
+    name : str
+        DBC message name.
+    signals : iterable of str, optional
+        Signal names the caller will provide; checked now.
+    """
+
+    def __init__(self, codec: "Codec", name: str, signals: Iterable[str] = ()):
+        self.codec = codec
+        self.msg = codec.message(name)
+        self.name = name
+        names = {s.name for s in self.msg.signals}
+        for s in signals:
+            if s not in names:
+                raise DbcError(f"{codec.path.name}: {name}: no signal {s!r}{_did_you_mean(s, names)}")
+        self.has_counter = "COUNTER" in names
+        self.has_crc = "CRC" in names
+        self.has_mac = "MAC" in names and "FRESHNESS" in names
+        self.counter_mod = 1 << self.msg.get_signal_by_name("COUNTER").length if self.has_counter else 0
+        self.crc_byte = -1
+        if self.has_crc:
+            sig = self.msg.get_signal_by_name("CRC")
+            if sig.length != 8 or sig.start % 8 or sig.byte_order != "little_endian":
+                raise DbcError(f"{codec.path.name}: {name}.CRC: expected a byte-aligned 8-bit signal, got start {sig.start} length {sig.length}")
+            self.crc_byte = sig.start // 8
+        if self.has_mac:
+            sig = self.msg.get_signal_by_name("MAC")
+            if sig.length < 32 or sig.start % 8:
+                raise DbcError(f"{codec.path.name}: {name}.MAC: expected a byte-aligned signal of >= 32 bits")
+            self.mac_byte = sig.start // 8
+            self.mac_len = sig.length // 8
+        self.counter = 0
+        self.clamped = 0
+        self._limits = {s.name: (s.minimum, s.maximum) for s in self.msg.signals}
+        self._ints = {s.name for s in self.msg.signals if s.scale == 1 and s.offset == 0 and not s.is_float}
+        self._all_defaults = {s.name: 0 for s in self.msg.signals if s.multiplexer_ids is None}
+
+    def _prepare(self, signals: Mapping[str, float]) -> dict:
+        data = dict(self._all_defaults) if not self.msg.is_multiplexed() else {}
+        for k, v in signals.items():
+            lo, hi = self._limits.get(k, (None, None))
+            if isinstance(v, float) and not math.isfinite(v):
+                v = 0.0
+                self.clamped += 1
+            if lo is not None and v < lo:
+                v = lo
+                self.clamped += 1
+            elif hi is not None and v > hi:
+                v = hi
+                self.clamped += 1
+            if k in self._ints:
+                v = int(round(v))
+            data[k] = v
+        return data
+
+    def encode(self, signals: Mapping[str, float], *, counter: int | None = None, freshness: int | None = None,
+               secoc: SecOC | None = None, timestamp: float = 0.0) -> can.Message:
+        """Encode to a ``can.Message``, filling COUNTER, CRC, FRESHNESS and MAC.
+
+        Values outside a signal's DBC range are clamped to it and counted in :attr:`clamped`.
+        """
+        data = self._prepare(signals)
+        if self.has_counter:
+            if counter is None and "COUNTER" not in signals:
+                counter = self.counter
+                self.counter = (self.counter + 1) % self.counter_mod
+            data["COUNTER"] = int(counter if counter is not None else data["COUNTER"]) % self.counter_mod
+        if self.has_crc:
+            data["CRC"] = 0
+        if self.has_mac:
+            if secoc is None or freshness is None:
+                raise DbcError(f"{self.name}: an authenticated message needs a key and a freshness value")
+            data["FRESHNESS"] = freshness % secoc.mod
+            data["MAC"] = 0
+        try:
+            payload = bytearray(self.msg.encode(data, scaling=True, padding=False, strict=False))
+        except (KeyError, ValueError, cantools.database.errors.EncodeError) as exc:
+            raise DbcError(f"{self.name}: cannot encode {dict(signals)}: {exc}") from None
+        if self.has_mac:
+            tag = secoc.mac(self.msg.frame_id, bytes(payload), freshness)
+            payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
+        if self.has_crc:
+            payload[self.crc_byte] = e2e_crc(self.msg.frame_id, payload, self.crc_byte)
+        return can.Message(
+            arbitration_id=self.msg.frame_id,
+            is_extended_id=self.msg.is_extended_frame,
+            is_fd=self.msg.is_fd,
+            data=bytes(payload),
+            timestamp=timestamp,
+        )
+
+
+class Codec:
+    """One bus's DBC database with the rig's E2E and SecOC rules.
+
+    Parameters
+    ----------
+    path : str or Path
+        DBC file.
+    bus : str
+        The bus name, used in messages.
+    """
+
+    def __init__(self, path: str | Path, bus: str = ""):
+        self.path = Path(path)
+        self.bus = bus or self.path.stem
+        self.db = load_dbc(str(self.path))
+        self._by_name = {m.name: m for m in self.db.messages}
+        self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
+        self._encoders: dict[str, Encoder] = {}
+
+    def message(self, name: str) -> DbcMessage:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise DbcError(f"{self.path.name}: no message {name!r}{_did_you_mean(name, self._by_name)}") from None
+
+    def has(self, name: str) -> bool:
+        return name in self._by_name
+
+    def names(self) -> list[str]:
+        return list(self._by_name)
+
+    def by_id(self, frame_id: int, extended: bool = False) -> DbcMessage | None:
+        return self._by_id.get((frame_id, extended))
+
+    def encoder(self, name: str, signals: Iterable[str] = ()) -> Encoder:
+        """The (shared) encoder of ``name``; its alive counter runs across calls."""
+        enc = self._encoders.get(name)
+        if enc is None:
+            enc = self._encoders[name] = Encoder(self, name, signals)
+        else:
+            Encoder(self, name, signals)  # check the signal names
+        return enc
+
+    def encode(self, name: str, signals: Mapping[str, float], **kw) -> can.Message:
+        return self.encoder(name).encode(signals, **kw)
+
+    def cycle_time_ms(self, name: str) -> float | None:
+        """GenMsgCycleTime of a message in ms, or None for an event message."""
+        ct = self.message(name).cycle_time
+        return float(ct) if ct else None
+
+    def decode(self, frame: can.Message, secoc: SecOC | None = None, now_ms: int | None = None) -> Decoded:
+        """Decode a frame and check what can be checked without history (length, CRC, MAC).
+
+        Never raises: an unknown id gives status "unknown", a short frame "length".
+        """
+        m = self._by_id.get((frame.arbitration_id, bool(frame.is_extended_id)))
+        if m is None or frame.is_remote_frame or frame.is_error_frame:
+            return Decoded("", {}, "unknown", frame.arbitration_id)
+        data = bytes(frame.data)
+        if len(data) != m.length:
+            return Decoded(m.name, {}, "length", m.frame_id)
+        try:
+            signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
+        except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
+            return Decoded(m.name, {}, "length", m.frame_id)
+        status = "ok"
+        if "CRC" in signals and "COUNTER" in signals:
+            crc_sig = m.get_signal_by_name("CRC")
+            b = crc_sig.start // 8
+            if data[b] != e2e_crc(m.frame_id, data, b):
+                status = "crc"
+        if status == "ok" and "MAC" in signals and "FRESHNESS" in signals:
+            if secoc is None or now_ms is None:
+                status = "auth"
+            else:
+                mac_sig = m.get_signal_by_name("MAC")
+                mb, ml = mac_sig.start // 8, mac_sig.length // 8
+                tag = int.from_bytes(data[mb:mb + ml], "little")
+                body = bytearray(data)
+                body[mb:mb + ml] = bytes(ml)
+                status = secoc.verify(m.frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms)
+        return Decoded(m.name, signals, status, m.frame_id)
+
+
+# --------------------------------------------------------------------------- receive side
+
+
+@dataclass
+class MsgState:
+    """Receive-side state of one message."""
+
+    name: str
+    period_s: float | None
+    counter_mod: int = 0
+    last_t: float | None = None
+    last_counter: int | None = None
+    counter_fail: int = 0
+    counter_invalid: bool = False
+    frames: int = 0
+    crc_errors: int = 0
+    counter_errors: int = 0
+    length_errors: int = 0
+    auth_errors: int = 0
+    timeouts: int = 0
+    timed_out: bool = True
+    signals: dict[str, float] = field(default_factory=dict)
+
+
+class RxTracker:
+    """Receive-side validity of a set of messages, with time as an input (opendbc manner).
+
+    A message is *valid* at time ``t`` when it has been received and is not older than
+    ``timeout_periods`` periods, and its alive counter is good. The counter check has hysteresis:
+    each wrong counter adds one failure and each right one takes one away; the message becomes
+    invalid when the failures reach ``max_bad_counter`` and valid again only when they are back to
+    zero. Frames with a bad CRC, length or MAC are rejected (counted, not used).
+
+    Parameters
+    ----------
+    codec : Codec
+    names : iterable of str
+        Messages to track; unknown names raise DbcError here.
+    timeout_periods : float
+        A periodic message older than this many GenMsgCycleTime periods is timed out.
+    max_bad_counter : int
+        Counter failures (net of successes) at which the message becomes invalid.
+    """
+
+    def __init__(self, codec: Codec, names: Iterable[str], *, timeout_periods: float = 5.0, max_bad_counter: int = 5,
+                 secoc: SecOC | None = None):
+        self.codec = codec
+        self.secoc = secoc
+        self.timeout_periods = timeout_periods
+        self.max_bad_counter = max_bad_counter
+        self.states: dict[str, MsgState] = {}
+        self._ids: set[tuple[int, bool]] = set()
+        for n in names:
+            m = codec.message(n)
+            ct = m.cycle_time
+            mod = 0
+            if any(s.name == "COUNTER" for s in m.signals):
+                mod = 1 << m.get_signal_by_name("COUNTER").length
+            self.states[n] = MsgState(n, ct / 1000.0 if ct else None, mod)
+            self._ids.add((m.frame_id, m.is_extended_frame))
+        self.unknown = 0
+
+    def update(self, t: float, frame: can.Message) -> Decoded:
+        """Account one received frame at time ``t`` (seconds) and return it decoded with its status."""
+        now_ms = int(round(t * 1000))
+        d = self.codec.decode(frame, self.secoc, now_ms)
+        st = self.states.get(d.name)
+        if st is None:
+            self.unknown += 1
+            if d.status == "ok":
+                d.status = "unknown"
+            return d
+        st.frames += 1
+        if d.status == "length":
+            st.length_errors += 1
+            return d
+        if d.status == "crc":
+            st.crc_errors += 1
+            return d
+        if d.status in ("auth", "replay", "stale"):
+            st.auth_errors += 1
+            return d
+        if st.counter_mod:
+            c = int(d.signals["COUNTER"])
+            resync = st.last_t is None or (
+                st.period_s is not None and t - st.last_t > self.timeout_periods * st.period_s
+            )
+            if st.last_counter is not None and not resync:
+                expected = (st.last_counter + 1) % st.counter_mod
+                if c != expected:
+                    st.counter_errors += 1
+                    st.counter_fail = min(st.counter_fail + 1, self.max_bad_counter)
+                elif st.counter_fail > 0:
+                    st.counter_fail -= 1
+            st.last_counter = c
+            # hysteresis: invalid once the failures reach the maximum, valid again only at zero
+            if st.counter_fail >= self.max_bad_counter:
+                st.counter_invalid = True
+            elif st.counter_fail == 0:
+                st.counter_invalid = False
+            if st.counter_invalid:
+                d.status = "counter"
+        st.last_t = t
+        st.timed_out = False
+        st.signals = d.signals
+        return d
+
+    def valid(self, name: str, t: float) -> bool:
+        """Is ``name`` valid at time ``t``?"""
+        st = self.states[name]
+        if st.last_t is None:
+            return False
+        if st.period_s is not None and t - st.last_t > self.timeout_periods * st.period_s:
+            if not st.timed_out:
+                st.timed_out = True
+                st.timeouts += 1
+            return False
+        return not st.counter_invalid
+
+    def counts(self) -> dict[str, int]:
+        """Totals over all tracked messages: frames and each kind of rejection."""
+        out = {"frames": 0, "crc": 0, "counter": 0, "length": 0, "auth": 0, "timeouts": 0, "unknown": self.unknown}
+        for st in self.states.values():
+            out["frames"] += st.frames
+            out["crc"] += st.crc_errors
+            out["counter"] += st.counter_errors
+            out["length"] += st.length_errors
+            out["auth"] += st.auth_errors
+            out["timeouts"] += st.timeouts
+        return out
