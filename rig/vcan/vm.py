@@ -1,0 +1,281 @@
+"""Run one command inside a small QEMU VM whose stock Debian kernel has SocketCAN, vcan0 and vcan1.
+
+The guest has no disk and no network device. It sees the host's ``/`` read-only over 9p, under
+a tmpfs overlay (writes inside the guest land in RAM and vanish with it), so the command runs
+with the host's programs, the same working directory, ``PATH`` and virtualenv. Directories given
+with ``rw_dirs`` are mounted read-write at their own paths, so results (JUnit files, logs) reach
+the host. The guest's console (the command's stdout and stderr together) is streamed to the
+caller's stdout with the serial line's ``\\r`` removed.
+
+Exit codes of :func:`run_in_vm` (and ``rig vcan vm``):
+
+=====  ====================================================================
+code   meaning
+=====  ====================================================================
+0-255  the command's own exit code (126/127: not executable / not found)
+124    the timeout expired; the VM was killed (as ``timeout(1)`` reports it)
+125    the guest gave no exit code: it failed before or while starting the
+       command (its ``vm: ...`` line says why), or QEMU itself failed
+2      (from the CLI) the VM could not be prepared: one ``error: ...`` line
+=====  ====================================================================
+
+Only TCG is used (``-accel tcg,thread=multi``): KVM on these machines runs only specially built
+kernels, and a stock kernel hangs under it after the BIOS. Python is about 15x slower in the
+guest than on the host; boot plus power-off takes about 5.5 s.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rig.errors import RigError, UsageError
+from rig.vcan.initramfs import ensure_initramfs
+from rig.vcan.kernel import Kernel, cache_root, ensure_kernel
+from rig.vcan.tools import require_tool
+
+EXIT_TIMEOUT = 124
+EXIT_NO_STATUS = 125
+
+DEFAULT_TIMEOUT_S = 600.0
+DEFAULT_MEM_MB = 512
+DEFAULT_CPUS = 2
+
+#: Variables passed from the caller's environment into the guest when they are set.
+PASSED_ENV = (
+    "PATH",
+    "HOME",
+    "USER",
+    "LOGNAME",
+    "LANG",
+    "LANGUAGE",
+    "TZ",
+    "VIRTUAL_ENV",
+    "PYTHONPATH",
+    "PYTHONHASHSEED",
+    "PYTHONDONTWRITEBYTECODE",
+    "PYTHONUNBUFFERED",
+    "PYTEST_ADDOPTS",
+    "CI",
+    "XDG_CACHE_HOME",
+)
+#: Prefixes of variables passed through as well.
+PASSED_PREFIXES = ("RIG_", "LC_")
+#: Always set in the guest: the serial console is no terminal, and pytest's summary stays plain.
+FORCED_ENV = {"TERM": "dumb", "RIG_IN_VM": "1"}
+
+KERNEL_CMDLINE = "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init"
+
+
+@dataclass
+class VmSpec:
+    """What to run and with what.
+
+    Attributes
+    ----------
+    command : list[str]
+        The program and its arguments (run with ``exec`` in the guest, not through a shell).
+    cwd : str
+        Working directory in the guest (an absolute host path).
+    env : dict[str, str]
+        The command's whole environment.
+    timeout_s : float
+        Wall-clock limit for the VM, boot included.
+    mem_mb : int
+        Guest memory.
+    cpus : int
+        Guest CPUs (TCG threads).
+    rw_dirs : list[str]
+        Host directories mounted read-write at the same paths.
+    """
+
+    command: list[str]
+    cwd: str
+    env: dict[str, str]
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    mem_mb: int = DEFAULT_MEM_MB
+    cpus: int = DEFAULT_CPUS
+    rw_dirs: list[str] = field(default_factory=list)
+
+
+def guest_env(environ: dict[str, str] | os._Environ, extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment the command gets in the guest, taken from the caller's ``environ``.
+
+    Variables in :data:`PASSED_ENV` and those starting with ``RIG_`` or ``LC_`` pass through;
+    ``TERM=dumb`` and ``RIG_IN_VM=1`` are forced; ``extra`` (``-e NAME=VALUE``) is applied last.
+    """
+    env = {k: v for k, v in environ.items() if k in PASSED_ENV or k.startswith(PASSED_PREFIXES)}
+    env.setdefault("PATH", "/usr/local/bin:/usr/bin:/bin:/usr/local/sbin:/usr/sbin:/sbin")
+    env.setdefault("HOME", "/root")
+    env.update(FORCED_ENV)
+    env.update(extra or {})
+    return env
+
+
+def _check_env_name(name: str) -> str:
+    if not name or not (name[0].isalpha() or name[0] == "_") or not all(c.isalnum() or c == "_" for c in name):
+        raise UsageError(f"environment variable name {name!r}: expected letters, digits and '_', not starting with a digit")
+    return name
+
+
+def run_script(spec: VmSpec) -> str:
+    """The guest's ``run.sh``: enter the working directory, set the environment, exec the command.
+
+    It runs under ``env -i``, so the command sees exactly ``spec.env`` (plus the shell's PWD).
+    """
+    if not spec.command:
+        raise UsageError("rig vcan vm: expected a command after --, got none")
+    lines = [
+        "# written by rig.vcan.vm: run in the guest's chroot by /init",
+        f"cd -- {shlex.quote(spec.cwd)} || {{ echo \"vm: cannot enter {shlex.quote(spec.cwd)}\"; exit {EXIT_NO_STATUS}; }}",
+    ]
+    for k in sorted(spec.env):
+        lines.append(f"export {_check_env_name(k)}={shlex.quote(spec.env[k])}")
+    lines.append("exec " + " ".join(shlex.quote(a) for a in spec.command))
+    return "\n".join(lines) + "\n"
+
+
+def vm_conf(kernel: Kernel, exchange: Path) -> str:
+    """The shell variables /init sources from the exchange directory."""
+    pairs = {
+        "RIG_VM_KVER": kernel.version,
+        "RIG_VM_KMODULES": str(kernel.modules_dir.resolve()),
+        "RIG_VM_EXCHANGE": str(exchange.resolve()),
+    }
+    return "".join(f"{k}={shlex.quote(v)}\n" for k, v in pairs.items())
+
+
+def _virtfs(path: str, tag: str, readonly: bool) -> str:
+    if "," in path:
+        raise UsageError(f"directory {path!r}: QEMU cannot share a path that contains a comma")
+    opt = f"local,path={path},mount_tag={tag},security_model=none,multidevs=remap"
+    return opt + (",readonly=on" if readonly else "")
+
+
+def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmSpec) -> list[str]:
+    """The QEMU command line (TCG, no network, no disk, serial console on stdout)."""
+    argv = [
+        qemu,
+        "-accel", "tcg,thread=multi",
+        "-cpu", "max",
+        "-smp", str(spec.cpus),
+        "-m", str(spec.mem_mb),
+        "-nodefaults", "-no-user-config", "-no-reboot",
+        "-display", "none",
+        "-serial", "stdio",
+        "-nic", "none",
+        "-device", "virtio-rng-pci",
+        "-kernel", str(kernel.vmlinuz),
+        "-initrd", str(initrd),
+        "-append", KERNEL_CMDLINE,
+        "-virtfs", _virtfs("/", "hostroot", True),
+        "-virtfs", _virtfs(str(exchange.resolve()), "exchange", False),
+    ]  # fmt: skip
+    for i, d in enumerate(spec.rw_dirs):
+        argv += ["-virtfs", _virtfs(d, f"rw{i}", False)]
+    return argv
+
+
+def _stream(src, dst) -> None:
+    """Copy the console to ``dst`` as it comes, without the serial line's carriage returns."""
+    while True:
+        chunk = os.read(src.fileno(), 65536)
+        if not chunk:
+            return
+        chunk = chunk.replace(b"\r", b"")
+        if chunk:
+            try:
+                dst.write(chunk)
+                dst.flush()
+            except (BrokenPipeError, ValueError):
+                pass
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Kill QEMU if it still runs (the guest keeps nothing worth a clean shutdown)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def prepare(*, log=None) -> tuple[Kernel, Path]:
+    """Download and index the kernel and build the initramfs, as needed: (kernel, initrd)."""
+    require_tool("qemu-system-x86_64", "to boot the VM")
+    cache = cache_root()
+    kernel = ensure_kernel(cache=cache, log=log)
+    initrd = ensure_initramfs(kernel, cache)
+    return kernel, initrd
+
+
+def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
+    """Boot the VM, run ``spec.command`` in it, return its exit code (see the module docstring).
+
+    Parameters
+    ----------
+    spec : VmSpec
+        The command and the VM's size.
+    out : binary file, optional
+        Where the guest console goes (default ``sys.stdout.buffer``).
+    log : callable, optional
+        Progress and error lines of the runner (default ``vm: ...`` on stderr).
+    """
+    say = log or (lambda msg: print(f"vm: {msg}", file=sys.stderr, flush=True))
+    out = out if out is not None else sys.stdout.buffer
+    if spec.timeout_s <= 0:
+        raise UsageError(f"--timeout: expected a positive number of seconds, got {spec.timeout_s:g}")
+    if spec.mem_mb < 128:
+        raise UsageError(f"--mem: expected at least 128 MB (512 recommended), got {spec.mem_mb}")
+    if spec.cpus < 1:
+        raise UsageError(f"--cpus: expected at least 1, got {spec.cpus}")
+    if not os.path.isabs(spec.cwd):
+        raise UsageError(f"working directory {spec.cwd!r}: expected an absolute path")
+    rw = []
+    for d in spec.rw_dirs:
+        p = os.path.realpath(d)
+        if not os.path.isdir(p):
+            raise UsageError(f"--rw {d}: expected an existing directory")
+        rw.append(p)
+    spec.rw_dirs = rw
+    script = run_script(spec)
+    qemu = require_tool("qemu-system-x86_64", "to boot the VM")
+    kernel, initrd = prepare(log=say)
+    exchange = Path(tempfile.mkdtemp(prefix="rig-vm-"))
+    try:
+        (exchange / "run.sh").write_text(script)
+        (exchange / "vm.conf").write_text(vm_conf(kernel, exchange))
+        (exchange / "rw.list").write_text("".join(f"rw{i} {d}\n" for i, d in enumerate(spec.rw_dirs)))
+        argv = qemu_argv(qemu, kernel, initrd, exchange, spec)
+        t0 = time.monotonic()
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
+        pump = threading.Thread(target=_stream, args=(proc.stdout, out), daemon=True)
+        pump.start()
+        timed_out = False
+        try:
+            proc.wait(spec.timeout_s)
+        except subprocess.TimeoutExpired:
+            timed_out = True
+        finally:
+            _stop(proc)
+            pump.join(5.0)
+            proc.stdout.close()
+        elapsed_s = time.monotonic() - t0
+        if timed_out:
+            say(f"timeout: the VM did not finish within {spec.timeout_s:g} s and was killed (exit {EXIT_TIMEOUT})")
+            return EXIT_TIMEOUT
+        rc_file = exchange / "rc"
+        text = rc_file.read_text().strip() if rc_file.is_file() else ""
+        if text.isdigit():
+            return int(text)
+        why = f"QEMU exited with code {proc.returncode}" if proc.returncode else "the guest powered off"
+        say(f"the guest gave no exit code ({why} after {elapsed_s:.1f} s; see the vm: lines above) (exit {EXIT_NO_STATUS})")
+        return EXIT_NO_STATUS
+    finally:
+        shutil.rmtree(exchange, ignore_errors=True)
