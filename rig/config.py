@@ -336,6 +336,8 @@ SECTION_TYPES: dict[str, str] = {
     "bus": "rig.config:BusConfig*",
     "nodes": "rig.config:NodeConfig*",
     "supervisor": "rig.config:SupervisorConfig",
+    "schedule": "rig.schedule:ScheduleConfig",
+    "controller": "nodes.core.params:ControllerParams",
 }
 
 
