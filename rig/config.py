@@ -337,6 +337,7 @@ SECTION_TYPES: dict[str, str] = {
     "nodes": "rig.config:NodeConfig*",
     "supervisor": "rig.config:SupervisorConfig",
     "schedule": "rig.schedule:ScheduleConfig",
+    "controller": "nodes.core.params:ControllerParams",
 }
 
 
