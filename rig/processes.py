@@ -4,11 +4,11 @@ Each entry says what to run, when it should run and whether to restart it; the s
 (:mod:`rig.supervisor`) is the only code that acts on them::
 
     NodeProcess("core", node_id=1, should_run=autostart_or_only)   # python -m rig.runtime ... --node core
-    BrokerProcess("dcs", should_run=on_rigbus)                       # the embedded bus of [bus.dcs]
+    BrokerProcess("bus-dcs", bus="dcs")                              # python -m rig.bus.broker ...
 
 :func:`rig_processes` builds the registry of one rig from its configuration: a broker for each
-bus carried by ``rigbus`` (when :mod:`rig.bus` can run one as a process of its own, see
-:func:`broker_argv`), then one node process per ``[nodes.NAME]`` table that should run.
+bus carried by ``rigbus`` that a started node uses, then one node process per ``[nodes.NAME]``
+table that should run.
 
 ``rig up --bus BACKEND`` overrides every ``[bus.*].backend``. The override reaches the node
 processes through a generated configuration, ``RUN_DIR/rig.toml`` (:func:`write_effective_config`):
@@ -122,16 +122,38 @@ class NodeProcess(ManagedProcess):
 
 @dataclass(frozen=True)
 class BrokerProcess(ManagedProcess):
-    """The embedded-bus broker of one bus, run by the supervisor so that ``rig down`` ends it."""
+    """The embedded-bus broker of one bus (:mod:`rig.bus.broker`), owned by the supervisor.
+
+    Clients start a broker on demand when none runs; under ``rig up`` the supervisor starts it
+    first, with the bus's bit rate and bit timing, and with an idle exit long enough to outlive
+    any pause of the nodes, so that ``rig down`` is what ends it.
+    """
 
     kind: str = "broker"
     bus: str = ""
 
     def argv(self, ctx: LaunchContext) -> list[str]:
-        argv = broker_argv(ctx, self.bus)
-        if argv is None:  # rig_processes() only declares brokers when this is known
-            raise UsageError(f"bus {self.bus!r}: rig.bus offers no broker entry point")
-        return argv
+        b = ctx.cfg.bus[self.bus]
+        return [
+            sys.executable, "-m", "rig.bus.broker",
+            "--dir", str(ctx.run_dir), "--rig", ctx.rig, "--bus", self.bus,
+            "--bitrate", str(b.bitrate), "--data-bitrate", str(b.data_bitrate),
+            "--bit-timing", "on" if b.bit_timing else "off",
+            "--idle-s", str(BROKER_IDLE_S),
+        ]
+
+    def sock_path(self, ctx: LaunchContext) -> Path:
+        return ctx.run_dir / f"bus-{self.bus}.sock"
+
+    def pid_path(self, ctx: LaunchContext) -> Path:
+        return ctx.run_dir / f"bus-{self.bus}.pid"
+
+    def stats_path(self, ctx: LaunchContext) -> Path:
+        return ctx.run_dir / f"bus-{self.bus}.stats.json"
+
+
+#: Idle exit of a supervised broker: a year (the supervisor stops it).
+BROKER_IDLE_S = 365 * 86400.0
 
 
 # --------------------------------------------------------------------------- brokers
@@ -146,27 +168,14 @@ def bus_backend(cfg: RigConfig, bus: str) -> str:
     except ImportError:
         resolve = None
     if resolve is not None:
-        return str(resolve(b))
+        try:
+            return str(resolve(b))
+        except Exception:  # noqa: BLE001 - fall back to the documented rule below
+            pass
     # The documented rule of [bus.NAME].backend = "auto".
     if b.interface and os.path.exists(f"/sys/class/net/{b.interface}"):
         return "socketcan"
     return "rigbus"
-
-
-def broker_argv(ctx: LaunchContext, bus: str) -> list[str] | None:
-    """The command line of a broker for ``bus``, or None when rig.bus starts brokers on demand only.
-
-    rig.bus may expose ``broker_command(cfg, bus, rig=..., run_dir=...) -> list[str]`` (the argv
-    of a foreground broker process); without it brokers are spawned by their first client.
-    """
-    try:
-        mod = importlib.import_module("rig.bus")
-    except ImportError:
-        return None
-    fn = getattr(mod, "broker_command", None)
-    if fn is None:
-        return None
-    return list(fn(ctx.cfg, bus, rig=ctx.rig, run_dir=ctx.run_dir))
 
 
 # --------------------------------------------------------------------------- the registry
@@ -201,17 +210,13 @@ def node_processes(cfg: RigConfig) -> list[NodeProcess]:
 
 
 def broker_processes(ctx: LaunchContext, nodes: Sequence[NodeProcess]) -> list[BrokerProcess]:
-    """A broker for every rigbus bus that a running node is attached to."""
-    used = []
+    """A broker for every rigbus bus that a node to be started is attached to."""
+    used: list[str] = []
     for n in nodes:
         for b in ctx.cfg.nodes[n.name].buses:
             if b not in used:
                 used.append(b)
-    out = []
-    for b in used:
-        if bus_backend(ctx.cfg, b) == "rigbus" and broker_argv(ctx, b) is not None:
-            out.append(BrokerProcess(f"bus-{b}", bus=b, heartbeat=False, restart=True))
-    return out
+    return [BrokerProcess(f"bus-{b}", bus=b) for b in used if bus_backend(ctx.cfg, b) == "rigbus"]
 
 
 def rig_processes(ctx: LaunchContext) -> list[ManagedProcess]:

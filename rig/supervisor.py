@@ -59,6 +59,7 @@ from rig import paths
 from rig.config import RigConfig, load_config
 from rig.errors import NodeTimeout, RigError, UsageError
 from rig.processes import (
+    BrokerProcess,
     LaunchContext,
     ManagedProcess,
     NodeProcess,
@@ -190,6 +191,15 @@ def last_log_line(path: Path, max_bytes: int = 8192) -> str:
     return ""
 
 
+def pid_alive(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return b") Z " not in f.read()
+    except OSError:
+        return False
+
+
 def signal_name(sig: int) -> str:
     try:
         return signal.Signals(sig).name
@@ -261,12 +271,18 @@ class Proc:
     suspended: bool = False
     resumed_wall: float = 0.0
     reason: str = ""
+    #: A broker that a client had started before ours could bind: watched by pid, not owned.
+    adopted_pid: int | None = None
 
     @property
     def pid(self) -> int | None:
+        if self.adopted_pid is not None:
+            return self.adopted_pid
         return self.popen.pid if self.popen is not None and self.popen.returncode is None else None
 
     def alive(self) -> bool:
+        if self.adopted_pid is not None:
+            return pid_alive(self.adopted_pid)
         return self.popen is not None and self.popen.poll() is None
 
     def heartbeat_mtime(self) -> float | None:
@@ -394,12 +410,15 @@ class Supervisor:
                 self._spawn(p)
 
     def _wait_brokers(self, brokers: list[Proc]) -> None:
-        """Wait (at most up_timeout_s) until every broker's socket exists, so no node spawns its own."""
+        """Wait (at most up_timeout_s) until every broker serves its socket, so no node starts its own."""
         deadline = time.monotonic() + self.sup.up_timeout_s
-        for p in brokers:
-            sock = self.run_dir / f"bus-{getattr(p.spec, 'bus', '')}.sock"
-            while not sock.exists() and p.alive() and time.monotonic() < deadline and not self._stop_request:
-                time.sleep(0.02)
+        while time.monotonic() < deadline and not self._stop_request:
+            now = time.monotonic()
+            self._reap(now)
+            self._watchdog(now)
+            if all(p.state != "starting" for p in brokers):
+                return
+            time.sleep(0.02)
 
     # ------------------------------------------------------------------ spawning
     def _spawn(self, p: Proc) -> None:
@@ -435,7 +454,7 @@ class Supervisor:
                 return
         p.started_wall = now
         p.started_mono = time.monotonic()
-        p.state = "starting" if p.spec.heartbeat else "running"
+        p.state = "starting" if p.spec.heartbeat or isinstance(p.spec, BrokerProcess) else "running"
         p.stopping = None
         p.kill_at = None
         p.next_start = None
@@ -483,6 +502,12 @@ class Supervisor:
 
     def _reap(self, now: float) -> None:
         for p in self.procs.values():
+            if p.adopted_pid is not None:
+                if not pid_alive(p.adopted_pid):
+                    log.warning("%s: adopted broker pid %d is gone", p.spec.name, p.adopted_pid)
+                    p.adopted_pid = None
+                    self._on_exit(p, 0, now, how=f"adopted broker exited")
+                continue
             if p.popen is None or p.popen.returncode is not None:
                 continue
             rc = p.popen.poll()
@@ -490,10 +515,13 @@ class Supervisor:
                 continue
             self._on_exit(p, rc, now)
 
-    def _on_exit(self, p: Proc, rc: int, now: float) -> None:
+    def _on_exit(self, p: Proc, rc: int, now: float, how: str | None = None) -> None:
         self._dirty = True
         exit_info: dict[str, Any] = {"code": rc if rc >= 0 else None, "signal": signal_name(-rc) if rc < 0 else None, "t": time.time()}
-        how = f"exited with code {rc}" if rc >= 0 else f"killed by {signal_name(-rc)}"
+        if how is None:
+            how = f"exited with code {rc}" if rc >= 0 else f"killed by {signal_name(-rc)}"
+        else:
+            exit_info["code"] = None
         line = last_log_line(p.log_path)
         exit_info["reason"] = how
         exit_info["last_log_line"] = line
@@ -512,6 +540,8 @@ class Supervisor:
             self._spawn(p)
             return
         detail = f"{how} (last log line: {line})" if line else how
+        if isinstance(p.spec, BrokerProcess) and self._adopt(p):
+            return
         if why == "watchdog":
             detail = p.reason
         elif rc == CONFIG_ERROR_EXIT and not p.ever_ran and p.spec.heartbeat:
@@ -540,6 +570,22 @@ class Supervisor:
         p.next_start = now + max(0.0, float(delay))
         log.warning("%s %s; restarting in %.2f s", p.spec.name, detail, delay)
 
+    def _adopt(self, p: Proc) -> bool:
+        """A broker of ours that exited because a client's broker serves the bus: watch that one."""
+        assert self.ctx is not None and isinstance(p.spec, BrokerProcess)
+        try:
+            other = int(p.spec.pid_path(self.ctx).read_text().strip())
+        except (OSError, ValueError):
+            return False
+        if other == (p.popen.pid if p.popen else None) or not pid_alive(other) or not p.spec.sock_path(self.ctx).exists():
+            return False
+        p.adopted_pid = other
+        p.state = "running"
+        p.ever_ran = True
+        p.reason = f"serving through broker pid {other}, which a client had started"
+        log.info("%s: %s", p.spec.name, p.reason)
+        return True
+
     def _restart_due(self, now: float) -> None:
         for p in self.procs.values():
             if p.state == "restarting" and p.next_start is not None and now >= p.next_start and not p.alive():
@@ -549,6 +595,9 @@ class Supervisor:
     def _watchdog(self, now: float) -> None:
         wall = time.time()
         for p in self.procs.values():
+            if isinstance(p.spec, BrokerProcess) and p.state == "starting" and p.adopted_pid is None:
+                self._broker_ready(p, now)
+                continue
             if not p.spec.heartbeat or p.stopping or p.suspended or not p.alive():
                 continue
             hb = p.heartbeat_mtime()
@@ -565,6 +614,22 @@ class Supervisor:
             age = wall - ref
             if age > self.sup.watchdog_s:
                 self._stop(p, "watchdog", f"heartbeat {age:.1f} s old (watchdog_s = {self.sup.watchdog_s:g})")
+
+    def _broker_ready(self, p: Proc, now: float) -> None:
+        """A broker is running once its socket exists and its pid file names it."""
+        assert self.ctx is not None and isinstance(p.spec, BrokerProcess)
+        if not p.alive():
+            return
+        try:
+            pid = int(p.spec.pid_path(self.ctx).read_text().strip())
+        except (OSError, ValueError):
+            pid = None
+        if pid == p.pid and p.spec.sock_path(self.ctx).exists():
+            p.state = "running"
+            p.ever_ran = True
+            self._dirty = True
+        elif now - p.started_mono > self.sup.up_timeout_s:
+            self._stop(p, "watchdog", f"socket not ready within {self.sup.up_timeout_s:g} s of its start")
 
     def _metrics_pid(self, p: Proc) -> int | None:
         m = read_json(p.metrics_path) if p.metrics_path else None
@@ -594,6 +659,12 @@ class Supervisor:
 
     @staticmethod
     def _signal(p: Proc, sig: int) -> bool:
+        if p.adopted_pid is not None:
+            try:
+                os.kill(p.adopted_pid, sig)
+                return True
+            except ProcessLookupError:
+                return False
         if p.popen is None or p.popen.returncode is not None:
             return False
         try:
@@ -918,7 +989,13 @@ class Supervisor:
                 log.warning("%s did not stop within grace_s = %g s: SIGKILL", p.spec.name, self.sup.grace_s)
                 self._signal(p, signal.SIGKILL)
         for p in procs:
-            if p.popen is not None:
+            if p.adopted_pid is not None:
+                end = time.monotonic() + 5.0
+                while pid_alive(p.adopted_pid) and time.monotonic() < end:
+                    time.sleep(0.02)
+                p.adopted_pid = None
+                p.state = "stopped"
+            elif p.popen is not None and p.popen.returncode is None:
                 try:
                     rc = p.popen.wait(timeout=5.0)
                 except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored
@@ -949,8 +1026,15 @@ class Supervisor:
         brokers = [p for p in self.procs.values() if p.spec.kind == "broker"]
         self._stop_group(nodes)
         self._stop_group(brokers)
-        for p in brokers:  # a broker killed by SIGKILL cannot remove its own socket
-            _unlink(self.run_dir / f"bus-{getattr(p.spec, 'bus', '')}.sock")
+        for p in brokers:  # a broker killed by SIGKILL cannot remove its own socket and pid file
+            if self.ctx is not None and isinstance(p.spec, BrokerProcess):
+                try:
+                    owner = int(p.spec.pid_path(self.ctx).read_text().strip())
+                except (OSError, ValueError):
+                    owner = None
+                if owner is None or not pid_alive(owner):
+                    _unlink(p.spec.sock_path(self.ctx))
+                    _unlink(p.spec.pid_path(self.ctx))
         _unlink(self.state_path)
         self._restore_signals()
         if self._sel is not None:
@@ -1094,25 +1178,21 @@ def _pick(d: Any, *keys: str) -> dict[str, Any]:
 
 
 def bus_load(run_dir: Path, bus: str, info: dict[str, Any]) -> float | None:
-    """Load of ``bus`` in percent of its bit rate, from its broker's statistics; None if unknown.
+    """Load of ``bus`` in percent of its bit rate over the last second; None if not measured.
 
-    Only the embedded bus measures its own load; on SocketCAN the nodes' tx counters do not say
-    which bus a frame went to, so the load is reported as null there.
+    The embedded bus measures it: its broker writes ``bus_load_pct`` to ``bus-BUS.stats.json``
+    every second. On SocketCAN the nodes' tx counters do not say which bus a frame went to, so
+    the load is reported as null there.
     """
     if info.get("backend") != "rigbus":
         return None
-    try:
-        import rig.bus as rb
-    except ImportError:
+    st = read_json(run_dir / f"bus-{bus}.stats.json")
+    if not st or not st.get("running") or not pid_alive(int(_num(st.get("pid")) or 0)):
         return None
-    fn = getattr(rb, "bus_load_pct", None)
-    if fn is not None:
-        try:
-            v = fn(run_dir, bus)
-        except (OSError, RigError, ValueError):
-            return None
-        return _num(v)
-    return None
+    if time.time() - float(_num(st.get("t")) or 0.0) > 5.0:
+        return None
+    v = _num(st.get("bus_load_pct"))
+    return round(float(v), 3) if v is not None else None
 
 
 def collect_status(rig: str, run_dir: Path) -> dict[str, Any]:
@@ -1143,7 +1223,15 @@ def collect_status(rig: str, run_dir: Path) -> dict[str, Any]:
             "reason": p.get("reason"),
         }
         if p.get("kind") != "node":
-            brokers[name] = {**base, "bus": p.get("bus")}
+            bst = read_json(run_dir / f"bus-{p.get('bus')}.stats.json") or {}
+            brokers[name] = {
+                **base,
+                "bus": p.get("bus"),
+                "clients": _num(bst.get("clients")),
+                "frames": _num(bst.get("frames")),
+                "errors": {k: _num(v) for k, v in (bst.get("errors") or {}).items()} if isinstance(bst.get("errors"), dict) else {},
+                "faults": bst.get("faults"),
+            }
             continue
         m = metrics.get(name) or {}
         current = bool(m) and m.get("pid") == p.get("pid")
