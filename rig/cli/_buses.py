@@ -1,0 +1,180 @@
+"""Shared by ``rig dump``, ``send``, ``cmd``, ``record`` and ``replay``: naming and opening buses.
+
+A name on the command line is, in order:
+
+- ``RIG/BUS``: bus BUS of the rig called RIG (the rig's configuration is the same file);
+- a bus of the configuration (``dcs``, ``harness``), opened for the rig ``--name`` /
+  ``$RIG_NAME`` through :func:`rig.bus.open_bus`;
+- a SocketCAN interface that exists on this machine (``vcan0``, ``can0``), opened directly.
+
+Anything else is refused with one line naming the configured buses (and a "did you mean").
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import can
+
+from rig.errors import BusError, RigError, UsageError
+
+
+def add_rig_args(p) -> None:
+    """``--config FILE`` and ``--name RIG``."""
+    p.add_argument("--config", metavar="FILE", help="rig configuration (default: $RIG_CONFIG or config/rig.toml)")
+    p.add_argument("--name", metavar="RIG", help="which rig (default: $RIG_NAME or 'default')")
+
+
+def load(args):
+    """The configuration and the rig name of a command (config errors are one line, exit 2)."""
+    from rig.config import load_config
+    from rig.paths import rig_name
+
+    cfg = load_config(getattr(args, "config", None))
+    name = rig_name(getattr(args, "name", None) or os.environ.get("RIG_NAME") or cfg.rig.name)
+    return cfg, name
+
+
+def socketcan_exists(iface: str) -> bool:
+    """Is there a network interface of that name (a SocketCAN device)?"""
+    return bool(iface) and "/" not in iface and os.path.exists(f"/sys/class/net/{iface}")
+
+
+@dataclass
+class Target:
+    """One bus to open: the name shown, and how to reach it."""
+
+    shown: str
+    kind: str  # "rig" | "socketcan"
+    bus: str  # bus name in the config, or the interface
+    rig: str
+    config: Any = None  # BusConfig for "rig"
+    dbc_path: Path | None = None
+
+    def describe(self) -> str:
+        return f"bus {self.bus} of rig {self.rig}" if self.kind == "rig" else f"SocketCAN interface {self.bus}"
+
+
+def resolve(name: str, cfg, rig: str, *, what: str = "bus") -> Target:
+    """The :class:`Target` for a command-line name; UsageError for an unknown one."""
+    from rig.paths import rig_name
+
+    if "/" in name:
+        other, _, bus = name.partition("/")
+        rig = rig_name(other)
+        name_bus = bus
+    else:
+        name_bus = name
+    if name_bus in cfg.bus:
+        b = cfg.bus[name_bus]
+        return Target(name, "rig", name_bus, rig, b, b.dbc_path)
+    if "/" not in name and socketcan_exists(name):
+        dbc = next((b.dbc_path for b in cfg.bus.values() if b.interface == name), None)
+        return Target(name, "socketcan", name, rig, None, dbc)
+    buses = list(cfg.bus)
+    close = difflib.get_close_matches(name_bus, buses, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise UsageError(f"no {what} or CAN interface named {name!r}; configured buses: {', '.join(buses)}{hint}")
+
+
+def open_target(t: Target, *, can_filters: list[dict] | None = None, receive_own_messages: bool = False) -> can.BusABC:
+    """Open one target; any failure is a one-line BusError naming it."""
+    try:
+        if t.kind == "socketcan":
+            return can.Bus(interface="socketcan", channel=t.bus, can_filters=can_filters,
+                           receive_own_messages=receive_own_messages, fd=True)
+        from rig.bus import open_bus
+
+        return open_bus(t.bus, t.config, rig=t.rig, receive_own_messages=receive_own_messages,
+                        can_filters=can_filters)
+    except RigError:
+        raise
+    except Exception as exc:  # python-can raises CanError, OSError, ValueError... per backend
+        raise BusError(f"cannot open {t.describe()}: {exc}") from None
+
+
+def close_all(buses) -> None:
+    """Shut buses down, never raising (used in ``finally``)."""
+    for b in buses:
+        try:
+            b.shutdown()
+        except Exception:  # a bus that is already gone
+            pass
+
+
+class Pump:
+    """One thread per bus moving received frames into a callback ``fn(name, msg)``.
+
+    Receive errors (a broker restart) are counted per bus and retried, never raised; the count is
+    in :attr:`errors`.
+    """
+
+    def __init__(self, buses: list[tuple[str, can.BusABC]], fn: Callable[[str, can.Message], None]):
+        self.buses = buses
+        self.fn = fn
+        self.stop_event = threading.Event()
+        self.errors: dict[str, int] = {n: 0 for n, _ in buses}
+        self.threads = [threading.Thread(target=self._run, args=(n, b), daemon=True, name=f"rx-{n}") for n, b in buses]
+
+    def start(self) -> "Pump":
+        for t in self.threads:
+            t.start()
+        return self
+
+    def _run(self, name: str, bus: can.BusABC) -> None:
+        while not self.stop_event.is_set():
+            try:
+                msg = bus.recv(0.1)
+            except Exception:  # the bus reconnects on its own; wait and retry
+                self.errors[name] += 1
+                if self.stop_event.wait(0.05):
+                    return
+                continue
+            if msg is not None:
+                self.fn(name, msg)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        for t in self.threads:
+            t.join(timeout=1.0)
+
+
+def reconnect_count(bus: can.BusABC) -> int | None:
+    """How often a bus has reconnected (embedded bus after a broker restart), when it tells."""
+    for attr in ("reconnects", "reconnect_count"):
+        v = getattr(bus, attr, None)
+        if isinstance(v, int):
+            return v
+    stats = getattr(bus, "client_stats", None)
+    if callable(stats):
+        try:
+            v = stats().get("reconnects")
+        except Exception:
+            return None
+        return v if isinstance(v, int) else None
+    return None
+
+
+def install_sigterm() -> None:
+    """Make SIGTERM (and SIGHUP) end the command like Ctrl-C, so ``finally`` blocks run."""
+    import signal
+
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise)
+        try:
+            signal.signal(signal.SIGHUP, _raise)
+        except (AttributeError, ValueError):
+            pass
+
+
+def monotonic_deadline(seconds: float | None) -> float | None:
+    return None if seconds is None else time.monotonic() + seconds

@@ -1,0 +1,212 @@
+"""``rig cmd setpoint|law|fhat ...``: authenticated operator commands to the core (MON_CMD).
+
+    rig cmd setpoint --pi-t +1.85% [--nh 0%]    setpoint changes from design, in %
+    rig cmd law smc                              control law: lqr, smc, ca or asmc
+    rig cmd fhat A8=0.4                          fix the effectiveness estimate of one actuator
+    rig cmd fhat observer                        use the sliding-mode observer's estimate again
+
+Each command is one MON_CMD frame signed with the rig's key (SecOC style: a freshness value and
+a truncated MAC, see :mod:`rig.secoc`). The core answers in CORE_STATUS: CMD_SEQ is the low
+4 bits of the freshness of the last command it processed, CMD_RESULT what it made of it. The
+command prints ``accepted`` (exit 0) or ``refused: REASON`` (exit 1); no answer within
+``--timeout`` is ``error: no answer from the core in 1.0 s (is the rig up?)`` (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import queue
+import sys
+import time
+
+from rig.cli import _buses
+from rig.errors import NodeTimeout, UsageError
+
+ACTUATORS = ("wf", "a8", "a125")
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("cmd", help="send an authenticated command to the core and report its answer",
+                       description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    s = p.add_subparsers(dest="what", metavar="COMMAND", required=True, parser_class=type(p))
+
+    def common(q):
+        q.add_argument("--timeout", type=float, default=1.0, metavar="S", help="wait this long for the answer (default 1 s)")
+        q.add_argument("--bus", metavar="BUS", help="bus to send on (default: the bus whose DBC has MON_CMD)")
+        _buses.add_rig_args(q)
+        q.set_defaults(func=run)
+
+    sp = s.add_parser("setpoint", help="setpoint changes from design in %: --pi-t +1.85%% --nh 0%%")
+    sp.add_argument("--pi-t", dest="pi_t", metavar="PCT", help="turbine pressure ratio change, e.g. +1.85%%")
+    sp.add_argument("--nh", dest="nh", metavar="PCT", help="high-pressure spool speed change, e.g. 0%%")
+    common(sp)
+    lp = s.add_parser("law", help="switch the control law: lqr, smc, ca, asmc")
+    lp.add_argument("law", metavar="LAW")
+    common(lp)
+    fp = s.add_parser("fhat", help="effectiveness estimate: ACT=VALUE (wf, a8, a125) or 'observer'")
+    fp.add_argument("spec", metavar="ACT=VALUE|observer")
+    common(fp)
+
+
+def _pct(text: str, opt: str) -> float:
+    t = text.strip()
+    if t.endswith("%"):
+        t = t[:-1]
+    try:
+        v = float(t)
+    except ValueError:
+        raise UsageError(f"rig cmd setpoint: {opt}: expected a percentage like +1.85%, got {text!r}") from None
+    if v != v or v in (float("inf"), float("-inf")):
+        raise UsageError(f"rig cmd setpoint: {opt}: expected a finite percentage, got {text!r}")
+    return v
+
+
+def _in_range(msg, sig_name: str, v: float, what: str, unit: str = "") -> None:
+    sig = msg.get_signal_by_name(sig_name)
+    lo, hi = sig.minimum, sig.maximum
+    if lo is not None and hi is not None and not lo - 1e-9 <= v <= hi + 1e-9:
+        raise UsageError(f"rig cmd {what}: expected {lo:g} .. {hi:g}{unit}, got {v:g}{unit}")
+
+
+def _choices(msg, sig_name: str) -> dict[str, int]:
+    sig = msg.get_signal_by_name(sig_name)
+    return {str(name): int(code) for code, name in (sig.choices or {}).items()}
+
+
+def build_signals(args, msg) -> dict[str, float]:
+    """MON_CMD signals for the parsed command (range-checked against the DBC)."""
+    cmds = _choices(msg, "CMD")
+    if args.what == "setpoint":
+        if args.pi_t is None and args.nh is None:
+            raise UsageError("rig cmd setpoint: give --pi-t and/or --nh (e.g. --pi-t +1.85%)")
+        pi_t = _pct(args.pi_t, "--pi-t") if args.pi_t is not None else 0.0
+        nh = _pct(args.nh, "--nh") if args.nh is not None else 0.0
+        _in_range(msg, "SP_PI_T_DPCT", pi_t, "setpoint: --pi-t", " %")
+        _in_range(msg, "SP_NH_DPCT", nh, "setpoint: --nh", " %")
+        return {"CMD": cmds["setpoint"], "SP_PI_T_DPCT": pi_t, "SP_NH_DPCT": nh}
+    if args.what == "law":
+        laws = _choices(msg, "LAW")
+        name = args.law.strip().lower()
+        if name not in laws:
+            close = difflib.get_close_matches(name, list(laws), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"rig cmd law: unknown law {args.law!r}; expected one of {', '.join(sorted(laws))}{hint}")
+        return {"CMD": cmds["law"], "LAW": laws[name]}
+    # fhat
+    spec = args.spec.strip()
+    acts = _choices(msg, "FHAT_ACT")
+    if spec.lower() == "observer":
+        return {"CMD": cmds["fhat"], "FHAT_OBSERVER": 1, "FHAT_ACT": 0, "FHAT_VALUE": 0.0}
+    act, sep, val = spec.partition("=")
+    act = act.strip().lower()
+    if not sep:
+        close = difflib.get_close_matches(spec.lower(), ["observer"] + [f"{a}=" for a in acts], n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise UsageError(f"rig cmd fhat: expected ACT=VALUE ({', '.join(acts)}) or 'observer', got {spec!r}{hint}")
+    if act not in acts:
+        close = difflib.get_close_matches(act, list(acts), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise UsageError(f"rig cmd fhat: unknown actuator {act!r}; expected one of {', '.join(acts)}{hint}")
+    try:
+        v = float(val)
+    except ValueError:
+        raise UsageError(f"rig cmd fhat: {act}: expected an effectiveness like 0.4, got {val!r}") from None
+    _in_range(msg, "FHAT_VALUE", v, f"fhat: {act}")
+    return {"CMD": cmds["fhat"], "FHAT_OBSERVER": 0, "FHAT_ACT": acts[act], "FHAT_VALUE": v}
+
+
+def describe_result(code: int, names: dict[int, str]) -> str:
+    return names.get(code, f"code {code}")
+
+
+def run(args) -> int:
+    from rig import paths, secoc
+    from rig.dbc import Codec
+
+    if args.timeout <= 0:
+        raise UsageError(f"rig cmd: --timeout: expected seconds > 0, got {args.timeout:g}")
+    cfg, rig = _buses.load(args)
+    if args.bus:
+        target = _buses.resolve(args.bus, cfg, rig)
+    else:
+        target = None
+        for name, b in cfg.bus.items():
+            if Codec(b.dbc_path, name).has("MON_CMD"):
+                target = _buses.resolve(name, cfg, rig)
+                break
+        if target is None:
+            raise UsageError("rig cmd: no configured bus has MON_CMD in its DBC")
+    if target.dbc_path is None:
+        raise UsageError(f"rig cmd: no DBC for {target.shown}")
+    codec = Codec(target.dbc_path, target.bus)
+    mon = codec.message("MON_CMD")
+    signals = build_signals(args, mon)
+    codec.encoder("MON_CMD", signals)  # check the signal names now
+    status_msg = codec.message("CORE_STATUS")
+    result_names = {int(k): str(v) for k, v in (status_msg.get_signal_by_name("CMD_RESULT").choices or {}).items()}
+    seq_mod = 1 << status_msg.get_signal_by_name("CMD_SEQ").length
+
+    run_dir = paths.run_dir(rig, cfg.rig.run_root)
+    key = secoc.load_or_create_key(run_dir)
+    sec = secoc.SecOC(key)
+
+    q: queue.Queue = queue.Queue()
+    filters = [{"can_id": status_msg.frame_id, "can_mask": 0x7FF, "extended": False}]
+    bus = _buses.open_target(target, can_filters=filters)
+    pump = None
+    try:
+        pump = _buses.Pump([(target.shown, bus)], lambda n, m: q.put(m)).start()
+        # learn the core's current CMD_SEQ, so that our answer cannot be mistaken for an older one
+        last_seq = None
+        t_end = time.monotonic() + 0.05
+        while time.monotonic() < t_end:
+            try:
+                m = q.get(timeout=max(0.0, t_end - time.monotonic()))
+            except queue.Empty:
+                break
+            d = codec.decode(m)
+            if d.name == "CORE_STATUS" and d.status == "ok":
+                last_seq = int(d.signals["CMD_SEQ"])
+        fresh = secoc.next_freshness(run_dir)
+        while last_seq is not None and fresh % seq_mod == last_seq:
+            fresh = secoc.next_freshness(run_dir)
+        frame = codec.encode("MON_CMD", signals, freshness=fresh, secoc=sec, timestamp=time.time())
+        try:
+            bus.send(frame, timeout=1.0)
+        except Exception as exc:  # CanOperationError while the broker is away, OSError on SocketCAN
+            from rig.errors import BusError
+
+            raise BusError(f"rig cmd: {target.describe()}: MON_CMD not sent: {exc}") from None
+        want = fresh % seq_mod
+        deadline = time.monotonic() + args.timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise NodeTimeout(f"no answer from the core in {args.timeout:.1f} s (is the rig up?)")
+            try:
+                m = q.get(timeout=left)
+            except queue.Empty:
+                continue
+            d = codec.decode(m)
+            if d.name != "CORE_STATUS" or d.status != "ok":
+                continue
+            if int(d.signals["CMD_SEQ"]) != want:
+                continue
+            code = int(d.signals["CMD_RESULT"])
+            if code == 0:  # "none": not processed yet
+                continue
+            name = describe_result(code, result_names)
+            if name == "accepted":
+                print("accepted")
+                return 0
+            print(f"refused: {name}")
+            return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if pump is not None:
+            pump.stop()
+        _buses.close_all([bus])

@@ -1,0 +1,108 @@
+"""``rig record FILE [BUS ...] [--duration S]``: record buses to a file, format by suffix.
+
+    rig record run.log                 every bus of the rig, candump -L format
+    rig record run.blf dcs --duration 10
+    rig record run.asc dcs harness
+
+``.log`` (candump -L; canplayer, python-can and cantools read it), ``.asc``, ``.blf``, and
+``.mf4`` where asammdf is installed. Fault injections and clearances (TEST_CMD frames) are
+stamped as ``# ...`` comment lines in ``.log`` files and as events or markers in the other
+formats; a bus reconnect (a broker restart) is stamped as a gap. The file is flushed every
+0.5 s and closed cleanly on Ctrl-C or SIGTERM; a killed recorder leaves a file readable up to
+its last flush. A status line on stderr shows frames, rate and elapsed time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from rig.cli import _buses
+from rig.errors import UsageError
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("record", help="record buses to .log/.asc/.blf/.mf4 with fault stamps",
+                       description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", metavar="FILE", help="output file: .log, .asc, .blf or .mf4")
+    p.add_argument("buses", nargs="*", metavar="BUS", help="buses or SocketCAN interfaces (default: all buses)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("-n", dest="count", type=int, metavar="COUNT", help="stop after COUNT frames")
+    p.add_argument("--flush-interval", type=float, default=0.5, metavar="S", help="flush to disk this often (default 0.5 s)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    _buses.add_rig_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from rig import monitor, paths
+    from rig.dbc import Codec
+    from rig.recorder import Recorder, check_suffix
+
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError(f"rig record: --duration: expected seconds > 0, got {args.duration:g}")
+    if args.count is not None and args.count < 1:
+        raise UsageError(f"rig record: -n: expected a count >= 1, got {args.count}")
+    if args.flush_interval < 0:
+        raise UsageError(f"rig record: --flush-interval: expected seconds >= 0, got {args.flush_interval:g}")
+    check_suffix(args.file)
+    cfg, rig = _buses.load(args)
+    names = args.buses or list(cfg.bus)
+    targets = [_buses.resolve(n, cfg, rig) for n in names]
+    codecs = {t.shown: Codec(t.dbc_path, t.bus) for t in targets if t.dbc_path is not None}
+    run_dir = paths.run_dir(rig, cfg.rig.run_root)
+    _buses.install_sigterm()
+    buses = []
+    pump = None
+    rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval)
+    progress = monitor.Progress(sys.stderr, "recording", force=False)
+    interrupted = False
+    try:
+        for t in targets:
+            buses.append((t.shown, _buses.open_target(t)))
+        rec.stamp("recording", {"buses": ",".join(n for n, _ in buses), "rig": rig})
+        seen_reconnects = {n: _buses.reconnect_count(b) for n, b in buses}
+        limit = args.count
+
+        def take(n, m):
+            if limit is None or rec.frames < limit:
+                rec.record(m, n)
+
+        pump = _buses.Pump(buses, take).start()
+        rx_errors = {n: 0 for n, _ in buses}
+        failing = {n: False for n, _ in buses}
+        t0 = time.monotonic()
+        while True:
+            time.sleep(0.05)
+            rec.tick()
+            for n, b in buses:
+                c = _buses.reconnect_count(b)
+                if c is not None and seen_reconnects[n] is not None and c > seen_reconnects[n]:
+                    rec.mark_gap(n, "reconnect", reconnects=c)
+                seen_reconnects[n] = c
+            for n, errs in pump.errors.items():
+                # the bus failed to receive (disconnected): frames may be missing; once per outage
+                if errs > rx_errors[n] and not failing[n]:
+                    rec.mark_gap(n, "receive-error", errors=errs)
+                failing[n] = errs > rx_errors[n]
+                rx_errors[n] = errs
+            progress.update(rec.frames, f"{len(rec.events)} events")
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+            if args.count is not None and rec.frames >= args.count:
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if pump is not None:
+            pump.stop()
+        _buses.close_all(b for _, b in buses)
+        rec.stop()
+    progress.update(rec.frames, f"{len(rec.events)} events", final=True)
+    if not args.quiet:
+        more = f", {rec.errors} not written" if rec.errors else ""
+        print(f"recorded {rec.frames} frames and {len(rec.events)} events to {args.file}{more}"
+              + (" (interrupted)" if interrupted else ""), file=sys.stderr)
+    return 0
