@@ -338,6 +338,7 @@ SECTION_TYPES: dict[str, str] = {
     "supervisor": "rig.config:SupervisorConfig",
     "schedule": "rig.schedule:ScheduleConfig",
     "controller": "nodes.core.params:ControllerParams",
+    "plant": "nodes.plant.params:PlantParams",
 }
 
 
