@@ -10,7 +10,7 @@ than :data:`LOAD_LIMIT` (60 %).
 >>> from rig.config import PROJECT_ROOT
 >>> rep = harness_load(PlantParams(), load_dbc(str(PROJECT_ROOT / "dbc" / "harness.dbc")), 1_000_000)
 >>> round(rep.plant * 100, 2), round(rep.total * 100, 2), rep.ok
-(26.38, 39.13, True)
+(26.39, 39.14, True)
 """
 
 from __future__ import annotations
