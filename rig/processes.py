@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import difflib
-import importlib
 import json
 import math
 import os
@@ -158,24 +157,13 @@ BROKER_IDLE_S = 365 * 86400.0
 
 # --------------------------------------------------------------------------- brokers
 def bus_backend(cfg: RigConfig, bus: str) -> str:
-    """The backend that will carry ``bus``: ``auto`` resolved the way :mod:`rig.bus` resolves it."""
+    """The backend that will carry ``bus``, with ``auto`` resolved as :func:`rig.bus.open_bus` does."""
     b = cfg.bus[bus]
     if b.backend != "auto":
         return b.backend
-    try:
-        mod = importlib.import_module("rig.bus")
-        resolve = getattr(mod, "resolve_backend", None)
-    except ImportError:
-        resolve = None
-    if resolve is not None:
-        try:
-            return str(resolve(b))
-        except Exception:  # noqa: BLE001 - fall back to the documented rule below
-            pass
-    # The documented rule of [bus.NAME].backend = "auto".
-    if b.interface and os.path.exists(f"/sys/class/net/{b.interface}"):
-        return "socketcan"
-    return "rigbus"
+    from rig.bus import interface_exists
+
+    return "socketcan" if interface_exists(b.interface) else "rigbus"
 
 
 # --------------------------------------------------------------------------- the registry

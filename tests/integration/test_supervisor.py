@@ -1,0 +1,250 @@
+"""The supervisor with real processes: ``rig up / status / kill / logs / down`` on the embedded bus.
+
+The nodes are toy nodes (``toy_nodes.py``) run by the real ``python -m rig.runtime`` with its real
+schedule, guardian and metrics, so membership, heartbeats and restarts are the real thing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from toy_nodes import write_toy_config
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+HERE = Path(__file__).resolve().parent
+
+
+def env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return e
+
+
+def rig(*args: str, timeout: float = 150.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rig.cli.main", *args], capture_output=True, text=True,
+                          env=env(), timeout=timeout)
+
+
+def status(*args: str) -> dict:
+    r = rig("status", "--json", *args)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def wait_for(pred, timeout_s: float, what: str, *args: str) -> dict:
+    deadline = time.monotonic() + timeout_s
+    st = status(*args)
+    while not pred(st):
+        if time.monotonic() > deadline:
+            pytest.fail(f"{what}: not seen within {timeout_s} s; last status: {json.dumps(st)[:3000]}")
+        time.sleep(0.3)
+        st = status(*args)
+    return st
+
+
+def no_rig_files(run_dir: Path) -> list[str]:
+    """Sockets, pid files and the state file left in a run directory."""
+    pats = ("*.sock", "*.pid", "supervisor.json")
+    return sorted(str(p.name) for pat in pats for p in run_dir.glob(pat))
+
+
+@pytest.fixture
+def toy_config(tmp_path) -> Path:
+    return write_toy_config(tmp_path / "toy.toml")
+
+
+@pytest.fixture
+def up(toy_config):
+    """A toy rig that is up; brought down afterwards whatever the test did."""
+    r = rig("up", "--config", str(toy_config))
+    assert r.returncode == 0, f"rig up failed: {r.stdout}{r.stderr}"
+    try:
+        yield r
+    finally:
+        rig("down")
+
+
+def test_up_status_logs_down(up, toy_config):
+    name = os.environ["RIG_NAME"]
+    assert f'rig "{name}" up in' in up.stdout and "membership 2/2" in up.stdout
+    st = status()
+    assert st["rig"] == name and st["phase"] == "up"
+    assert set(st["nodes"]) == {"core", "daq1", "quiet"}
+    assert set(st["brokers"]) == {"bus-dcs", "bus-harness"}
+    for n, row in st["nodes"].items():
+        assert row["state"] == "running" and row["restarts"] == 0 and isinstance(row["pid"], int), (n, row)
+        for k in ("lost_slots", "guardian_refusals", "overruns"):
+            assert isinstance(row[k], int), (n, k, row)
+        assert set(row["slot_offset_us"]) == {"p50", "p99", "max"} and set(row["tet_us"]) >= {"p50", "max"}
+    assert st["time_master"] == "core" and st["law"] == "toy-smc"
+    assert st["membership"] == {"core": True, "daq1": True}
+    assert isinstance(st["bus_load_pct"]["dcs"], float) and 0.0 < st["bus_load_pct"]["dcs"] < 100.0
+    assert st["faults"] == []
+
+    text = rig("status")
+    assert text.returncode == 0
+    assert "NODE" in text.stdout and "membership: 2/2  core+ daq1+" in text.stdout
+    assert "time master: core    law: toy-smc (normal)" in text.stdout
+
+    logs = rig("logs", "core", "-n", "5")
+    assert logs.returncode == 0 and logs.stdout
+    bad = rig("logs", "cor")
+    assert bad.returncode == 2 and bad.stderr == 'error: rig logs: no node "cor" (did you mean "core"?)\n'
+
+    run_dir = Path(st["run_dir"])
+    pids = [row["pid"] for row in st["nodes"].values()] + [b["pid"] for b in st["brokers"].values()]
+    down = rig("down")
+    assert down.returncode == 0, down.stderr
+    assert f'rig "{name}" down' in down.stdout
+    assert no_rig_files(run_dir) == []
+    for pid in [*pids, st["supervisor_pid"]]:
+        assert not Path(f"/proc/{pid}").exists() or b") Z " in Path(f"/proc/{pid}/stat").read_bytes()
+    gone = rig("status")
+    assert gone.returncode == 2
+    assert gone.stderr == f'error: rig "{name}" is not up (no supervisor in {run_dir})\n'
+    again = rig("down")
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "is not up" in again.stderr
+    # logs outlive the rig
+    assert rig("logs", "daq1").returncode == 0
+
+
+def test_node_death_is_detected_and_restarted_with_backoff(up):
+    st = status()
+    old = st["nodes"]["daq1"]["pid"]
+    t_kill = time.monotonic()
+    os.kill(old, signal.SIGKILL)
+    st = wait_for(lambda s: s["nodes"]["daq1"]["restarts"] == 1 and s["nodes"]["daq1"]["state"] == "running"
+                  and s["membership"].get("daq1") is True, 60, "daq1 restarted and back in the membership")
+    row = st["nodes"]["daq1"]
+    assert row["pid"] != old
+    assert row["last_exit"]["signal"] == "SIGKILL" and row["last_exit"]["code"] is None
+    # the configured backoff (0.5 s) was kept before the new start
+    assert row["last_exit"]["t"] is not None
+    assert time.monotonic() - t_kill >= 0.5
+    assert st["nodes"]["core"]["restarts"] == 0 and st["nodes"]["core"]["state"] == "running"
+
+    # the same through the control socket: a KILL "fault" is a death like any other
+    r = rig("kill", "core")
+    assert r.returncode == 0 and "SIGKILL sent" in r.stdout
+    st = wait_for(lambda s: s["nodes"]["core"]["restarts"] == 1 and s["nodes"]["core"]["state"] == "running",
+                  60, "core restarted")
+    assert st["nodes"]["core"]["last_exit"]["signal"] == "SIGKILL"
+
+
+def test_stop_continue_is_not_a_death_but_a_hang_is(up):
+    r = rig("kill", "daq1", "-s", "STOP")
+    assert r.returncode == 0, r.stderr
+    st = status()
+    assert st["nodes"]["daq1"]["state"] == "stopped" and st["nodes"]["daq1"]["suspended"] is True
+    assert {"node": "daq1", "source": "supervisor", "name": "stop", "signal": "SIGSTOP"} in st["faults"]
+    # silent on the bus: the master drops it from the membership; the watchdog leaves it alone
+    st = wait_for(lambda s: s["membership"].get("daq1") is False, 30, "daq1 out of the membership")
+    time.sleep(3.5)  # longer than watchdog_s = 3
+    st = status()
+    assert st["nodes"]["daq1"]["restarts"] == 0 and st["nodes"]["daq1"]["state"] == "stopped"
+    assert rig("kill", "daq1", "-s", "CONT").returncode == 0
+    st = wait_for(lambda s: s["membership"].get("daq1") is True and s["nodes"]["daq1"]["state"] == "running",
+                  30, "daq1 continued")
+    assert st["nodes"]["daq1"]["restarts"] == 0 and st["faults"] == []
+
+    # a SIGSTOP from outside the supervisor is a hung node: the watchdog restarts it
+    pid = st["nodes"]["core"]["pid"]
+    os.kill(pid, signal.SIGSTOP)
+    st = wait_for(lambda s: s["nodes"]["core"]["restarts"] == 1 and s["nodes"]["core"]["state"] == "running",
+                  60, "hung core restarted by the watchdog")
+    assert "heartbeat" in (st["nodes"]["core"]["last_exit"] or {}).get("reason", "") or \
+        st["nodes"]["core"]["pid"] != pid
+
+    r = rig("kill", "quiet", "--restart")
+    assert r.returncode == 0
+    wait_for(lambda s: s["nodes"]["quiet"]["restarts"] == 1 and s["nodes"]["quiet"]["state"] == "running",
+             60, "quiet restarted on request")
+    bad = rig("kill", "qiet")
+    assert bad.returncode == 2 and 'did you mean "quiet"?' in bad.stderr
+
+
+def test_two_rigs_side_by_side_and_up_twice_is_refused(tmp_path, toy_config):
+    # the second rig's config asks for SocketCAN, which this machine lacks: --bus rigbus overrides it
+    sc = tmp_path / "socketcan.toml"
+    sc.write_text(toy_config.read_text().replace('backend = "rigbus"', 'backend = "socketcan"'))
+    a, b = "rig-a-" + os.environ["RIG_NAME"], "rig-b-" + os.environ["RIG_NAME"]
+    try:
+        ra = rig("up", "--config", str(toy_config), "--name", a)
+        assert ra.returncode == 0, ra.stderr
+        rb = rig("up", "--config", str(sc), "--name", b, "--bus", "rigbus")
+        assert rb.returncode == 0, rb.stderr
+        twice = rig("up", "--config", str(toy_config), "--name", a)
+        assert twice.returncode == 2
+        assert twice.stderr.count("\n") == 1 and f'error: rig "{a}" is already up (supervisor pid' in twice.stderr
+        sa, sb = status("--name", a), status("--name", b)
+        assert sa["supervisor_pid"] != sb["supervisor_pid"] and sa["run_dir"] != sb["run_dir"]
+        assert sa["membership"] == sb["membership"] == {"core": True, "daq1": True}
+        assert sb["buses"]["dcs"]["backend"] == "rigbus" and sb["config"].endswith("rig.toml")
+        assert not set(map(str, (n["pid"] for n in sa["nodes"].values()))) & set(map(str, (n["pid"] for n in sb["nodes"].values())))
+        # one rig's death leaves the other alone
+        os.kill(sa["nodes"]["core"]["pid"], signal.SIGKILL)
+        wait_for(lambda s: s["nodes"]["core"]["restarts"] == 1 and s["nodes"]["core"]["state"] == "running",
+                 60, "core of rig a restarted", "--name", a)
+        assert status("--name", b)["nodes"]["core"]["restarts"] == 0
+        assert rig("down", "--name", a).returncode == 0
+        assert status("--name", b)["phase"] == "up"
+    finally:
+        rig("down", "--name", a)
+        rig("down", "--name", b)
+
+
+def test_up_names_the_node_that_failed_and_tears_down(tmp_path):
+    extra = """
+[nodes.broken]
+impl = "toy_nodes:Broken"
+buses = ["harness"]
+rate_hz = 50.0
+node_id = 0
+"""
+    cfg = write_toy_config(tmp_path / "broken.toml", extra_nodes=extra)
+    r = rig("up", "--config", str(cfg))
+    assert r.returncode == 1, r.stdout + r.stderr
+    lines = r.stderr.splitlines()
+    assert lines[0].startswith(f'error: rig "{os.environ["RIG_NAME"]}" did not come up')
+    broken = [l for l in lines if l.strip().startswith("broken")]
+    assert broken and "failed" in broken[0] and "exited with code 2" in broken[0] and "broken on purpose" in broken[0]
+    assert not any(l.strip().startswith(("core", "daq1")) for l in lines[1:])
+    assert rig("status").returncode == 2
+
+
+def test_foreground_up_stops_on_ctrl_c(toy_config):
+    p = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "up", "--foreground", "--config", str(toy_config),
+                          "--only", "core,daq1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        line = p.stdout.readline()
+        assert " up in " in line, line + p.stderr.read() if p.poll() is not None else line
+        st = status()
+        assert set(st["nodes"]) == {"core", "daq1"} and set(st["brokers"]) == {"bus-dcs"}
+        run_dir = Path(st["run_dir"])
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=30) == 0
+        assert no_rig_files(run_dir) == []
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=30)
+        p.stdout.close()
+        p.stderr.close()
+
+
+def test_bad_arguments_are_one_line():
+    r = rig("up", "--only", "cor")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and 'did you mean "core"?' in r.stderr
+    r = rig("up", "--bus", "rigbuss")
+    assert r.returncode == 2 and 'did you mean "rigbus"?' in r.stderr
+    r = rig("down", "--name", "nope")
+    assert r.returncode == 2 and r.stderr.startswith('error: rig "nope" is not up')
