@@ -59,7 +59,9 @@ def run_logs(args) -> int:
         raise UsageError(f"rig logs -n: expected a number of lines >= 0, got {args.lines}")
     names = known_names(run_dir, args.config)
     if args.node not in names:
-        close = difflib.get_close_matches(args.node, names, n=1, cutoff=0.5)
+        have = [n for n in names if (run_dir / "logs" / f"{n}.log").is_file()]
+        close = difflib.get_close_matches(args.node, have, n=1, cutoff=0.5) or \
+            difflib.get_close_matches(args.node, names, n=1, cutoff=0.5)
         hint = f' (did you mean "{close[0]}"?)' if close else f" (known: {', '.join(names)})"
         raise UsageError(f'rig logs: no node "{args.node}"{hint}')
     path = run_dir / "logs" / f"{args.node}.log{'.1' if args.previous else ''}"
