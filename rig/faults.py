@@ -729,7 +729,8 @@ class TestCmdResult:
 
     ``op`` is "param", "inject", "clear", "clear_all" or "" (not understood). ``ok`` is False
     with ``reason`` and ``message`` set when the frame is refused. For "inject", ``request``;
-    for "clear", ``fault`` and ``target``.
+    for "clear", ``fault`` and ``target``. ``foreign`` is True for a fault another owner applies
+    (the receiver ignores it; its target and parameters are not checked).
     """
 
     op: str
@@ -739,6 +740,7 @@ class TestCmdResult:
     target: Target | None = None
     reason: str = ""
     message: str = ""
+    foreign: bool = False
 
     @property
     def owner(self) -> str:
@@ -755,13 +757,18 @@ class TestCmdDecoder:
     param_timeout_s : float
         Parameters older than this at INJECT time are discarded (a sender that died between its
         PARAM frames and its INJECT must not leave them for the next command).
+    owners : iterable of str, optional
+        The owners whose faults this receiver applies (``{"plant"}``); a known fault of another
+        owner gives ``foreign=True`` without checking its target. None: check everything.
     """
 
     __test__ = False  # not a pytest test class
 
-    def __init__(self, catalogue: FaultCatalogue = CATALOGUE, param_timeout_s: float = 1.0):
+    def __init__(self, catalogue: FaultCatalogue = CATALOGUE, param_timeout_s: float = 1.0,
+                 owners: Iterable[str] | None = None):
         self.catalogue = catalogue
         self.param_timeout_s = param_timeout_s
+        self.owners = None if owners is None else frozenset(owners)
         self.pending: dict[str, float] = {}
         self._pending_t: float | None = None
         self.stale_params = 0
@@ -803,6 +810,8 @@ class TestCmdDecoder:
         if op == OP_CLEAR:
             try:
                 fault = self.catalogue.fault_by_code(_as_int(signals.get("CLR_FAULT")))
+                if self.owners is not None and fault.owner not in self.owners:
+                    return TestCmdResult("clear", fault=fault, foreign=True)
                 target = self.catalogue.target(_as_int(signals.get("CLR_TARGET")) or 0)
             except FaultRejected as exc:
                 return self._refuse("clear", exc.reason, exc.message)
@@ -817,6 +826,8 @@ class TestCmdDecoder:
         self.reset()
         try:
             spec = self.catalogue.fault_by_code(_as_int(signals.get("FAULT")))
+            if self.owners is not None and spec.owner not in self.owners:
+                return TestCmdResult("inject", fault=spec, foreign=True)
             target = self.catalogue.target(_as_int(signals.get("TARGET")) or 0)
             req = self.catalogue.request(
                 spec,

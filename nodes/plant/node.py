@@ -36,7 +36,14 @@ from nodes.plant.params import ACTUATORS, DRIVE_MESSAGES, LVDT_MESSAGES, STATUS_
 from nodes.plant.sensors import LvdtChannel, SensorChannel, SensorEffects
 from rig.config import RigConfig
 from rig.errors import ConfigError
-from rig.faults import CATALOGUE, FaultCatalogue, FaultRejected, FaultRequest, TestCmdDecoder
+from rig.faults import (
+    CATALOGUE,
+    FaultCatalogue,
+    FaultRejected,
+    FaultRequest,
+    TestCmdDecoder,
+    catalogue_for_config,
+)
 from rig.node import Node, Rx, Tx
 
 #: Sensor target name -> channel name.
@@ -103,7 +110,7 @@ class PlantNode(Node):
             self.channels[a] = LvdtChannel(f"lvdt_{a}", self.cal.lvdt[a], ap.lvdt_noise_v, ap.lvdt_tau_ms * 1e-3)
         self._n_normals = sum(self.channels[c].n_noise for c in NOISE_ORDER)
         self.faults = FaultTable(self.seed)
-        self.decoder = TestCmdDecoder(catalogue, p.param_timeout_ms * 1e-3)
+        self.decoder = TestCmdDecoder(catalogue, p.param_timeout_ms * 1e-3, owners=("plant",))
         self.reset()
 
     # ----------------------------------------------------------------- construction
@@ -116,7 +123,7 @@ class PlantNode(Node):
         plant = getattr(cfg, "plant", None)
         if plant is None:
             raise ConfigError("plant: expected a [plant] section (register it in rig.config.SECTION_TYPES)")
-        return cls(name, plant, seed=args.get("seed"), noise=args.get("noise"))
+        return cls(name, plant, seed=args.get("seed"), noise=args.get("noise"), catalogue=catalogue_for_config(cfg))
 
     def reset(self) -> None:
         """Back to the design point, no faults, no drive, time unset."""
@@ -268,7 +275,7 @@ class PlantNode(Node):
             self.test_cmd["cleared"] += self.faults.remove_all()
             self.test_cmd["accepted"] += 1
             return
-        if res.owner != "plant":
+        if res.foreign or res.owner != "plant":
             self.test_cmd["ignored"] += 1
             return
         if res.op == "clear":
