@@ -85,8 +85,8 @@ def run_vm(args) -> int:
 
 
 def run_prepare(args) -> int:
-    kernel, initrd = vm.prepare()
-    print(f"kernel {kernel.version}: {kernel.vmlinuz}")
+    kernel, initrd, boot_image = vm.prepare()
+    print(f"kernel {kernel.version}: {boot_image}")
     print(f"initramfs: {initrd} ({initrd.stat().st_size / 1e6:.1f} MB)")
     return 0
 

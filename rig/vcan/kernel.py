@@ -16,18 +16,21 @@ Layout of the cache (``$RIG_VCAN_CACHE``, else ``${XDG_CACHE_HOME:-~/.cache}/vce
     <cache>/<version>/root/boot/vmlinuz-<version>
     <cache>/<version>/root/lib/modules/<version>/...   (with modules.dep)
     <cache>/<version>/.ready                          (written last: the tree is complete)
+    <cache>/<version>/vmlinux-<version>               (the decompressed kernel, booted via PVH)
     <cache>/initrd-<sha256>.cpio.gz                   (see rig.vcan.initramfs)
 """
 
 from __future__ import annotations
 
 import fcntl
+import lzma
 import os
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +71,11 @@ class Kernel:
     @property
     def modules_dir(self) -> Path:
         return self.root / "lib" / "modules" / self.version
+
+    @property
+    def vmlinux(self) -> Path:
+        """The decompressed kernel (an ELF with a PVH entry), written by :func:`ensure_vmlinux`."""
+        return self.root.parent / f"vmlinux-{self.version}"
 
 
 def cache_root() -> Path:
@@ -218,6 +226,39 @@ def ensure_kernel(package: str | None = None, cache: Path | None = None, *, log=
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+
+
+def extract_vmlinux(bzimage: bytes) -> bytes | None:
+    """The ELF kernel inside a bzImage compressed with xz or gzip, or None if not found.
+
+    Under TCG, decompressing the kernel at boot costs about 3 s; QEMU boots the ELF directly
+    through its PVH entry point (``CONFIG_PVH``), so the runner decompresses it once, here.
+    """
+    for magic, make in ((b"\xfd7zXZ\x00", lambda: lzma.LZMADecompressor()), (b"\x1f\x8b\x08\x00", lambda: zlib.decompressobj(16 + zlib.MAX_WBITS))):
+        start = bzimage.find(magic)
+        while start != -1:
+            try:
+                out = make().decompress(bzimage[start:])
+            except (lzma.LZMAError, zlib.error):
+                out = b""
+            if out[:4] == b"\x7fELF":
+                return out
+            start = bzimage.find(magic, start + 1)
+    return None
+
+
+def ensure_vmlinux(kernel: Kernel) -> Path | None:
+    """The decompressed kernel in the cache (made once), or None when this bzImage has none we can read."""
+    path = kernel.vmlinux
+    if path.is_file():
+        return path
+    elf = extract_vmlinux(kernel.vmlinuz.read_bytes())
+    if elf is None:
+        return None
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(elf)
+    os.replace(tmp, path)
+    return path
 
 
 def module_closure(kernel: Kernel, modules: list[str]) -> list[Path]:

@@ -39,7 +39,7 @@ from pathlib import Path
 
 from rig.errors import RigError, UsageError
 from rig.vcan.initramfs import ensure_initramfs
-from rig.vcan.kernel import Kernel, cache_root, ensure_kernel
+from rig.vcan.kernel import Kernel, cache_root, ensure_kernel, ensure_vmlinux
 from rig.vcan.tools import require_tool
 
 EXIT_TIMEOUT = 124
@@ -160,10 +160,19 @@ def _virtfs(path: str, tag: str, readonly: bool) -> str:
     return opt + (",readonly=on" if readonly else "")
 
 
-def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmSpec) -> list[str]:
-    """The QEMU command line (TCG, no network, no disk, serial console on stdout)."""
+#: A minimal firmware that jumps straight to the kernel (in Debian's qemu-system-data); else SeaBIOS.
+QBOOT_ROM = Path("/usr/share/qemu/qboot.rom")
+
+
+def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmSpec, *, boot_image: Path | None = None) -> list[str]:
+    """The QEMU command line (TCG, no network, no disk, serial console on stdout).
+
+    ``boot_image`` is the decompressed kernel when there is one (faster: see
+    :func:`rig.vcan.kernel.ensure_vmlinux`), else the packaged bzImage is booted.
+    """
     argv = [
         qemu,
+        "-M", "q35",
         "-accel", "tcg,thread=multi",
         "-cpu", "max",
         "-smp", str(spec.cpus),
@@ -173,12 +182,14 @@ def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmS
         "-serial", "stdio",
         "-nic", "none",
         "-device", "virtio-rng-pci",
-        "-kernel", str(kernel.vmlinuz),
+        "-kernel", str(boot_image or kernel.vmlinuz),
         "-initrd", str(initrd),
         "-append", KERNEL_CMDLINE,
         "-virtfs", _virtfs("/", "hostroot", True),
         "-virtfs", _virtfs(str(exchange.resolve()), "exchange", False),
     ]  # fmt: skip
+    if QBOOT_ROM.is_file():
+        argv[1:1] = ["-bios", str(QBOOT_ROM)]
     for i, d in enumerate(spec.rw_dirs):
         argv += ["-virtfs", _virtfs(d, f"rw{i}", False)]
     return argv
@@ -206,13 +217,13 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
-def prepare(*, log=None) -> tuple[Kernel, Path]:
-    """Download and index the kernel and build the initramfs, as needed: (kernel, initrd)."""
+def prepare(*, log=None) -> tuple[Kernel, Path, Path]:
+    """Download and index the kernel and build the initramfs, as needed: (kernel, initrd, boot image)."""
     require_tool("qemu-system-x86_64", "to boot the VM")
     cache = cache_root()
     kernel = ensure_kernel(cache=cache, log=log)
     initrd = ensure_initramfs(kernel, cache)
-    return kernel, initrd
+    return kernel, initrd, ensure_vmlinux(kernel) or kernel.vmlinuz
 
 
 def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
@@ -246,13 +257,13 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
     spec.rw_dirs = rw
     script = run_script(spec)
     qemu = require_tool("qemu-system-x86_64", "to boot the VM")
-    kernel, initrd = prepare(log=say)
+    kernel, initrd, boot_image = prepare(log=say)
     exchange = Path(tempfile.mkdtemp(prefix="rig-vm-"))
     try:
         (exchange / "run.sh").write_text(script)
         (exchange / "vm.conf").write_text(vm_conf(kernel, exchange))
         (exchange / "rw.list").write_text("".join(f"rw{i} {d}\n" for i, d in enumerate(spec.rw_dirs)))
-        argv = qemu_argv(qemu, kernel, initrd, exchange, spec)
+        argv = qemu_argv(qemu, kernel, initrd, exchange, spec, boot_image=boot_image)
         t0 = time.monotonic()
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
         pump = threading.Thread(target=_stream, args=(proc.stdout, out), daemon=True)
