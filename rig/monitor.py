@@ -557,6 +557,9 @@ class Window:
     messages : mapping of frame id -> (repeat, cycle_offset)
         Messages planned in this window: sent in basic cycles where
         ``cycle % repeat == cycle_offset``.
+    tx_enable_us : float, optional
+        How long after the window's start a planned frame may start; later is ``late``
+        (default: the whole window).
     """
 
     name: str
@@ -564,6 +567,7 @@ class Window:
     length_us: float
     exclusive: bool = True
     messages: Mapping[int, tuple[int, int]] = field(default_factory=dict)
+    tx_enable_us: float | None = None
 
     def plans(self, frame_id: int, cycle: int | None) -> bool:
         rc = self.messages.get(frame_id)
@@ -579,8 +583,9 @@ class ScheduleAnnotator:
     The cycle count comes from REF.CYCLE_COUNT; the offset of a frame is the time between the start
     of the last REF and the start of the frame (receive timestamps minus the frame's own duration
     on the bus when ``frame_time_s`` is given). A frame planned in an exclusive window gets
-    ``err_us`` = offset - planned offset; a frame in an arbitrating window gets the window's name;
-    elsewhere ``window=none``.
+    ``err_us`` = offset - planned offset, flagged `` early`` (before the window) or `` late``
+    (after its Tx enable interval); a frame in an arbitrating window gets the window's name, one
+    in another node's exclusive window `` unplanned``; elsewhere ``window=none``.
 
     Parameters
     ----------
@@ -592,11 +597,14 @@ class ScheduleAnnotator:
         Reads CYCLE_COUNT from a REF payload.
     frame_time_s : callable(can.Message) -> float, optional
         Duration of a frame on the bus (bit timing); None: receive times are used as they are.
+    tolerance_us : float
+        Timestamp resolution allowed before a frame counts as early or late.
     """
 
     def __init__(self, ref_id: int, windows: Sequence[Window], decode_cycle: Callable[[bytes], int],
-                 frame_time_s: Callable[[can.Message], float] | None = None):
+                 frame_time_s: Callable[[can.Message], float] | None = None, tolerance_us: float = 2.0):
         self.ref_id = ref_id
+        self.tolerance_us = tolerance_us
         self.windows = list(windows)
         self.decode_cycle = decode_cycle
         self.frame_time_s = frame_time_s or (lambda m: 0.0)
@@ -627,8 +635,8 @@ class ScheduleAnnotator:
         for w in self._planned.get(msg.arbitration_id, ()):
             if w.plans(msg.arbitration_id, self.cycle):
                 err = off_us - w.offset_us
-                inside = -1.0 <= err <= w.length_us
-                flag = "" if inside else " outside"
+                enable = w.tx_enable_us if w.tx_enable_us is not None else w.length_us
+                flag = " early" if err < -self.tolerance_us else (" late" if err > enable + self.tolerance_us else "")
                 return f" :: cycle={cyc} window={w.name} offset_us={off_us:.0f} err_us={err:+.0f}{flag}"
         for w in self.windows:
             if w.offset_us <= off_us <= w.offset_us + w.length_us:

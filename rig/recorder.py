@@ -199,6 +199,27 @@ def check_suffix(path: str | Path, *, for_reading: bool = False) -> str:
 # --------------------------------------------------------------------------- recorder
 
 
+class _LogWriter(can.CanutilsLogWriter):
+    """python-can's candump -L writer, with error frames written as candump writes them.
+
+    python-can writes every error frame as ``20000080#`` (bus error, no data); candump keeps the
+    error class in the id and the 8 data bytes (``20000100#0000000000000000`` for a controller
+    restart), which :func:`read_recording` reads back.
+    """
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not msg.is_error_frame:
+            return super().on_message_received(msg)
+        from rig.monitor import format_short
+
+        if self.last_timestamp is None:
+            self.last_timestamp = msg.timestamp or 0.0
+        ts = msg.timestamp if msg.timestamp and msg.timestamp >= self.last_timestamp else self.last_timestamp
+        channel = msg.channel if msg.channel is not None else self.channel
+        self.file.write(f"({ts:f}) {channel} {format_short(msg)}\n")
+
+
+
 class Recorder(can.Listener):
     """Write frames and stamped events to one file; format by suffix.
 
@@ -245,7 +266,7 @@ class Recorder(can.Listener):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             if self.format in (".log", ".asc"):
                 self._file = _LineFile(self.path)
-                self.writer = (can.CanutilsLogWriter(self._file) if self.format == ".log"
+                self.writer = (_LogWriter(self._file) if self.format == ".log"
                                else can.ASCWriter(self._file))
             elif self.format == ".blf":
                 self._file = None
@@ -483,6 +504,7 @@ class Recording:
 
 
 _LOG_EVENT_HEAD = "# ("
+_CAN_ERR_FLAG = 0x20000000
 
 
 def _iter_log(path: Path, counters: dict) -> Iterator[can.Message | Event]:
@@ -508,6 +530,13 @@ def _iter_log(path: Path, counters: dict) -> Iterator[can.Message | Event]:
             except Exception:  # a torn last line after a crash, or a foreign line
                 counters["bad"] += 1
                 continue
+            words = s.split()
+            ident = words[2].partition("#")[0] if len(words) >= 3 else ""
+            if len(ident) == 8 and msgs and int(ident, 16) & _CAN_ERR_FLAG:
+                # an error frame of any class (python-can's reader knows only the bus-error class)
+                m = msgs[0]
+                msgs = [can.Message(timestamp=m.timestamp, arbitration_id=int(ident, 16) & 0x1FFFFFFF,
+                                    is_error_frame=True, data=m.data, channel=m.channel, is_rx=m.is_rx)]
             yield from msgs
 
 

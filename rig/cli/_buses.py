@@ -31,6 +31,24 @@ def add_rig_args(p) -> None:
     p.add_argument("--name", metavar="RIG", help="which rig (default: $RIG_NAME or 'default')")
 
 
+def command(prefix: str):
+    """Decorate a handler so that its UsageErrors read ``PREFIX: ...`` (one line, exit 2)."""
+    import functools
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(args):
+            try:
+                return fn(args)
+            except UsageError as exc:
+                text = str(exc)
+                if text.startswith("rig "):  # already names its command
+                    raise
+                raise UsageError(f"{prefix}: {text}") from None
+        return run
+    return wrap
+
+
 def load(args):
     """The configuration and the rig name of a command (config errors are one line, exit 2)."""
     from rig.config import load_config

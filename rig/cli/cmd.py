@@ -122,6 +122,10 @@ def describe_result(code: int, names: dict[int, str]) -> str:
 
 
 def run(args) -> int:
+    return _buses.command(f"rig cmd {args.what}")(_run)(args)
+
+
+def _run(args) -> int:
     from rig import paths, secoc
     from rig.dbc import Codec
 

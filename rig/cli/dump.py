@@ -59,7 +59,7 @@ def _split(args, cfg_names: list[str] | None) -> tuple[list[tuple[str, list[str]
     named: list[tuple[str, list[str]]] = []
     glob: list[str] = []
     for a in args.targets:
-        if monitor.is_filter_spec(a):
+        if monitor.is_filter_spec(a) or (":" in a or "~" in a or a.startswith("#")) and "," not in a:
             glob.append(a)
             continue
         name, *flt = a.split(",")
@@ -105,19 +105,32 @@ class _Sink:
         self.out.write(line + "\n")
 
 
+def schedule_windows(cfg, bus: str) -> list[monitor.Window]:
+    """The schedule matrix of ``bus`` as monitor windows ([] when ``bus`` is not the scheduled bus)."""
+    if cfg is None or getattr(getattr(cfg, "schedule", None), "bus", "") != bus:
+        return []
+    from rig.schedule import build_schedule
+
+    sched = build_schedule(cfg)
+    if sched is None:
+        return []
+    out = []
+    for w in sched.windows:
+        if w.kind == "reference":
+            continue
+        out.append(monitor.Window(
+            name=w.name, offset_us=w.offset_s * 1e6, length_us=w.width_s * 1e6, exclusive=w.kind == "exclusive",
+            messages={s.frame_id: (s.repeat, s.cycle_offset) for s in w.slots}, tx_enable_us=w.tx_enable_s * 1e6))
+    return out
+
+
 def _annotator(cfg, bus: str, codec_db, bus_cfg):
     """A ScheduleAnnotator for a bus that carries REF (None otherwise)."""
     try:
         ref = codec_db.get_message_by_name("REF")
     except KeyError:
         return None
-    windows = []
-    try:
-        from rig import schedule as sched_mod  # the schedule (rig.schedule) when it is configured
-
-        windows = list(getattr(sched_mod, "monitor_windows")(cfg, bus))
-    except (ImportError, AttributeError):
-        windows = []
+    windows = schedule_windows(cfg, bus)
 
     def cycle(data: bytes) -> int:
         return int(ref.decode(data, decode_choices=False)["CYCLE_COUNT"])
@@ -129,6 +142,7 @@ def _annotator(cfg, bus: str, codec_db, bus_cfg):
     return monitor.ScheduleAnnotator(ref.frame_id, windows, cycle, ft)
 
 
+@_buses.command("rig dump")
 def run(args) -> int:
     _check_args(args)
     from rig.dbc import load_dbc

@@ -109,6 +109,7 @@ def collect(rec, series: list[Series], dbs: dict) -> None:
                 s.y.append(float(v))
 
 
+@_buses.command("rig plot")
 def run(args) -> int:
     from rig.dbc import load_dbc
     from rig.recorder import fault_intervals, read_recording

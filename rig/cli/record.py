@@ -36,6 +36,7 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run)
 
 
+@_buses.command("rig record")
 def run(args) -> int:
     from rig import monitor, paths
     from rig.dbc import Codec

@@ -67,6 +67,7 @@ def channel_map(channels: list[str], specs: list[str], bus_names: list[str]) -> 
     return out
 
 
+@_buses.command("rig replay")
 def run(args) -> int:
     from rig import monitor
     from rig.recorder import Event, read_recording

@@ -28,6 +28,7 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run)
 
 
+@_buses.command("rig send")
 def run(args) -> int:
     frames = [w for w in args.words if "#" in w]
     others = [w for w in args.words if "#" not in w]
