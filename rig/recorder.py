@@ -299,7 +299,14 @@ class Recorder(can.Listener):
                         self._secoc = secoc.SecOC(secoc.load_or_create_key(Path(run_dir)))
                     except RigError as exc:
                         log.warning("recorder: %s; TEST_CMD frames are stamped unauthenticated", exc)
-        self.stamp("start", {"file": self.path.name})
+        self._started = False
+
+    def _start(self, t: float) -> None:
+        """Stamp ``start`` at the time of the first item, so the file's time base is its first
+        frame or event (.asc and .blf count times from their first object)."""
+        if not self._started:
+            self._started = True
+            self._write_event(Event(t, "start", {"file": self.path.name}))
 
     # ------------------------------------------------------------------ channels
     def _channel_no(self, name: str, t: float) -> int:
@@ -322,6 +329,7 @@ class Recorder(can.Listener):
                     return
                 name = bus or (str(msg.channel) if msg.channel is not None else "can0")
                 t = msg.timestamp or self.clock()
+                self._start(t)
                 out = copy.copy(msg)
                 out.timestamp = t
                 if self.format == ".log":
@@ -346,8 +354,9 @@ class Recorder(can.Listener):
                    {k: (f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in (fields or {}).items() if v is not None})
         with self._lock:
             if not self._stopped:
+                self._start(ev.t)
                 self._write_event(ev)
-                self._maybe_flush(force=kind != "start")
+                self._maybe_flush(force=True)
         return ev
 
     def mark(self, text: str, t: float | None = None) -> Event:
@@ -462,7 +471,9 @@ class Recorder(can.Listener):
         with self._lock:
             if self._stopped:
                 return
-            self._write_event(Event(self.clock(), "stop", {"frames": str(self.frames)}))
+            t = max(self.clock(), self._last_t or 0.0) if self._started else self.clock()
+            self._start(t)
+            self._write_event(Event(t, "stop", {"frames": str(self.frames)}))
             self._stopped = True
             try:
                 self.writer.stop()

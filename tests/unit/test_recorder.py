@@ -1,0 +1,271 @@
+"""rig.recorder: formats by suffix, events, TEST_CMD fault stamps, fault intervals, crash safety."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from rig import faults, secoc
+from rig.dbc import Codec
+from rig.errors import UsageError
+from rig.recorder import Event, Recorder, fault_intervals, format_event, parse_event, read_recording
+
+ROOT = Path(__file__).resolve().parents[2]
+DCS = ROOT / "dbc" / "dcs.dbc"
+HARNESS = ROOT / "dbc" / "harness.dbc"
+T0 = 1_700_000_000.0
+
+
+def frames(n=20):
+    out = []
+    for i in range(n):
+        out.append(("dcs", can.Message(timestamp=T0 + 0.01 * i, arbitration_id=0x100 + (i % 3), data=bytes([i] * 5),
+                                       is_extended_id=False)))
+        out.append(("harness", can.Message(timestamp=T0 + 0.01 * i + 0.002, arbitration_id=0x18FF50E5,
+                                           data=bytes([i, 255 - i]), is_extended_id=True)))
+    out.append(("dcs", can.Message(timestamp=T0 + 1.0, arbitration_id=0x2AB, is_remote_frame=True, dlc=3,
+                                   is_extended_id=False)))
+    out.append(("dcs", can.Message(timestamp=T0 + 1.001, arbitration_id=0x100, is_error_frame=True,
+                                   data=bytes(8))))
+    return out
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_formats_round_trip_frames_channels_and_events(tmp_path, suffix):
+    path = tmp_path / f"run{suffix}"
+    clock = iter(T0 + 0.5 + 0.001 * k for k in range(1000)).__next__
+    with Recorder(path, clock=clock) as rec:
+        for bus, m in frames():
+            rec.record(m, bus)
+        rec.stamp("fault-inject", {"fault": "lock", "target": "a8", "auth": "ok"}, t=T0 + 0.05)
+        rec.mark("operator note: spool up", t=T0 + 0.06)
+        rec.mark_gap("dcs", "reconnect", t=T0 + 0.07)
+    back = read_recording(path)
+    want = frames()
+    assert back.bad_lines == 0
+    assert len(back.frames) == len(want)
+    base = back.frames[0].timestamp - want[0][1].timestamp  # .asc keeps times relative to its start
+    for (bus, a), b in zip(want, back.frames):
+        assert b.channel == bus
+        assert b.is_error_frame == a.is_error_frame
+        if a.is_error_frame and suffix == ".asc":
+            continue  # an ASC "ErrorFrame" line has no error class and no data
+        assert (b.arbitration_id, b.is_extended_id, b.is_remote_frame) == \
+            (a.arbitration_id, a.is_extended_id, a.is_remote_frame)
+        if not a.is_remote_frame and not a.is_error_frame:
+            assert bytes(b.data) == bytes(a.data)
+        assert b.timestamp - base == pytest.approx(a.timestamp, abs=2e-6)
+    kinds = [e.kind for e in back.events]
+    assert kinds[0] == "start" and kinds[-1] == "stop"
+    ev = {e.kind: e for e in back.events}
+    assert ev["fault-inject"].fields == {"fault": "lock", "target": "a8", "auth": "ok"}
+    assert ev["fault-inject"].t - base == pytest.approx(T0 + 0.05, abs=2e-6)
+    assert ev["mark"].fields["text"] == "operator note: spool up"
+    assert ev["gap"].fields == {"bus": "dcs", "reason": "reconnect"}
+    assert back.channels == ["dcs", "harness"]
+
+
+def test_log_file_is_candump_log_with_comment_lines(tmp_path):
+    path = tmp_path / "run.log"
+    with Recorder(path) as rec:
+        for bus, m in frames(3):
+            rec.record(m, bus)
+        rec.stamp("fault-clear", {"fault": "lock", "target": "a8"}, t=T0 + 0.015)
+    lines = path.read_text().splitlines()
+    assert all(line.startswith("(") or line.startswith("# (") for line in lines)
+    assert "# (1700000000.015000) rig fault-clear fault=lock target=a8" in lines
+    assert "(1700000000.000000) dcs 100#0000000000 R" in lines
+    assert "(1700000000.012000) harness 18FF50E5#01FE R" in lines
+    # error frames keep their class and data, as candump -L writes them
+    assert "(1700000001.001000) dcs 20000100#0000000000000000" in lines
+    # frame lines (without the comments) are python-can's own format
+    body = "".join(line + "\n" for line in lines if not line.startswith("#"))
+    assert len(list(can.CanutilsLogReader(io.StringIO(body)))) == len(frames(3))
+
+
+def test_blf_and_asc_read_by_python_can(tmp_path):
+    for suffix, reader in ((".blf", can.BLFReader), (".asc", can.ASCReader)):
+        path = tmp_path / f"run{suffix}"
+        with Recorder(path) as rec:
+            for bus, m in frames(5):
+                rec.record(m, bus)
+            rec.stamp("fault-inject", {"fault": "loe", "target": "a8", "value": 0.4})
+        data = [m for m in reader(str(path)) if not m.is_error_frame]
+        assert len(data) == len([m for _, m in frames(5) if not m.is_error_frame])
+        assert {m.channel for m in data} == {0, 1}  # python-can numbers channels from 0
+
+
+def test_event_text_round_trip():
+    text = format_event("mark", {"text": "a b 'c'", "value": 0.4, "none": None})
+    assert text == "rig mark text='a b '\"'\"'c'\"'\"'' value=0.4"
+    ev = parse_event(text, 1.0)
+    assert ev.kind == "mark" and ev.fields == {"text": "a b 'c'", "value": "0.4"}
+    assert parse_event("not an event", 1.0) is None
+    assert parse_event("rig", 1.0) is None
+
+
+def test_unknown_suffix_and_missing_file(tmp_path):
+    with pytest.raises(UsageError, match=r"unknown recording format '\.txt'; expected one of \.log, \.asc, \.blf, \.mf4"):
+        Recorder(tmp_path / "x.txt")
+    with pytest.raises(UsageError, match="no such recording"):
+        read_recording(tmp_path / "nothing.log")
+
+
+def test_mf4_needs_asammdf_or_works(tmp_path):
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        with pytest.raises(UsageError, match="mf4 needs the asammdf package"):
+            Recorder(tmp_path / "x.mf4")
+        return
+    with Recorder(tmp_path / "x.mf4") as rec:
+        for bus, m in frames(3):
+            rec.record(m, bus)
+        rec.mark("in the sidecar")
+    back = read_recording(tmp_path / "x.mf4")
+    assert len(back.frames) == len(frames(3))
+    assert any(e.kind == "mark" for e in back.events)
+
+
+# --------------------------------------------------------------------------- fault stamps from TEST_CMD
+
+
+def _test_cmds(codec: Codec, sec: secoc.SecOC, fresh0: int, reqs, t0: float):
+    out = []
+    k = 0
+    for sigs in reqs:
+        k += 1
+        m = codec.encode("TEST_CMD", sigs, freshness=fresh0 + k, secoc=sec)
+        m.timestamp = t0 + (fresh0 + k - fresh0) / 1000.0
+        out.append(m)
+    return out
+
+
+def test_test_cmd_frames_are_stamped_once_and_authenticated(tmp_path):
+    run_dir = tmp_path / "rd"
+    run_dir.mkdir(mode=0o700)
+    key = secoc.load_or_create_key(run_dir)
+    sec = secoc.SecOC(key)
+    dcs, harness = Codec(DCS, "dcs"), Codec(HARNESS, "harness")
+    now_ms = int(time.time() * 1000)
+    t0 = now_ms / 1000.0
+    req = faults.CATALOGUE.request("loe", "a8", value=0.4, duration_ms=2000)
+    sigs = faults.encode_request(req) + [faults.encode_clear(req.fault, req.target), faults.encode_clear_all()]
+    d_frames = _test_cmds(dcs, sec, now_ms, sigs, t0)
+    # the same commands on the harness bus (byte-identical): stamped once
+    h_frames = [can.Message(timestamp=m.timestamp + 0.0002, arbitration_id=m.arbitration_id, data=m.data,
+                            is_extended_id=False) for m in d_frames]
+    forged = can.Message(timestamp=t0 + 0.1, arbitration_id=0x210,
+                         data=bytes(d_frames[-3].data[:4]) + b"\x00\x00\x00\x00", is_extended_id=False)
+    path = tmp_path / "run.log"
+    with Recorder(path, codecs={"dcs": dcs, "harness": harness}, run_dir=run_dir) as rec:
+        for a, b in zip(d_frames, h_frames):
+            rec.record(a, "dcs")
+            rec.record(b, "harness")
+        rec.record(forged, "dcs")
+    ev = [e for e in read_recording(path).events if e.kind.startswith("fault")]
+    assert [e.kind for e in ev] == ["fault-inject", "fault-clear", "fault-clear-all", "fault-refused"]
+    inj = ev[0].fields
+    assert inj == {"fault": "loe", "code": "1", "target": "a8", "owner": "plant", "value": "0.4",
+                   "duration_ms": "2000", "bus": "dcs", "auth": "ok"}
+    assert ev[1].fields["fault"] == "loe" and ev[1].fields["target"] == "a8"
+    assert ev[3].fields["reason"] == "bad_status" and ev[3].fields["auth"] == "auth"
+    text = path.read_text()
+    assert "rig fault-inject fault=loe code=1 target=a8 owner=plant value=0.4 duration_ms=2000 bus=dcs auth=ok" in text
+
+
+def test_test_cmd_without_key_is_stamped_unchecked(tmp_path):
+    dcs = Codec(DCS, "dcs")
+    req = faults.CATALOGUE.request("lock", "a8")
+    ms = _test_cmds(dcs, secoc.SecOC(b"k" * 32), 1000, faults.encode_request(req), T0)
+    with Recorder(tmp_path / "r.log", codecs={"dcs": dcs}) as rec:
+        for m in ms:
+            rec.record(m, "dcs")
+    (inj,) = [e for e in rec.events if e.kind == "fault-inject"]
+    assert inj.fields["auth"] == "unchecked" and inj.fields["fault"] == "lock"
+
+
+# --------------------------------------------------------------------------- fault intervals
+
+
+def test_fault_intervals():
+    E = Event
+    evs = [
+        E(10.0, "fault-inject", {"fault": "lock", "target": "a8", "auth": "ok"}),
+        E(12.0, "fault-clear", {"fault": "lock", "target": "a8"}),
+        E(13.0, "fault-inject", {"fault": "loe", "target": "a8", "value": "0.4", "duration_ms": "500"}),
+        E(14.0, "fault-inject", {"fault": "drop", "target": "dcs", "value": "5", "on_ms": "100", "off_ms": "100"}),
+        E(15.0, "fault-inject", {"fault": "bias", "target": "nh", "value": "1"}),
+        E(16.0, "fault-clear-all", {}),
+        E(17.0, "fault-inject", {"fault": "stuck", "target": "nh", "auth": "auth"}),  # forged: ignored
+        E(18.0, "fault-inject", {"fault": "noise", "target": "nh", "value": "0.1"}),
+    ]
+    iv = fault_intervals(evs, t_end=20.0)
+    got = [(i.t0, i.t1, i.fault, i.target, i.intermittent) for i in iv]
+    assert got == [
+        (10.0, 12.0, "lock", "a8", False),
+        (13.0, 13.5, "loe", "a8", False),
+        (14.0, 16.0, "drop", "dcs", True),
+        (15.0, 16.0, "bias", "nh", False),
+        (18.0, 20.0, "noise", "nh", False),
+    ]
+    assert iv[1].label == "loe a8 0.4"
+
+
+# --------------------------------------------------------------------------- crash safety
+
+CHILD = textwrap.dedent("""
+    import sys, time, can
+    from rig.recorder import Recorder
+    path, = sys.argv[1:]
+    rec = Recorder(path, flush_interval_s=0.1)
+    i = 0
+    t = 1.7e9
+    while True:
+        rec.record(can.Message(timestamp=t + i * 1e-4, arbitration_id=i % 0x7FF, data=i.to_bytes(4, 'little'),
+                               is_extended_id=False), 'dcs')
+        i += 1
+        if i % 50 == 0:
+            rec.flush()
+            print(i, flush=True)  # this many frames are on disk
+            time.sleep(0.005)
+""")
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf", ".asc"])
+def test_sigkilled_recorder_leaves_a_readable_file(tmp_path, suffix):
+    path = tmp_path / f"killed{suffix}"
+    p = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        flushed = 0
+        for line in p.stdout:
+            flushed = int(line)
+            if flushed >= 2000:
+                break
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        p.stdout.close()
+    rec = read_recording(path)
+    assert len(rec.frames) >= flushed >= 2000
+    ids = [m.arbitration_id for m in rec.frames]
+    assert ids == [i % 0x7FF for i in range(len(ids))], "frames in order, none lost before the last flush"
+    if suffix == ".blf":
+        # python-can's own reader reads it too
+        assert len(list(can.BLFReader(str(path)))) >= flushed
+    if suffix == ".log":
+        body = [line for line in path.read_text().splitlines() if not line.startswith("#")]
+        assert len(list(can.CanutilsLogReader(io.StringIO("\n".join(body) + "\n")))) >= flushed
