@@ -251,3 +251,40 @@ def arbitration_key(can_id: int, extended: bool, remote: bool) -> int:
         base = (can_id >> 18) & 0x7FF
         return base << 21 | 1 << 20 | 1 << 19 | (can_id & 0x3FFFF) << 1 | (1 if remote else 0)
     return (can_id & 0x7FF) << 21 | (1 << 20 if remote else 0)
+
+
+# ---------------------------------------------------------------------------- reference
+def reference_stuff(bits: str) -> tuple[str, int]:
+    """Stuff ``bits`` one bit at a time, as a transmitter does: (stuffed string, stuff bits).
+
+    Slow and plain: the independent check of :func:`stuff_count` in the tests.
+    """
+    out = []
+    last = None
+    run = 0
+    count = 0
+    for b in bits:
+        out.append(b)
+        run = run + 1 if b == last else 1
+        last = b
+        if run == 5:
+            s = "1" if b == "0" else "0"
+            out.append(s)
+            count += 1
+            last, run = s, 1
+    return "".join(out), count
+
+
+def reference_classic_bits(can_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> int:
+    """Bit times of a classical frame built as a bit string field by field (slow reference)."""
+    dlc_bits = format(dlc & 0xF, "04b")
+    rtr = "1" if remote else "0"
+    if extended:
+        head = "0" + format(can_id >> 18 & 0x7FF, "011b") + "11" + format(can_id & 0x3FFFF, "018b") + rtr + "00" + dlc_bits
+    else:
+        head = "0" + format(can_id & 0x7FF, "011b") + rtr + "00" + dlc_bits
+    body = "" if remote else "".join(format(b, "08b") for b in data[:8])
+    s = head + body
+    s += format(crc15_bitwise(s), "015b")
+    stuffed, _ = reference_stuff(s)
+    return len(stuffed) + TAIL_BITS

@@ -179,6 +179,7 @@ class Broker:
         self.rng = random.Random()
         self.delayq: deque = deque()
         self.last_due = 0.0
+        self.unaccounted: list = []
         # statistics
         self.frames = 0
         self.frames_in = 0
@@ -360,6 +361,7 @@ class Broker:
                 for c in list(self.conns.values()):
                     if c.out:
                         self._write(c, now)
+                self._account()
                 self._check_pressure(time.time(), time.monotonic())
         finally:
             self._shutdown()
@@ -536,10 +538,11 @@ class Broker:
                 return f"DLC {dlc} > 15"
         return None
 
-    def _duration(self, flags: int, cid: int, dlc: int, data, off: int, ln: int) -> float:
+    def _duration(self, flags: int, cid: int, dlc: int, payload: bytes) -> float:
+        """Seconds the frame occupies the bus (and count its bits)."""
         if flags & ERR:
+            self.nbits += bits.ERROR_FRAME_BITS
             return bits.ERROR_FRAME_BITS / self.bitrate
-        payload = bytes(data[off + 24 : off + 24 + ln])
         if flags & FD:
             nom, dat = bits.fd_bits(cid, bool(flags & EXT), bool(flags & BRS), bool(flags & ESI), payload)
             self.nbits += nom + dat
@@ -549,9 +552,14 @@ class Broker:
         return nb / self.bitrate
 
     def _frames_direct(self, c: Conn, data, n: int, now: float) -> None:
-        """No bit timing: the frames of one read are transmitted at once, in order."""
+        """No bit timing: the frames of one read are transmitted at once, in order.
+
+        Their bus time (bit stuffing) only feeds the statistics, so it is computed after the
+        frames have been written to the receivers (:meth:`_account`), off the latency path.
+        """
         unpack = HEAD.unpack_from
         src = c.id
+        later = self.unaccounted
         for off in range(0, n, RECORD):
             kind, flags, ln, dlc, cid = unpack(data, off)
             self.frames_in += 1
@@ -560,8 +568,27 @@ class Broker:
                 self._bad_frame(c, why)
                 continue
             c.tx_frames += 1
-            dur = self._duration(flags, cid, dlc, data, off, ln)
-            self._transmit(data, off, src << 40 | flags << 32 | cid, dur, now)
+            later.append((flags, cid, dlc, data[off + 24 : off + 24 + ln], now))
+            self._transmit(data, off, src << 40 | flags << 32 | cid, 0.0, now)
+
+    def _account(self) -> None:
+        """Add the bus time of frames sent without bit timing to the statistics."""
+        later = self.unaccounted
+        if not later:
+            return
+        bins, ids = self.bins, self.bin_ids
+        busy = 0.0
+        for flags, cid, dlc, payload, t_end in later:
+            dur = self._duration(flags, cid, dlc, payload)
+            busy += dur
+            b = int(t_end / BIN_S)
+            j = b % NBINS
+            if ids[j] != b:
+                ids[j] = b
+                bins[j] = 0.0
+            bins[j] += dur
+        self.busy_s += busy
+        later.clear()
 
     def _frame_in(self, c: Conn, data, off: int, now: float) -> None:
         """Bit timing: queue a frame in the client's transmit FIFO."""
@@ -572,7 +599,7 @@ class Broker:
             self._bad_frame(c, why)
             return
         c.tx_frames += 1
-        dur = self._duration(flags, cid, dlc, data, off, ln)
+        dur = self._duration(flags, cid, dlc, bytes(data[off + 24 : off + 24 + ln]))
         key = -1 if flags & ERR else bits.arbitration_key(cid, bool(flags & EXT), bool(flags & RTR))
         c.txq.append((now, key, dur, bytes(data[off : off + RECORD]), c.id << 40 | flags << 32 | cid))
 
@@ -620,13 +647,14 @@ class Broker:
     def _transmit(self, data, off: int, meta: int, dur: float, t_end: float) -> None:
         """A frame has been sent on the bus, ending at ``t_end``: count it, apply faults, emit."""
         self.frames += 1
-        self.busy_s += dur
-        b = int(t_end / BIN_S)
-        j = b % NBINS
-        if self.bin_ids[j] != b:
-            self.bin_ids[j] = b
-            self.bins[j] = 0.0
-        self.bins[j] += dur
+        if dur:
+            self.busy_s += dur
+            b = int(t_end / BIN_S)
+            j = b % NBINS
+            if self.bin_ids[j] != b:
+                self.bin_ids[j] = b
+                self.bins[j] = 0.0
+            self.bins[j] += dur
         flags = (meta >> 32) & 0xFF
         if flags & ERR:
             self.n_error_frames += 1
@@ -731,7 +759,7 @@ class Broker:
 
     def _check_pressure(self, now: float, mono: float) -> None:
         blocked = False
-        for c in self.receivers:
+        for c in list(self.receivers):
             if len(c.out) > HWM_BYTES:
                 if mono - c.last_progress > self.stall_s:
                     self.log(f"client {c.id} ({c.name}, pid {c.pid}) took no data for {self.stall_s:g} s "
@@ -941,6 +969,7 @@ class Broker:
 
     def stats(self, now: float, window_s: float = 1.0) -> dict:
         """The statistics: see ``rig.bus`` for the keys."""
+        self._account()
         per_id = {("0x%08X" if k >> 29 else "0x%03X") % (k & 0x1FFFFFFF): v for k, v in sorted(self.per_id.items())}
         up = now - self.started
         bp = self.bp_s + (time.monotonic() - self.bp_since if self.bp_since is not None else 0.0)
