@@ -11,7 +11,6 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from nodes.core import _small as sm
 from nodes.core.design import Eq27, design_observer, eq27, lqr_design, smc_design
 from nodes.core.laws import LAW_CLASSES, Allocation, AsmcLaw, Law, LqrLaw
 from nodes.core.observer import SlidingModeObserver

@@ -55,7 +55,7 @@ def plot(res: SimResult, path: str | Path) -> Path:
         ax.set_xlim(0, full["t"][-1])
         for ts, _ in FIG4_PROFILE[1:]:
             ax.axvline(ts, color="0.85", lw=0.8, zorder=0)
-        ax.legend(loc="upper right")
+        ax.legend(loc="lower left")
         ax.set_title(f"RMS error {res.reconstruction_rms:.2e} (scored from 0.3 s after each step)", fontsize=9)
         ax.grid(alpha=0.3)
         axes = [ax]

@@ -34,6 +34,7 @@ i.e. ``||w|| < rho ||B2|| / 2``). Otherwise the estimate is held and flagged.
 from __future__ import annotations
 
 import math
+from operator import mul
 
 import numpy as np
 import scipy.linalg as sla
@@ -97,6 +98,8 @@ class SlidingModeObserver:
         self.max_step_s = float(max_step_s)
         self.filter_tau_s = float(filter_tau_s)
         self._disc: dict[float, tuple] = {}
+        self._scalars: dict[float, tuple] = {}
+        self._filt_dt, self._filt_a = -1.0, 1.0
         self._f_prior = [1.0] * self.m_f if f_prior is None else [float(f) for f in f_prior]
         self.reset(np.zeros(self.n))
 
@@ -136,6 +139,7 @@ class SlidingModeObserver:
                  np.eye(p) - h * a22s)
             if len(self._disc) > 16:
                 self._disc.clear()
+                self._scalars.clear()
             self._disc[h] = d
         return d
 
@@ -172,10 +176,19 @@ class SlidingModeObserver:
         step) and the commands ``u_f``, ``u_k`` held over the step; then reconstruct."""
         nsub = max(1, math.ceil(dt / self.max_step_s - 1e-9))
         h = dt / nsub
-        Phi, Gy, Gf, Gk, I_hA = self._discretise(h)
         y = list(y)
         u_f = list(u_f)
         u_k = list(u_k)
+        if self.p == 1 and self.q == 1:
+            npe = self._advance_scalar(nsub, h, y, u_f, u_k)
+        else:
+            npe = self._advance(nsub, h, y, u_f, u_k)
+        self.sliding = npe < self._delta
+        self._reconstruct(dt, u_f)
+
+    def _advance(self, nsub: int, h: float, y, u_f, u_k) -> float:
+        """General dimensions: exact z1, backward-Euler e_y; sets z, e_y and the mean w."""
+        Phi, Gy, Gf, Gk, I_hA = self._discretise(h)
         c, delta, P2 = self._c, self._delta, self._P2
         drive2 = sm.add(sm.mv(self._A22, y), sm.mv(self._B2, u_f))
         if self.m_k:
@@ -184,6 +197,7 @@ class SlidingModeObserver:
         else:
             in1 = sm.add(sm.mv(Gy, y), sm.mv(Gf, u_f))
         z1, z2 = self.z1, self.z2
+        w_sum = [0.0] * self.p
         for _ in range(nsub):
             z1n = sm.add(sm.mv(Phi, z1), in1)
             z1m = [0.5 * (a + b) for a, b in zip(z1, z1n)]
@@ -192,17 +206,63 @@ class SlidingModeObserver:
             e = self._implicit(h, qv, I_hA)
             z2 = [yy + ee for yy, ee in zip(y, e)]
             z1 = z1n
+            pe = sm.mv(P2, e)
+            npe = sm.norm(pe)
+            k = -c / (npe + delta)
+            w_sum = [ws + k * v for ws, v in zip(w_sum, pe)]  # w_delta of eq. 14
         self.z1, self.z2 = z1, z2
         self.e_y = e
-        pe = sm.mv(P2, e)
-        npe = sm.norm(pe)
-        k = -c / (npe + delta)
-        self.w = [k * v for v in pe]  # w_delta of eq. 14
-        self.sliding = npe < delta
+        # the equivalent injection is the average of w over the call: with substeps and a
+        # measurement held over the call, the last substep's w alone would miss y's motion
+        self.w = w_sum if nsub == 1 else [ws / nsub for ws in w_sum]
+        return npe
+
+    def _advance_scalar(self, nsub: int, h: float, y, u_f, u_k) -> float:
+        """The same for n - p = p = 1 (the paper's A8 observer), on plain floats."""
+        Phi, Gy, Gf, Gk, I_hA = self._discretise(h)
+        sc = self._scalars.get(h)
+        if sc is None:
+            sc = self._scalars[h] = (Phi[0][0], Gy[0][0], float(I_hA[0, 0]))
+        phi, gy, alpha = sc
+        y0 = y[0]
+        in1 = gy * y0 + sum(map(mul, Gf[0], u_f))
+        drive = self._A22[0][0] * y0 + sum(map(mul, self._B2[0], u_f))
+        if self.m_k:
+            in1 += sum(map(mul, Gk[0], u_k))
+            drive += sum(map(mul, self._Bk2[0], u_k))
+        a21 = self._A21[0][0]
+        c, delta, P2 = self._c, self._delta, self._P2[0][0]
+        beta = h * c * P2
+        z1, z2 = self.z1[0], self.z2[0]
+        w_sum = 0.0
+        for _ in range(nsub):
+            z1n = phi * z1 + in1
+            qv = z2 - y0 + h * (a21 * 0.5 * (z1 + z1n) + drive)
+            # backward Euler: alpha e + beta e / (P2 |e| + delta) = q, solved for |e| (see _implicit)
+            Q = abs(qv)
+            if Q == 0.0:
+                e = 0.0
+            else:
+                b = alpha * delta + beta - Q * P2
+                disc = math.sqrt(b * b + 4.0 * alpha * P2 * Q * delta)
+                E = 2.0 * Q * delta / (b + disc) if b >= 0.0 else (disc - b) / (2.0 * alpha * P2)
+                e = E if qv > 0.0 else -E
+            z2 = y0 + e
+            z1 = z1n
+            pe = P2 * e
+            w_sum -= c * pe / (abs(pe) + delta)
+        self.z1, self.z2 = [z1], [z2]
+        self.e_y = [e]
+        self.w = [w_sum if nsub == 1 else w_sum / nsub]
+        return abs(pe)
+
+    def _reconstruct(self, dt: float, u_f) -> None:
         # eq. 15 (sign corrected, diagonal): F_loss_i = -[(B2^T B2)^-1 B2^T w]_i / u_i
         g = sm.mv(self._L, self.w)
-        tau = self.filter_tau_s
-        a = 1.0 if tau <= 0.0 else -math.expm1(-dt / tau)
+        if dt != self._filt_dt:
+            tau = self.filter_tau_s
+            self._filt_dt, self._filt_a = dt, (1.0 if tau <= 0.0 else -math.expm1(-dt / tau))
+        a = self._filt_a
         held = False
         for i in range(self.m_f):
             ui = u_f[i]

@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg as sla
 
+from nodes.core import _small as sm
 from nodes.core.controller import Controller
 from nodes.core.params import ControllerParams
 
@@ -134,25 +135,25 @@ def run_case(params: ControllerParams, law: str, f_true, fhat, *, dt: float = 0.
     f = np.asarray(f_true, float)
     rep = ctrl.eq27(f_true=f)
     Ad, Bd = discretise(ctrl.A, ctrl.B, dt)
-    BdF = Bd * f
+    Ad_t = sm.mat(Ad)
+    BdF_t = sm.mat(Bd * f)
     N = int(round(t_end / dt))
-    n, m = ctrl.n, ctrl.m
+    n = ctrl.n
     t = np.arange(N) * dt
-    X = np.zeros((N, n))
-    U = np.zeros((N, m))
-    S = np.zeros((N, n))
-    FH = np.zeros((N, m))
-    x = np.zeros(n)
+    xs, us, ss, fs = [], [], [], []
+    x = [0.0] * n
     r0 = [0.0] * n
-    r1 = list(r_step)
+    r1 = [float(v) for v in r_step]
     k_step = int(round(t_step / dt))
+    update = ctrl.update
     for k in range(N):
-        X[k] = x
-        u = ctrl.update(dt, x.tolist(), r1 if k >= k_step else r0)
-        U[k] = u
-        S[k] = ctrl.law.s
-        FH[k] = ctrl.active_alloc.fhat
-        x = Ad @ x + BdF @ np.asarray(u)
+        xs.append(x)
+        u = update(dt, x, r1 if k >= k_step else r0)
+        us.append(u)
+        ss.append(ctrl.law.s)
+        fs.append(ctrl.active_alloc.fhat)
+        x = sm.add(sm.mv(Ad_t, x), sm.mv(BdF_t, u))  # exact ZOH step of the plant
+    X, U, S, FH = (np.array(a, dtype=float) for a in (xs, us, ss, fs))
     tr = Trace(f=list(map(float, f)), fhat=list(map(float, fhat)), t=t, x=X, u_cmd=U, u_app=U * f, s=S, fhat_t=FH,
                report=f"{law}: F = diag{tuple(f.tolist())}: " + rep.describe())
     ss = t >= t_end - SS_WINDOW_S
