@@ -130,7 +130,7 @@ def _run(args) -> int:
     from rig.dbc import Codec
 
     if args.timeout <= 0:
-        raise UsageError(f"rig cmd: --timeout: expected seconds > 0, got {args.timeout:g}")
+        raise UsageError(f"rig cmd {args.what}: --timeout: expected seconds > 0, got {args.timeout:g}")
     cfg, rig = _buses.load(args)
     if args.bus:
         target = _buses.resolve(args.bus, cfg, rig)
