@@ -339,6 +339,9 @@ SECTION_TYPES: dict[str, str] = {
     "schedule": "rig.schedule:ScheduleConfig",
     "controller": "nodes.core.params:ControllerParams",
     "plant": "nodes.plant.params:PlantParams",
+    "daq": "nodes.daq:DaqParams",
+    "actuators": "nodes.actuator:ActuatorParams",
+    "core": "nodes.core.modes:CoreParams",
 }
 
 
