@@ -67,8 +67,8 @@ class PlantFault:
         """Update the state for time ``t``; returns False once the fault has expired."""
         if self.start_s is None:
             self.start_s = t
-            if self.req.fault.name == "intermittent":
-                self.next_toggle_s = self.start_s + self._burst_s()
+        if self.req.fault.name == "intermittent" and self.next_toggle_s == math.inf:
+            self.next_toggle_s = self.start_s + self._burst_s()  # the first (open) burst
         if t >= self.end_s:
             self.live = self.effective = self.edge = False
             return False
