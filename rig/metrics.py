@@ -1,0 +1,176 @@
+"""Run-time metrics of a node: percentile windows and the metrics file.
+
+:class:`Rolling` keeps the samples of the last ``horizon_s`` seconds in a NumPy ring buffer, so
+adding a sample costs two stores and a summary (p50, p99, max over the window) costs one
+vectorised pass, a few times a second.
+
+:func:`write_json_atomic` writes ``RUN_DIR/metrics/.NODE.tmp`` and renames it to
+``RUN_DIR/metrics/NODE.json``: a reader never sees a half-written file, and the file's mtime is
+the node's heartbeat for the supervisor's watchdog.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class Rolling:
+    """Samples over a sliding time window, with percentiles.
+
+    Samples live in two preallocated Python lists used as a ring (adding one costs two list
+    stores); a summary converts the window to NumPy once.
+
+    Parameters
+    ----------
+    horizon_s : float
+        Samples older than this (relative to the ``now`` of :meth:`summary`) are left out.
+    capacity : int
+        Ring size; the oldest samples are overwritten first when more arrive within the horizon.
+
+    Examples
+    --------
+    >>> r = Rolling(60.0, 16)
+    >>> for i in range(10):
+    ...     r.add(float(i), i * 1.0)
+    >>> r.summary(9.0)["max"], r.summary(9.0)["n"]
+    (9.0, 10)
+    """
+
+    __slots__ = ("horizon_s", "capacity", "_t", "_v", "_i", "_n", "total")
+
+    def __init__(self, horizon_s: float = 60.0, capacity: int = 8192):
+        self.horizon_s = float(horizon_s)
+        self.capacity = int(capacity)
+        self._t = [0.0] * self.capacity
+        self._v = [0.0] * self.capacity
+        self._i = 0
+        self._n = 0
+        #: Samples ever added.
+        self.total = 0
+
+    def add(self, t: float, value: float) -> None:
+        """Add one sample taken at time ``t`` (seconds)."""
+        i = self._i
+        self._t[i] = t
+        self._v[i] = value
+        i += 1
+        self._i = 0 if i == self.capacity else i
+        if self._n < self.capacity:
+            self._n += 1
+        self.total += 1
+
+    def values(self, now: float | None = None) -> np.ndarray:
+        """The samples inside the window at ``now`` (all kept samples when ``now`` is None)."""
+        n = self._n
+        v = np.array(self._v[:n] if n < self.capacity else self._v, dtype=float)
+        if now is None:
+            return v
+        t = np.array(self._t[:n] if n < self.capacity else self._t, dtype=float)
+        return v[t >= now - self.horizon_s]
+
+    def summary(self, now: float | None = None, scale: float = 1.0) -> dict[str, Any]:
+        """``{"p50", "p99", "max", "n"}`` of the window, values multiplied by ``scale``.
+
+        With no samples the statistics are None (JSON null), ``n`` is 0.
+        """
+        v = self.values(now)
+        if v.size == 0:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+        p50, p99 = np.percentile(v, (50.0, 99.0))
+        return {"p50": _r(p50 * scale), "p99": _r(p99 * scale), "max": _r(float(v.max()) * scale), "n": int(v.size)}
+
+    def clear(self) -> None:
+        self._i = 0
+        self._n = 0
+
+
+class BlockMax:
+    """The maximum over the current and the previous block of ``block_s`` seconds."""
+
+    __slots__ = ("block_s", "_start", "_cur", "_prev")
+
+    def __init__(self, block_s: float = 1.0):
+        self.block_s = block_s
+        self._start: float | None = None
+        self._cur = 0.0
+        self._prev = 0.0
+
+    def add(self, t: float, value: float) -> None:
+        if self._start is None:
+            self._start = t
+        elif t - self._start >= self.block_s:
+            self._prev = self._cur if t - self._start < 2 * self.block_s else 0.0
+            self._cur = 0.0
+            self._start = t
+        if value > self._cur:
+            self._cur = value
+
+    @property
+    def value(self) -> float:
+        return max(self._cur, self._prev)
+
+
+def _r(x: float) -> float | None:
+    x = float(x)
+    if not math.isfinite(x):
+        return None
+    return round(x, 1)
+
+
+def metrics_path(run_dir: Path, node: str) -> Path:
+    """``RUN_DIR/metrics/NODE.json``."""
+    return Path(run_dir) / "metrics" / f"{node}.json"
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as JSON to ``path`` through ``.NAME.tmp`` and a rename (atomic on POSIX)."""
+    path = Path(path)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp")
+    try:
+        text = json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default)
+    except ValueError:  # a NaN or infinity somewhere (a node's status): write null instead
+        text = json.dumps(_finite(data), separators=(",", ":"), allow_nan=False, default=_default)
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)
+
+
+def read_metrics(run_dir: Path, node: str) -> dict[str, Any] | None:
+    """The node's last metrics, or None when there is no (readable) file."""
+    try:
+        return json.loads(metrics_path(run_dir, node).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+__all__ = ["BlockMax", "Rolling", "metrics_path", "read_metrics", "write_json_atomic"]

@@ -1,0 +1,317 @@
+"""Toy nodes, a toy DBC and a toy configuration for the runtime, lockstep and schedule tests.
+
+The toy rig: one scheduled bus ``tt`` (500 kbit/s) with four nodes. ``m1`` (node id 1) and
+``m2`` (node id 2) are potential time masters, in that order; ``n3`` and ``n4`` are ordinary
+members. Each owns one exclusive window with one E2E-protected message; ``T4_DATA`` has repeat
+factor 2 (GenMsgCycleTime 20 ms, sent in odd basic cycles). ``T_EVENT`` is an event message of
+``n3``; ``TEST_CMD`` is the authenticated command frame of the real dcs bus. A second, untimed
+bus ``io`` carries ``IO_TICK`` from ``n4`` (periodic, sent at once).
+
+Other test modules import this one (``sys.path`` holds tests/unit under pytest; subprocesses get
+it through PYTHONPATH).
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+from typing import Any, Sequence
+
+from rig.node import Node, Rx, Tx
+
+TOY_DBC = '''VERSION ""
+
+NS_ :
+    NS_DESC_
+    CM_
+    BA_DEF_
+    BA_
+    VAL_
+    BA_DEF_DEF_
+    BO_TX_BU_
+    SG_MUL_VAL_
+
+BS_:
+
+BU_: m1 m2 n3 n4 tester
+
+BO_ 16 REF: 5 m1
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n3,n4,tester
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n3,n4,tester
+ SG_ MASTER_ID : 12|4@1+ (1,0) [0|15] "" m1,m2,n3,n4,tester
+ SG_ CYCLE_COUNT : 16|6@1+ (1,0) [0|63] "" m1,m2,n3,n4,tester
+ SG_ GAP : 22|1@1+ (1,0) [0|1] "" m1,m2,n3,n4,tester
+ SG_ MEMBERSHIP : 24|16@1+ (1,0) [0|65535] "" m1,m2,n3,n4,tester
+
+BO_ 256 T1_DATA: 6 m1
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" m2,n3,n4
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m2,n3,n4
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m2,n3,n4
+ SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m2,n3,n4
+
+BO_ 257 T2_DATA: 6 m2
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,n3,n4
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,n3,n4
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,n3,n4
+ SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,n3,n4
+
+BO_ 258 T3_DATA: 6 n3
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n4
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n4
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,m2,n4
+ SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,m2,n4
+
+BO_ 259 T4_DATA: 6 n4
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n3
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n3
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,m2,n3
+ SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,m2,n3
+
+BO_ 512 T_EVENT: 2 n3
+ SG_ CODE : 0|16@1+ (1,0) [0|65535] "" m1
+
+BO_ 528 TEST_CMD: 8 tester
+ SG_ OP M : 0|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
+ SG_ PARAM m1 : 4|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
+ SG_ PARAM_EXP m1 : 8|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
+ SG_ PARAM_MANT m1 : 12|12@1- (1,0) [-2048|2047] "" m1,m2,n3,n4
+ SG_ FAULT m2 : 4|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
+ SG_ TARGET m2 : 12|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
+ SG_ CLR_FAULT m3 : 4|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
+ SG_ CLR_TARGET m3 : 12|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
+ SG_ FRESHNESS : 24|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
+ SG_ MAC : 32|32@1+ (1,0) [0|4294967295] "" m1,m2,n3,n4
+
+BO_TX_BU_ 16 : m1,m2;
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 16 10;
+BA_ "GenMsgCycleTime" BO_ 256 10;
+BA_ "GenMsgCycleTime" BO_ 257 10;
+BA_ "GenMsgCycleTime" BO_ 258 10;
+BA_ "GenMsgCycleTime" BO_ {t4_id} {t4_ms};
+'''
+
+IO_DBC = '''VERSION ""
+
+NS_ :
+    CM_
+    BA_DEF_
+    BA_
+    BA_DEF_DEF_
+
+BS_:
+
+BU_: n4 m1
+
+BO_ 64 IO_TICK: 3 n4
+ SG_ COUNTER : 0|8@1+ (1,0) [0|255] "" m1
+ SG_ TICK : 8|16@1+ (1,0) [0|65535] "" m1
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 64 10;
+'''
+
+#: The toy [schedule] (windows in microseconds from the start of REF).
+TOY_SCHEDULE = '''
+[schedule]
+bus = "tt"
+basic_cycle_ms = 10.0
+cycles_in_matrix = 4
+time_masters = ["m1", "m2"]
+watch_us = 1000
+takeover_step_us = 2000
+step_lead_us = 1000
+spin_us = 200
+
+[[schedule.windows]]
+kind = "reference"
+name = "REF"
+messages = ["REF"]
+offset_us = 0
+width_us = 500
+tx_enable_us = 250
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "m1"
+messages = ["T1_DATA"]
+offset_us = 500
+width_us = 900
+tx_enable_us = 400
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "m2"
+messages = ["T2_DATA"]
+offset_us = 1400
+width_us = 900
+tx_enable_us = 400
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "n3"
+messages = ["T3_DATA"]
+offset_us = 2300
+width_us = 900
+tx_enable_us = 400
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "n4"
+messages = [{ name = "T4_DATA", repeat = 2, cycle_offset = 1 }]
+offset_us = 3200
+width_us = 900
+tx_enable_us = 400
+
+[[schedule.windows]]
+kind = "arbitrating"
+name = "ARB"
+offset_us = 5000
+width_us = 2000
+'''
+
+OWN = {"m1": "T1_DATA", "m2": "T2_DATA", "n3": "T3_DATA", "n4": "T4_DATA"}
+PREV = {"m1": "T4_DATA", "m2": "T1_DATA", "n3": "T2_DATA", "n4": "T3_DATA"}
+
+
+class ToyNode(Node):
+    """A member of the toy schedule: sends its step count and echoes its predecessor's VALUE.
+
+    Parameters (``[nodes.NAME].args``)
+    ----------
+    rogue : bool
+        Also return another node's message every step (the bus guardian must refuse it).
+    event_every : int
+        Return a T_EVENT every this many steps (0: never; only n3 may send it).
+    """
+
+    def __init__(self, name: str, cfg: Any, rogue: bool = False, event_every: int = 0):
+        self.name = name
+        self.rogue = rogue
+        self.event_every = int(event_every)
+        self.steps = 0
+        self.prev_value = 0.0
+        self.log: list[tuple[float, int, float]] = []
+        self.rx_log: list[tuple[float, str, str, tuple]] = []
+        subs = [m for n, m in OWN.items() if n != name]
+        self.subscriptions = {"tt": subs}
+        if name == "m1":
+            self.subscriptions = {"tt": subs + ["T_EVENT"], "io": ["IO_TICK"]}
+
+    def step(self, t: float, inputs: Sequence[Rx]) -> list[Tx]:
+        self.steps += 1
+        for rx in inputs:
+            self.rx_log.append((rx.t, rx.name, rx.status, tuple(sorted(rx.signals.items()))))
+            if rx.name == PREV[self.name] and rx.status == "ok":
+                self.prev_value = rx.signals["VALUE"]
+        out = [Tx(OWN[self.name], {"VALUE": self.steps % 65536, "ECHO": self.prev_value / 2.0})]
+        if self.rogue:
+            other = OWN["n3" if self.name != "n3" else "n4"]
+            out.append(Tx(other, {"VALUE": 1, "ECHO": 0.0}))
+        if self.event_every and self.name == "n3" and self.steps % self.event_every == 0:
+            out.append(Tx("T_EVENT", {"CODE": self.steps}))
+        if self.name == "n4":
+            out.append(Tx("IO_TICK", {"TICK": self.steps % 65536}))
+        self.log.append((t, self.steps, self.prev_value))
+        return out
+
+    def status(self) -> dict[str, Any]:
+        return {"steps": self.steps, "prev_value": self.prev_value}
+
+
+def write_toy(tmp: Path, *, backend: str = "virtual", nodes: Sequence[str] = ("m1", "m2", "n3", "n4"),
+              rate_hz: float = 500.0, schedule: str | None = None, t4_ms: int = 20, extra: str = "",
+              node_args: dict[str, str] | None = None, bit_timing: bool = True) -> Path:
+    """Write toy.dbc, io.dbc and toy.toml into ``tmp``; returns the config path."""
+    tmp = Path(tmp)
+    (tmp / "toy.dbc").write_text(TOY_DBC.replace("{t4_id}", "259").replace("{t4_ms}", str(t4_ms)))
+    (tmp / "io.dbc").write_text(IO_DBC)
+    ids = {"m1": 1, "m2": 2, "n3": 3, "n4": 4}
+    parts = [f'''[rig]
+name = "toy"
+
+[bus.tt]
+backend = "{backend}"
+dbc = "toy.dbc"
+bitrate = 500000
+bit_timing = {"true" if bit_timing else "false"}
+
+[bus.io]
+backend = "{backend}"
+dbc = "io.dbc"
+bitrate = 1000000
+bit_timing = {"true" if bit_timing else "false"}
+''']
+    for n in nodes:
+        buses = '["tt", "io"]' if n in ("m1", "n4") else '["tt"]'
+        args = (node_args or {}).get(n, "")
+        parts.append(f'''
+[nodes.{n}]
+impl = "test_runtime_toy:ToyNode"
+buses = {buses}
+rate_hz = {rate_hz}
+node_id = {ids[n]}
+restart = false
+args = {{ {args} }}
+''')
+    parts.append(TOY_SCHEDULE if schedule is None else schedule)
+    parts.append(extra)
+    path = tmp / "toy.toml"
+    path.write_text(textwrap.dedent("".join(parts)))
+    return path
+
+
+#: Sections of the generic bench. The engine's sections ([plant], [controller], ...) check their
+#: own buses and messages even when absent; a toy rig is loaded without them.
+GENERIC_SECTIONS = ("rig", "bus", "nodes", "supervisor", "schedule")
+
+
+def load_toy(path: Path):
+    """Load a toy configuration with the generic sections only."""
+    import rig.config as rc
+
+    saved = dict(rc.SECTION_TYPES)
+    try:
+        for k in list(rc.SECTION_TYPES):
+            if k not in GENERIC_SECTIONS:
+                del rc.SECTION_TYPES[k]
+        return rc.load_config(path)
+    finally:
+        rc.SECTION_TYPES.clear()
+        rc.SECTION_TYPES.update(saved)
+
+
+#: Command line of a toy node process: the runtime's entry point, with the generic sections only.
+RUNTIME_LAUNCHER = (
+    "import sys, rig.config as c\n"
+    "for k in list(c.SECTION_TYPES):\n"
+    "    if k not in {sections!r}: del c.SECTION_TYPES[k]\n"
+    "import rig.runtime\n"
+    "sys.exit(rig.runtime.main(sys.argv[1:]))\n"
+).replace("{sections!r}", repr(GENERIC_SECTIONS))
+
+
+# --------------------------------------------------------------------------- tests of the toy itself
+
+
+def test_toy_config_loads_and_validates(tmp_path):
+    from rig.schedule import build_schedule
+
+    cfg = load_toy(write_toy(tmp_path))
+    s = build_schedule(cfg)
+    assert s is not None and s.masters == ("m1", "m2")
+    assert [w.name for w in s.windows] == ["REF", "T1_DATA", "T2_DATA", "T3_DATA", "T4_DATA", "ARB"]
+    assert [s.window_of["T4_DATA"].slots[0].in_cycle(c) for c in range(4)] == [False, True, False, True]
+    assert s.event_messages == {"T_EVENT", "TEST_CMD"}
+
+
+def test_toy_node_echoes_its_predecessor(tmp_path):
+    cfg = load_toy(write_toy(tmp_path))
+    n = ToyNode("n3", cfg)
+    out = n.step(0.0, [Rx(0.0, "tt", "T2_DATA", {"VALUE": 7, "ECHO": 0.0, "COUNTER": 0, "CRC": 0})])
+    assert out[0].name == "T3_DATA" and out[0].signals == {"VALUE": 1, "ECHO": 3.5}
+    bad = n.step(0.002, [Rx(0.002, "tt", "T2_DATA", {"VALUE": 9, "ECHO": 0.0}, status="crc")])
+    assert bad[0].signals["ECHO"] == 3.5  # a frame with a bad CRC is not acted on
