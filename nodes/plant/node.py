@@ -125,6 +125,12 @@ class PlantNode(Node):
             raise ConfigError("plant: expected a [plant] section (register it in rig.config.SECTION_TYPES)")
         return cls(name, plant, seed=args.get("seed"), noise=args.get("noise"), catalogue=catalogue_for_config(cfg))
 
+    def reseed(self, seed: int) -> None:
+        """New seed for the noise and the bursts of faults inserted from now on (lockstep runs)."""
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0]))
+        self.faults.seed = self.seed
+
     def reset(self) -> None:
         """Back to the design point, no faults, no drive, time unset."""
         self.engine.reset()

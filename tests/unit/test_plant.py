@@ -428,3 +428,36 @@ def test_harness_bus_load_is_under_60_percent():
     assert "under 60 %" in rep.format() and "TEST_CMD" in rep.format()
     fast = harness_load(dataclasses.replace(PlantParams(), io_period_ms=1.0), load_dbc(str(HARNESS)), 1_000_000)
     assert not fast.ok and "NOT under" in fast.format()
+
+
+def test_status_is_json_serialisable():
+    import json
+
+    plant = PlantNode()
+    plant.step(0.0, [])
+    plant.inject("intermittent", "nh")
+    plant.inject("lock", "a8")
+    run(plant, 0.05, t0=0.001)
+    json.dumps(plant.status())
+
+
+def test_plant_runs_in_the_lockstep_harness():
+    lockstep = pytest.importorskip("rig.lockstep")
+    from rig.faults import CATALOGUE, encode_request
+
+    cfg = load_config(CONFIG)
+    seen: dict[int, int] = {}
+    ls = lockstep.Lockstep(cfg, nodes=["plant"], seed=3,
+                           recorder=lambda bus, t, msg: seen.__setitem__(msg.arbitration_id, seen.get(msg.arbitration_id, 0) + 1))
+    ls.run_until(0.5)
+    req = CATALOGUE.request("open", "p_hi", duration_ms=200)
+    ls.at(0.5, lambda: [ls.send("TEST_CMD", f, bus="harness") for f in encode_request(req)])
+    ls.run_until(0.6)
+    plant = ls.nodes["plant"]
+    assert [f["fault"] for f in plant.active_faults()] == ["open"]
+    assert plant.last_frames["HS_PRESS"]["P_HI_RAW"] == 65535
+    ls.run_until(1.0)
+    st = plant.status()
+    assert st["test_cmd"]["accepted"] == 1 and st["refused_test_cmds"] == 0 and st["faults_expired"] == 1
+    assert {i: seen[i] for i in (128, 129, 130, 144, 145, 240)} == {128: 500, 129: 500, 130: 500, 144: 500, 145: 500, 240: 10}
+    assert plant.seed != PlantParams().seed  # reseeded by the harness
