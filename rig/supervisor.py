@@ -43,6 +43,7 @@ import errno
 import fcntl
 import json
 import logging
+import math
 import os
 import selectors
 import signal
@@ -81,6 +82,8 @@ STATES = ("starting", "running", "restarting", "stopped", "failed")
 CONFIG_ERROR_EXIT = 2
 _MARK = "--- rig supervisor:"
 TICK_S = 0.1
+#: ``rig up``: a scheduled node counts as a member if it was in the membership this recently.
+MEMBER_WINDOW_S = 2.0
 STATE_PERIOD_S = 0.5
 SUN_PATH_MAX = 107
 
@@ -337,6 +340,7 @@ class Supervisor:
         self._dirty = True
         self._last_state_write = 0.0
         self._ready_report: dict[str, Any] | None = None
+        self._last_member: dict[str, float] = {}
         self._pid_fd: int | None = None
         self._sock: socket.socket | None = None
         self._sel: selectors.DefaultSelector | None = None
@@ -679,17 +683,29 @@ class Supervisor:
         nodes = [p for p in self.procs.values() if p.spec.kind == "node"]
         scheduled = [p.spec.name for p in nodes if isinstance(p.spec, NodeProcess) and p.spec.scheduled]
         master, membership = self._membership()
+        # A node is a member when its bit was set in one of the master's vectors of the last
+        # MEMBER_WINDOW_S: one slot lost on a loaded machine does not hold `rig up` back.
+        for n in scheduled:
+            if membership.get(n) is True:
+                self._last_member[n] = now
+        member = {n: now - self._last_member.get(n, -math.inf) <= MEMBER_WINDOW_S for n in scheduled}
         all_running = all(p.state == "running" for p in self.procs.values())
-        full = all(membership.get(n) is True for n in scheduled) if scheduled else True
+        full = all(member.values())
         failed = any(p.state == "failed" for p in self.procs.values())
         timed_out = now - self._started_mono > self.sup.up_timeout_s
         if not (all_running and full) and not failed and not timed_out:
             return None
         ok = all_running and full
+        # Failing early because a process failed: name the processes that failed, not those that
+        # were still on their way up; at the timeout, name every process that is not up.
+        early = not ok and not timed_out
         rows: dict[str, dict[str, Any]] = {}
         for p in self.procs.values():
             row: dict[str, Any] = {"state": p.state, "pid": p.pid, "restarts": p.restarts}
             why = ""
+            if early and p.state not in ("failed", "restarting"):
+                rows[p.spec.name] = row
+                continue
             if p.state == "failed":
                 why = p.reason
             elif p.state == "restarting":
@@ -699,7 +715,7 @@ class Supervisor:
                 why = "no heartbeat yet (no metrics file)" + (f"; last log line: {line}" if line else "")
             elif p.state == "stopped":
                 why = "stopped"
-            elif p.spec.name in scheduled and membership.get(p.spec.name) is not True:
+            elif p.spec.name in scheduled and not member[p.spec.name]:
                 why = (
                     f"running, but not in the membership of time master {master}"
                     if master else "running, but no time master is sending REF (no node reports time_master)"
@@ -714,8 +730,9 @@ class Supervisor:
             "run_dir": str(self.run_dir),
             "elapsed_s": round(now - self._started_mono, 2),
             "up_timeout_s": self.sup.up_timeout_s,
+            "timed_out": timed_out and not ok,
             "time_master": master,
-            "membership": {n: membership.get(n) is True for n in scheduled},
+            "membership": member,
             "processes": rows,
         }
 

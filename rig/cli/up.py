@@ -72,10 +72,11 @@ def format_report(report: dict) -> list[str]:
         ]
     bad = {n: r for n, r in procs.items() if r.get("reason")}
     elapsed = report.get("elapsed_s", 0)
-    timeout = report.get("up_timeout_s")
-    why = (f"within up_timeout_s = {timeout:g} s" if timeout is not None and elapsed >= timeout
-           else f"(a node failed after {elapsed:.1f} s)")
-    lines = [f'error: rig "{rig}" did not come up {why}: {len(bad)} of {len(procs)} processes not up; tearing it down']
+    if report.get("timed_out"):
+        why = f"within up_timeout_s = {report.get('up_timeout_s'):g} s: {len(bad)} of {len(procs)} processes not up"
+    else:
+        why = f"after {elapsed:.1f} s: {len(bad)} of {len(procs)} processes failed"
+    lines = [f'error: rig "{rig}" did not come up {why}; tearing it down']
     for n, r in bad.items():
         pid = f" pid {r['pid']}" if r.get("pid") else ""
         lines.append(f"  {n} ({r.get('state')}{pid}): {r.get('reason')}")

@@ -3,7 +3,9 @@
 They are ordinary :class:`rig.node.Node` subclasses: the runtime gives them time and frames,
 sends what they return in their windows, and writes their metrics files, exactly as for the
 DCS nodes. :func:`write_toy_config` writes a rig of two scheduled toy nodes on the embedded bus
-(``core`` the time master, ``daq1`` its backup) and one unscheduled node on a second bus.
+(``core`` the time master, ``daq1`` its backup) and one unscheduled node on a second bus, with a
+small DBC of their own on the scheduled bus (so that the rig needs three node processes, not
+seven) and the real harness DBC on the other bus.
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ from typing import Any, Sequence
 from rig.errors import ConfigError
 from rig.node import Node, Rx, Tx
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 class Talker(Node):
@@ -65,12 +66,55 @@ def _q(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+TOY_DBC = """VERSION ""
+
+NS_ :
+    CM_
+    BA_DEF_
+    BA_
+    BA_DEF_DEF_
+    BO_TX_BU_
+
+BS_:
+
+BU_: core daq1
+
+BO_ 16 REF: 5 core
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" core,daq1
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" core,daq1
+ SG_ MASTER_ID : 12|4@1+ (1,0) [0|15] "" core,daq1
+ SG_ CYCLE_COUNT : 16|6@1+ (1,0) [0|63] "" core,daq1
+ SG_ GAP : 22|1@1+ (1,0) [0|1] "" core,daq1
+ SG_ MEMBERSHIP : 24|16@1+ (1,0) [0|65535] "" core,daq1
+
+BO_ 256 TOY_DAQ: 4 daq1
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" core
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" core
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" core
+
+BO_ 320 TOY_CORE: 4 core
+ SG_ CRC : 0|8@1+ (1,0) [0|255] "" daq1
+ SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" daq1
+ SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" daq1
+
+BO_TX_BU_ 16 : core,daq1;
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 16 10;
+BA_ "GenMsgCycleTime" BO_ 256 10;
+BA_ "GenMsgCycleTime" BO_ 320 10;
+"""
+
+
 def write_toy_config(path: Path, *, grace_s: float = 1.0, backoff: Sequence[float] = (0.5, 1.0),
                      watchdog_s: float = 3.0, up_timeout_s: float = 60.0, max_restarts: int = 5,
-                     extra_nodes: str = "") -> Path:
-    """Write the toy rig's configuration to ``path`` and return it."""
-    dcs = ROOT / "dbc" / "dcs.dbc"
-    harness = ROOT / "dbc" / "harness.dbc"
+                     extra_nodes: str = "", daq1_messages: Sequence[str] = ("TOY_DAQ",)) -> Path:
+    """Write the toy rig's configuration (and its DBC, ``toy.dbc`` beside it) to ``path``."""
+    dbc = path.parent / "toy.dbc"
+    dbc.write_text(TOY_DBC)
+    dcs = dbc
+    harness = Path(__file__).resolve().parents[2] / "dbc" / "harness.dbc"
     text = f"""
 [bus.dcs]
 backend = "rigbus"
@@ -87,14 +131,14 @@ impl = "toy_nodes:Talker"
 buses = ["dcs"]
 rate_hz = 100.0
 node_id = 1
-args = {{ messages = ["CORE_STATUS"], law = "toy-smc" }}
+args = {{ messages = ["TOY_CORE"], law = "toy-smc" }}
 
 [nodes.daq1]
 impl = "toy_nodes:Talker"
 buses = ["dcs"]
 rate_hz = 100.0
 node_id = 2
-args = {{ messages = ["DAQ_SPOOL"] }}
+args = {{ messages = [{", ".join(_q(m) for m in daq1_messages)}] }}
 
 [nodes.quiet]
 impl = "toy_nodes:Quiet"
@@ -127,7 +171,7 @@ tx_enable_us = 250
 [[schedule.windows]]
 kind = "exclusive"
 owner = "daq1"
-messages = ["DAQ_SPOOL"]
+messages = ["TOY_DAQ"]
 offset_us = 1000
 width_us = 1500
 tx_enable_us = 800
@@ -135,7 +179,7 @@ tx_enable_us = 800
 [[schedule.windows]]
 kind = "exclusive"
 owner = "core"
-messages = ["CORE_STATUS"]
+messages = ["TOY_CORE"]
 offset_us = 4000
 width_us = 1500
 tx_enable_us = 800
