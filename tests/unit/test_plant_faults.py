@@ -8,6 +8,8 @@ from pathlib import Path
 import cantools
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nodes.calibration import calibration
 from nodes.plant.node import PlantNode
@@ -411,3 +413,28 @@ def test_faults_of_other_owners_are_ignored_not_refused():
                         {"OP": 2, "FAULT": 26, "TARGET": 65}])  # drop 5 % on the harness: the bus's job
     st = plant.status()
     assert st["test_cmd"]["ignored"] == 2 and st["refused_test_cmds"] == 0 and plant.active_faults() == []
+
+
+_VALUES = st.one_of(st.none(), st.integers(-5000, 5000), st.floats(allow_nan=True, allow_infinity=True),
+                    st.text(max_size=5), st.sampled_from(["param", "inject", "clear", "clear_all"]))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.dictionaries(st.sampled_from(["OP", "PARAM", "PARAM_EXP", "PARAM_MANT", "FAULT", "TARGET",
+                                                 "CLR_FAULT", "CLR_TARGET", "DRIVE_RAW"]), _VALUES, max_size=6),
+                min_size=1, max_size=6),
+       st.sampled_from(["ok", "ok", "crc", "auth", "counter"]))
+def test_arbitrary_frames_never_raise_and_are_accounted_for(frames, status):
+    plant = PlantNode(params=params(noise=False))
+    plant.step(0.0, [])
+    rx = [Rx(0.001, "harness", "TEST_CMD", f, status) for f in frames]
+    rx += [Rx(0.001, "harness", "HS_DRIVE_A8", f, status) for f in frames]
+    plant.step(0.001, rx)
+    plant.step(0.002, [])
+    st_ = plant.status()
+    c = st_["test_cmd"]
+    assert c["accepted"] + c["refused"] + c["ignored"] + c["params"] == len(frames)
+    assert st_["refused_test_cmds"] == c["refused"]
+    taken = 0 if status != "ok" else sum(isinstance(f.get("DRIVE_RAW"), (int, float)) and np.isfinite(f["DRIVE_RAW"])
+                                         for f in frames if f.get("DRIVE_RAW") is not None)
+    assert sum(st_["rx_refused"].values()) == len(frames) - taken
