@@ -39,7 +39,9 @@ SIGINT/SIGTERM) writes the format's trailer.
 from __future__ import annotations
 
 import copy
+import heapq
 import io
+import math
 import logging
 import os
 import shlex
@@ -240,6 +242,9 @@ class Recorder(can.Listener):
         To name fault and target codes (default: the rig's catalogue).
     clock : callable
         Time source for stamps without a time (``time.time``).
+    holdback_s : float
+        Items are written in time order after waiting this long, so that frames of several
+        buses interleave by timestamp (python-can's writers move an out-of-order timestamp up).
 
     Notes
     -----
@@ -248,7 +253,8 @@ class Recorder(can.Listener):
     """
 
     def __init__(self, path: str | Path, *, codecs: Mapping[str, Any] | None = None, run_dir: Path | None = None,
-                 flush_interval_s: float = 0.5, catalogue: Any = None, clock: Callable[[], float] = time.time):
+                 flush_interval_s: float = 0.5, catalogue: Any = None, clock: Callable[[], float] = time.time,
+                 holdback_s: float = 0.1):
         self.path = Path(path)
         self.format = check_suffix(self.path)
         self.flush_interval_s = float(flush_interval_s)
@@ -262,6 +268,11 @@ class Recorder(can.Listener):
         self._last_flush = time.monotonic()
         self._last_t: float | None = None
         self._sidecar: _LineFile | None = None
+        #: Frames and events wait this long (seconds, on their own clock) to be written in order.
+        self.holdback_s = float(holdback_s)
+        self._pending: list = []
+        self._seq = 0
+        self._max_t: float | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             if self.format in (".log", ".asc"):
@@ -290,16 +301,24 @@ class Recorder(can.Listener):
                 if codec.has("TEST_CMD"):
                     self._tc[bus] = (codec, codec.message("TEST_CMD").frame_id)
                     self._tc_decoders[bus] = faults.TestCmdDecoder(cat)
-            if run_dir is not None:
-                from rig import secoc
-
-                key_path = Path(run_dir) / secoc.KEY_FILE
-                if key_path.is_file():
-                    try:
-                        self._secoc = secoc.SecOC(secoc.load_or_create_key(Path(run_dir)))
-                    except RigError as exc:
-                        log.warning("recorder: %s; TEST_CMD frames are stamped unauthenticated", exc)
+        self._run_dir = Path(run_dir) if run_dir is not None else None
+        self._key_warned = False
         self._started = False
+
+    def _load_key(self) -> None:
+        """The rig's command key, once its run directory has one (it may appear after we start)."""
+        if self._secoc is not None or self._run_dir is None:
+            return
+        from rig import secoc
+
+        if not (self._run_dir / secoc.KEY_FILE).is_file():
+            return
+        try:
+            self._secoc = secoc.SecOC(secoc.load_or_create_key(self._run_dir))
+        except RigError as exc:
+            if not self._key_warned:
+                self._key_warned = True
+                log.warning("recorder: %s; TEST_CMD frames are stamped unauthenticated", exc)
 
     def _start(self, t: float) -> None:
         """Stamp ``start`` at the time of the first item, so the file's time base is its first
@@ -329,33 +348,70 @@ class Recorder(can.Listener):
                     return
                 name = bus or (str(msg.channel) if msg.channel is not None else "can0")
                 t = msg.timestamp or self.clock()
-                self._start(t)
                 out = copy.copy(msg)
                 out.timestamp = t
-                if self.format == ".log":
-                    out.channel = name
-                else:
-                    out.channel = self._channel_no(name, t) - 1  # python-can writers add 1
-                self.writer.on_message_received(out)
+                self._push(t, out, name)
                 self.frames += 1
-                self._last_t = t
-                if name in self._tc and msg.arbitration_id == self._tc[name][1] and not msg.is_error_frame:
-                    self._test_cmd(name, msg, t)
+                self._release()
                 self._maybe_flush()
         except Exception as exc:  # a bad frame or a full disk must not stop the recording
-            self.errors += 1
-            if self.errors == 1 or self.errors % 1000 == 0:
-                log.warning("recorder: %s: frame not written (%d so far): %s", self.path, self.errors, exc)
+            self._count_error(exc)
+
+    def _count_error(self, exc: Exception) -> None:
+        self.errors += 1
+        if self.errors == 1 or self.errors % 1000 == 0:
+            log.warning("recorder: %s: frame not written (%d so far): %s", self.path, self.errors, exc)
+
+    # ------------------------------------------------------------------ time order
+    def _push(self, t: float, item: Any, bus: str | None) -> None:
+        heapq.heappush(self._pending, (t, self._seq, item, bus))
+        self._seq += 1
+        if self._max_t is None or t > self._max_t:
+            self._max_t = t
+
+    def _release(self, everything: bool = False) -> None:
+        """Write pending items older than the hold-back, in time order (all when ``everything``).
+
+        Frames of several buses arrive from several threads, a little out of time order; the
+        writers would move an earlier timestamp up to the last one written, so they get them in
+        order.
+        """
+        limit = math.inf if everything else max(self._max_t or -math.inf, self.clock()) - self.holdback_s
+        pend = self._pending
+        while pend and pend[0][0] <= limit:
+            t, _, item, bus = heapq.heappop(pend)
+            try:
+                self._emit(t, item, bus)
+            except Exception as exc:  # a writer error on one item: counted, the rest goes on
+                self._count_error(exc)
+
+    def _emit(self, t: float, item: Any, bus: str | None) -> None:
+        self._start(t)
+        if isinstance(item, Event):
+            self._write_event(item)
+            return
+        if self.format == ".log":
+            item.channel = bus
+        else:
+            item.channel = self._channel_no(bus, t) - 1  # python-can writers add 1
+        self.writer.on_message_received(item)
+        self._last_t = t
+        if bus in self._tc and item.arbitration_id == self._tc[bus][1] and not item.is_error_frame:
+            self._test_cmd(bus, item, t)
 
     # ------------------------------------------------------------------ events
     def stamp(self, kind: str, fields: Mapping[str, Any] | None = None, t: float | None = None) -> Event:
-        """Stamp an event (``fault-inject``, ``mark``, ...) at time ``t`` (default: now)."""
+        """Stamp an event (``fault-inject``, ``mark``, ...) at time ``t`` (default: now).
+
+        It reaches the file in time order with the frames, within the hold-back and the flush
+        interval.
+        """
         ev = Event(self.clock() if t is None else float(t), kind,
                    {k: (f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in (fields or {}).items() if v is not None})
         with self._lock:
             if not self._stopped:
-                self._start(ev.t)
-                self._write_event(ev)
+                self._push(ev.t, ev, None)
+                self._release()
                 self._maybe_flush(force=True)
         return ev
 
@@ -386,6 +442,7 @@ class Recorder(can.Listener):
 
     # ------------------------------------------------------------------ TEST_CMD
     def _test_cmd(self, bus: str, msg: can.Message, t: float) -> None:
+        self._load_key()
         codec, _ = self._tc[bus]
         data = bytes(msg.data)
         # the same command is often sent on both buses: stamp it once
@@ -432,7 +489,8 @@ class Recorder(can.Listener):
             self._flush_locked()
             self._last_flush = now
 
-    def _flush_locked(self) -> None:
+    def _flush_locked(self, everything: bool = False) -> None:
+        self._release(everything)
         w = self.writer
         if self.format == ".blf":
             # python-can keeps BLF objects in memory until a 128 KiB container is full and writes
@@ -457,7 +515,7 @@ class Recorder(can.Listener):
         """Write everything received so far to disk."""
         with self._lock:
             if not self._stopped:
-                self._flush_locked()
+                self._flush_locked(everything=True)
                 self._last_flush = time.monotonic()
 
     def tick(self) -> None:
@@ -471,6 +529,7 @@ class Recorder(can.Listener):
         with self._lock:
             if self._stopped:
                 return
+            self._release(everything=True)
             t = max(self.clock(), self._last_t or 0.0) if self._started else self.clock()
             self._start(t)
             self._write_event(Event(t, "stop", {"frames": str(self.frames)}))

@@ -59,12 +59,12 @@ def run(args) -> int:
     pump = None
     rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval)
     progress = monitor.Progress(sys.stderr, "recording", force=False)
-    interrupted = False
     try:
         for t in targets:
             buses.append((t.shown, _buses.open_target(t)))
         rec.stamp("recording", {"buses": ",".join(n for n, _ in buses), "rig": rig})
         seen_reconnects = {n: _buses.reconnect_count(b) for n, b in buses}
+        seen_gaps = {n: len(getattr(b, "gaps", None) or ()) for n, b in buses}
         limit = args.count
 
         def take(n, m):
@@ -81,7 +81,15 @@ def run(args) -> int:
             for n, b in buses:
                 c = _buses.reconnect_count(b)
                 if c is not None and seen_reconnects[n] is not None and c > seen_reconnects[n]:
-                    rec.mark_gap(n, "reconnect", reconnects=c)
+                    gaps = list(getattr(b, "gaps", None) or ())
+                    new = gaps[seen_gaps[n]:]
+                    seen_gaps[n] = len(gaps)
+                    if new:  # the embedded bus says when the connection was lost and restored
+                        for t_lost, t_back in new:
+                            rec.mark_gap(n, "reconnect", t=t_lost, restored_after_s=round(t_back - t_lost, 6),
+                                         reconnects=c)
+                    else:
+                        rec.mark_gap(n, "reconnect", reconnects=c)
                 seen_reconnects[n] = c
             for n, errs in pump.errors.items():
                 # the bus failed to receive (disconnected): frames may be missing; once per outage
@@ -94,8 +102,8 @@ def run(args) -> int:
                 break
             if args.count is not None and rec.frames >= args.count:
                 break
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the normal way to stop a recording
+        pass
     finally:
         if pump is not None:
             pump.stop()
@@ -104,6 +112,5 @@ def run(args) -> int:
     progress.update(rec.frames, f"{len(rec.events)} events", final=True)
     if not args.quiet:
         more = f", {rec.errors} not written" if rec.errors else ""
-        print(f"recorded {rec.frames} frames and {len(rec.events)} events to {args.file}{more}"
-              + (" (interrupted)" if interrupted else ""), file=sys.stderr)
+        print(f"recorded {rec.frames} frames and {len(rec.events)} events to {args.file}{more}", file=sys.stderr)
     return 0
