@@ -387,7 +387,9 @@ def build_schedule(cfg: "RigConfig") -> Schedule | None:
         else:
             if wc.owner:
                 who = "the current time master" if wc.kind == "reference" else "no owner"
-                raise ScheduleError(f"{label}: a {wc.kind} window has {who}; expected no owner, got {json.dumps(wc.owner)}")
+                art = "an" if wc.kind[0] in "aeiou" else "a"
+                raise ScheduleError(f"{label}: {art} {wc.kind} window has {who}; expected no owner, "
+                                    f"got {json.dumps(wc.owner)}")
         if wc.kind == "arbitrating" and slots_in:
             raise ScheduleError(f"{label}: an arbitrating window carries any event message; expected no messages, "
                                 f"got {', '.join(s.name for s in slots_in)}")
