@@ -24,8 +24,7 @@ Statistics of an embedded bus (:func:`rigbus_control` with ``{"op": "stats"}``, 
 ``bits``, ``busy_s`` (time the bus was occupied), ``bus_load_pct`` (over the last
 ``load_window_s``, default 1 s), ``bus_load_avg_pct`` (since start), ``per_id``
 (``{"0x123": n, "0x18DAF110": n}``: 3 hex digits standard, 8 extended), ``errors``
-(``error_frames, injected_error_frames, corrupted, dropped, bad_records, bus_off_dropped,
-unsent_at_disconnect``), ``clients``, ``clients_total``, ``disconnects``
+(``error_frames, injected_error_frames, corrupted, dropped, bad_records, bus_off_dropped``), ``clients``, ``clients_total``, ``disconnects``
 (``closed, stalled, refused``), ``backpressure`` (``events, held_s, active``),
 ``pending_frames`` and ``faults`` (``drop_pct, corrupt_pct, delay_ms, seed``).
 """

@@ -24,9 +24,11 @@ What the broker guarantees
   transmit FIFO of ``TXQ_FRAMES`` frames; when the bus is free, the heads of all FIFOs that are
   pending arbitrate by identifier (:func:`rig.bus.bits.arbitration_key`), and the winner
   occupies the bus for its length with its actual bit stuffing (:mod:`rig.bus.bits`). A full
-  FIFO stops the broker reading that client, so a sender cannot outrun the bus.
+  FIFO stops the broker reading that client, so a sender cannot outrun the bus. Frames still
+  in a FIFO when its client disconnects are sent all the same, as a controller's queue is.
 - **Statistics** and **fault injection** through control requests (:mod:`rig.bus.control`).
-- **Idle exit**: ``idle_s`` seconds after the last connection closed, the broker removes its
+- **Idle exit**: ``idle_s`` seconds after the last connection closed and the last pending frame
+  was sent, the broker removes its
   socket and pid file (under the bus lock, so that a client starting at that moment either
   reaches this broker or starts a new one) and exits.
 """
@@ -63,7 +65,7 @@ TXQ_FRAMES = 64
 #: Largest single read from a client.
 READ_BYTES = 256 * 1024
 #: Socket send buffer towards each client.
-SNDBUF_BYTES = 1 << 20
+SNDBUF_BYTES = 256 * 1024
 HELLO_TIMEOUT_S = 5.0
 DEFAULT_IDLE_S = 3.0
 DEFAULT_STALL_S = 2.0
@@ -79,7 +81,7 @@ class Conn:
 
     __slots__ = (
         "sock", "fd", "id", "name", "pid", "role", "hello", "own", "fdok", "err", "receive",
-        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "last_progress",
+        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "last_progress", "full_since",
         "connected_at", "tx_frames", "rx_frames", "bad",
     )
 
@@ -102,7 +104,8 @@ class Conn:
         self.asm = wire.CtrlAssembler()
         self.bus_off = False
         self.txq: deque = deque()
-        self.last_progress = now
+        self.last_progress = time.monotonic()
+        self.full_since = None
         self.connected_at = now
         self.tx_frames = 0
         self.rx_frames = 0
@@ -171,6 +174,7 @@ class Broker:
         self.cur_end = 0.0
         self.bus_free = 0.0
         self.broker_q: deque = deque()
+        self.orphans: list[deque] = []
         # faults
         self.drop_pct = 0.0
         self.corrupt_pct = 0.0
@@ -193,7 +197,6 @@ class Broker:
         self.n_dropped = 0
         self.n_bad = 0
         self.n_bus_off_dropped = 0
-        self.n_unsent = 0
         self.disc_closed = 0
         self.disc_stalled = 0
         self.disc_bad = 0
@@ -316,7 +319,7 @@ class Broker:
                     timeout = min(timeout, self.cur_end - now)
                 if self.delayq:
                     timeout = min(timeout, self.delayq[0][0] - now)
-                if not self.conns:
+                if not self.conns and self.cur is None and not self.delayq and not any(self.orphans):
                     left = self.idle_s - (mono - self.idle_since)
                     if left <= 0:
                         if self._idle_exit():
@@ -435,16 +438,16 @@ class Broker:
             return
         if c in self.receivers:
             self.receivers.remove(c)
-        if c.role == "data":
-            if c.txq:
-                self.n_unsent += len(c.txq)
-                c.txq.clear()
-            if why == "stalled":
-                self.disc_stalled += 1
-            elif why == "closed" or why.startswith("error"):
+        if c.role == "data" and c.txq:
+            # frames a controller has queued still go out after its socket closed
+            self.orphans.append(c.txq)
+        if why == "stalled":
+            self.disc_stalled += 1
+        elif why == "closed" or why.startswith("error"):
+            if c.role == "data":
                 self.disc_closed += 1
-            else:
-                self.disc_bad += 1
+        else:
+            self.disc_bad += 1  # refused at hello, or a protocol error
         if why not in ("closed",):
             self.log(f"client {c.id} ({c.name}, pid {c.pid}) disconnected: {why}")
         try:
@@ -625,6 +628,9 @@ class Broker:
                 queues = [c.txq for c in self.conns.values() if c.txq]
                 if self.broker_q:
                     queues.append(self.broker_q)
+                if self.orphans:
+                    self.orphans = [q for q in self.orphans if q]
+                    queues += self.orphans
                 if not queues:
                     break
                 for q in queues:
@@ -761,12 +767,17 @@ class Broker:
         blocked = False
         for c in list(self.receivers):
             if len(c.out) > HWM_BYTES:
-                if mono - c.last_progress > self.stall_s:
+                if c.full_since is None:
+                    c.full_since = mono
+                # stalled: holding the bus back, and no data taken, for the whole bound
+                if mono - max(c.full_since, c.last_progress) > self.stall_s:
                     self.log(f"client {c.id} ({c.name}, pid {c.pid}) took no data for {self.stall_s:g} s "
                              f"with {len(c.out) // RECORD} frames waiting: disconnecting it")
                     self._drop(c, "stalled")
                     continue
                 blocked = True
+            else:
+                c.full_since = None
         if blocked and not self.blocked:
             self.bp_events += 1
             self.bp_since = mono
@@ -984,13 +995,14 @@ class Broker:
             "errors": {
                 "error_frames": self.n_error_frames, "injected_error_frames": self.n_injected,
                 "corrupted": self.n_corrupted, "dropped": self.n_dropped, "bad_records": self.n_bad,
-                "bus_off_dropped": self.n_bus_off_dropped, "unsent_at_disconnect": self.n_unsent,
+                "bus_off_dropped": self.n_bus_off_dropped,
             },
             "clients": sum(1 for c in self.conns.values() if c.role == "data"),
             "clients_total": self.clients_total,
             "disconnects": {"closed": self.disc_closed, "stalled": self.disc_stalled, "refused": self.disc_bad},
             "backpressure": {"events": self.bp_events, "held_s": bp, "active": self.blocked},
-            "pending_frames": sum(len(c.txq) for c in self.conns.values()) + (1 if self.cur else 0) + len(self.delayq),
+            "pending_frames": sum(len(c.txq) for c in self.conns.values()) + sum(len(q) for q in self.orphans)
+            + (1 if self.cur else 0) + len(self.delayq),
             "faults": self.faults(),
         }
 

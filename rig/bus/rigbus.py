@@ -10,8 +10,9 @@ bus starts its broker (:mod:`rig.bus.broker`); see there for the delivery guaran
 
 Gaps (broker restart)
 ---------------------
-When the connection to the broker is lost, the bus reconnects by itself in a background thread
-(starting a new broker if needed) and re-applies its filters. While it is disconnected,
+When the connection to the broker is lost, the bus notices it even if the application is idle
+(a monitor thread waits for the socket's hang-up), reconnects by itself (starting a new broker
+if needed) and re-applies its filters. While it is disconnected,
 :meth:`RigBus.send` raises :class:`can.CanOperationError`; nothing is silently dropped on the
 sending side. Frames on the bus during the gap are not received. A recorder learns about the
 gap in two ways:
@@ -172,7 +173,6 @@ class RigBus(can.BusABC):
         self._bus_off = False
         self._lost_at = 0.0
         self._lost_why = ""
-        self._reconnector: threading.Thread | None = None
         self._markers: list[float] = []
         self._last_drain = 0.0
         #: Reconnections after a lost connection to the broker.
@@ -192,6 +192,8 @@ class RigBus(can.BusABC):
         self._install(sock, welcome, rest)
         self._hello_filters = self._wire_filters
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        self._monitor_thread = threading.Thread(target=self._monitor, name=f"rigbus-monitor-{self.bus_name}", daemon=True)
+        self._monitor_thread.start()
 
     # ------------------------------------------------------------------ connection
     @staticmethod
@@ -251,7 +253,7 @@ class RigBus(can.BusABC):
             self._scan(0)
 
     def _lost(self, gen: int, why: str) -> None:
-        """The connection of generation ``gen`` is gone: start reconnecting (once)."""
+        """The connection of generation ``gen`` is gone: mark it; the monitor reconnects."""
         with self._state_lock:
             if gen != self._gen or not self._connected.is_set():
                 return
@@ -261,17 +263,36 @@ class RigBus(can.BusABC):
             sock = self._sock
             if sock is not None:
                 try:
-                    sock.shutdown(socket.SHUT_RDWR)
+                    sock.shutdown(socket.SHUT_RDWR)  # wakes the monitor and any blocked recv
                 except OSError:
                     pass
-            if self._closing:
-                return
+        if not self._closing:
             log.warning("%s: lost the broker (%s); reconnecting", self.channel_info, why)
-            t = threading.Thread(target=self._reconnect_loop, name=f"rigbus-reconnect-{self.bus_name}", daemon=True)
-            self._reconnector = t
-            t.start()
 
-    def _reconnect_loop(self) -> None:
+    def _monitor(self) -> None:
+        """Background thread: notice a lost broker even when nobody sends or receives, and reconnect.
+
+        It waits in ``poll()`` for hang-up only (POLLRDHUP/POLLHUP), so data on the socket does
+        not wake it.
+        """
+        mask = select.POLLRDHUP | select.POLLHUP | select.POLLERR | select.POLLNVAL
+        while not self._closing:
+            if self._connected.is_set():
+                sock, gen = self._sock, self._gen
+                try:
+                    poller = select.poll()
+                    poller.register(sock, mask)
+                    events = poller.poll()
+                except (OSError, ValueError):
+                    events = [(0, select.POLLNVAL)]
+                if self._closing:
+                    return
+                if events:
+                    self._lost(gen, "the broker closed the connection")
+                continue
+            self._reconnect()
+
+    def _reconnect(self) -> None:
         i = 0
         while not self._closing:
             time.sleep(RECONNECT_BACKOFF_S[min(i, len(RECONNECT_BACKOFF_S) - 1)])
