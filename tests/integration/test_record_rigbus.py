@@ -104,6 +104,10 @@ def test_broker_restart_is_stamped_as_a_gap(tmp_path):
         wait_clients("dcs", 1)
         with can.Bus(interface="rigbus", channel="dcs", receive=False) as bus:
             bus.send(can.Message(arbitration_id=0x301, data=b"\x01", is_extended_id=False))
+        deadline = time.monotonic() + 10
+        while " 301#01" not in (out.read_text() if out.exists() else ""):  # the recorder has it on disk
+            assert time.monotonic() < deadline, "the first frame never reached the file"
+            time.sleep(0.05)
         pid_file = paths.run_dir() / "bus-dcs.pid"
         broker = int(pid_file.read_text().split()[0])
         os.kill(broker, signal.SIGKILL)  # the broker this test's first client started
