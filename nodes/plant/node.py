@@ -16,9 +16,14 @@ What the engine sees of an actuator: ``design + f (x_eng - design) + drift``, wi
 effectiveness of a ``loe`` fault (the paper's B F u) and ``drift`` a linkage drift. The LVDT
 measures the piston itself.
 
-The runtime sets :attr:`PlantNode.rt_metrics` (``overruns``, ``tet_max_us``); PLANT_STATUS
-reports them. Faults are inserted by TEST_CMD frames or by :meth:`PlantNode.inject` (scenario
-files, lockstep runs).
+PLANT_STATUS: ``ACTIVE_FAULTS`` counts the live faults (started and not expired; an intermittent
+fault counts during its off bursts too, a fault with a later start does not), ``FAULT_MASK`` has
+bit ``code`` set for each of their types (:mod:`rig.faults` codes), ``OVERRUNS`` (modulo 256) and
+``TET_MAX_US`` (clipped to 2550) come from :attr:`PlantNode.rt_metrics`, which the runtime sets.
+
+Faults are inserted by TEST_CMD frames (a receiver of the ``plant`` owner: node and bus faults are
+ignored, bad commands refused and counted per reason) or by :meth:`PlantNode.inject` (scenario
+files, lockstep runs), with the same names, units and checks.
 """
 
 from __future__ import annotations
