@@ -192,12 +192,12 @@ def spawn_broker(p: BusPaths, *, bitrate: int, data_bitrate: int, bit_timing: bo
     return proc
 
 
-def connect(p: BusPaths, hello: dict, *, start: dict | None, timeout: float = START_TIMEOUT_S
+def connect(p: BusPaths, hello: dict, *, start, timeout: float = START_TIMEOUT_S
             ) -> tuple[socket.socket, dict, bytes]:
     """Connect to the broker of ``p`` and say hello; start the broker if ``start`` is given.
 
-    ``start`` holds ``bitrate``, ``data_bitrate`` and ``bit_timing`` for a broker this call
-    starts. Returns the blocking socket, the broker's reply and bytes that followed the reply.
+    ``start`` (a dict, or a callable returning one, called only when a broker must be started)
+    holds ``bitrate``, ``data_bitrate`` and ``bit_timing`` for a broker this call starts. Returns the blocking socket, the broker's reply and bytes that followed the reply.
     Raises ``FileNotFoundError``/``ConnectionRefusedError`` (no broker and ``start`` is None),
     :class:`BusError` (the broker refused the hello or could not start) or ``OSError``.
     """
@@ -243,6 +243,8 @@ def _start_and_connect(p: BusPaths, start: dict, deadline: float) -> socket.sock
             return _connect_once(p.sock, 1.0)
         except (FileNotFoundError, ConnectionRefusedError):
             pass
+        if callable(start):
+            start = start()
         proc = spawn_broker(p, bitrate=start["bitrate"], data_bitrate=start["data_bitrate"],
                             bit_timing=start["bit_timing"], locked=True, extra=start.get("extra"))
         while True:

@@ -226,7 +226,7 @@ class RigBus(can.BusABC):
         return params
 
     def _open(self):
-        return control.connect(self._paths, self._hello(), start=self._start_params(), timeout=self._connect_timeout)
+        return control.connect(self._paths, self._hello(), start=self._start_params, timeout=self._connect_timeout)
 
     def _install(self, sock: socket.socket, welcome: dict, rest: bytes) -> None:
         sock.setblocking(False)
@@ -294,6 +294,7 @@ class RigBus(can.BusABC):
 
     def _reconnect(self) -> None:
         i = 0
+        last = ""
         while not self._closing:
             time.sleep(RECONNECT_BACKOFF_S[min(i, len(RECONNECT_BACKOFF_S) - 1)])
             i += 1
@@ -302,7 +303,10 @@ class RigBus(can.BusABC):
             try:
                 sock, welcome, rest = self._open()
             except (BusError, OSError) as exc:
-                log.debug("%s: reconnect failed: %s", self.channel_info, exc)
+                text = str(exc)
+                if text != last:
+                    log.warning("%s: reconnect failed: %s", self.channel_info, text)
+                    last = text
                 continue
             with self._tx_lock, self._rx_lock, self._state_lock:
                 if self._closing:
@@ -602,6 +606,9 @@ class RigBus(can.BusABC):
                 except OSError:
                     pass
             self._sock = None
+        t = getattr(self, "_monitor_thread", None)
+        if t is not None and t is not threading.current_thread():
+            t.join(2.0)
         super().shutdown()
 
     @staticmethod
