@@ -40,7 +40,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from functools import lru_cache
+from typing import Any, Sequence
+
+import numpy as np
 
 from nodes.calibration import HarnessCalibration
 from rig.config import NON_NEGATIVE, POSITIVE, num
@@ -213,6 +216,16 @@ class ChannelCheck:
                 "confirmed": self.confirmed}
 
 
+@lru_cache(maxsize=4)
+def _tc_table(tc) -> tuple[float, ...]:
+    """The thermocouple calibration evaluated at every count, K.
+
+    The type K inverse is a Newton solve (about 80 us a call): the shared calibration is
+    evaluated once per count here, not at every sample.
+    """
+    return tuple(float(v) for v in tc.to_eng(np.arange(tc.adc.rail + 1)))
+
+
 class _Frame:
     """Freshness of one harness message: its last COUNTER and receive time."""
 
@@ -283,11 +296,7 @@ class DaqNode(Node):
             self._hi_rail = self.cal.p_hi.adc.rail
             self._lo_rail = self.cal.p_lo.adc.rail
             self._tc_rail = self.cal.tc.adc.rail
-            # The type K inverse is a Newton solve (~80 us a call): evaluate the shared
-            # calibration once for every count instead of at every sample.
-            import numpy as np
-
-            self._tc_table = [float(v) for v in self.cal.tc.to_eng(np.arange(self._tc_rail + 1))]
+            self._tc_table = _tc_table(self.cal.tc)
         self.seq = 0
         self.steps = 0
 
