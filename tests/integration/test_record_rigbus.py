@@ -88,7 +88,17 @@ def test_record_sigkill_leaves_a_readable_blf(tmp_path):
         wait_clients("dcs", 1)
         wait_clients("harness", 1)
         sent = send_burst(2000)
-        time.sleep(1.0)  # several flush intervals
+
+        def on_disk() -> int:
+            try:
+                return len([m for m in can.BLFReader(str(out)) if 0x300 <= m.arbitration_id < 0x310])
+            except Exception:  # a container being written right now
+                return -1
+
+        deadline = time.monotonic() + 30
+        while on_disk() < len(sent):  # the recorder's periodic flushes put them on disk
+            assert time.monotonic() < deadline, f"only {on_disk()} of {len(sent)} frames flushed"
+            time.sleep(0.1)
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait(20)
