@@ -24,6 +24,10 @@ from nodes.core import _small as sm
 from nodes.core.design import SmcDesign, allocation_matrix, b_star
 from rig.errors import DesignError
 
+#: eta0 is clipped to this fraction of the eq. 27 bound, so that the gain of eq. 25 stays finite
+#: (at the paper's operating point, F-hat = diag(1, 0.5, 1) and eta0 = 0.25, the ratio is 0.78).
+ETA0_CLIP = 0.8
+
 
 # --------------------------------------------------------------------------- allocation
 class Allocation:
@@ -132,13 +136,13 @@ class Law:
 
     # the robust gain of eqs. 25 and 37
     def robust_gain(self, norm_M: float) -> float:
-        """``eta0 ||B|| / (1 - eta0 ||B|| ||M||)``; eta0 is clipped to 90 % of the eq. 27 bound
+        """``eta0 ||B|| / (1 - eta0 ||B|| ||M||)``; eta0 is clipped to ETA0_CLIP (80 %) of the eq. 27 bound
         when it exceeds it (flagged in ``eta0_clipped``), so the gain stays finite."""
         eta = self.eta0
         bound = 1.0 / (self.norm_B * norm_M)
-        self.eta0_clipped = eta >= 0.9 * bound and eta > 0
+        self.eta0_clipped = eta >= ETA0_CLIP * bound and eta > 0
         if self.eta0_clipped:
-            eta = 0.9 * bound
+            eta = ETA0_CLIP * bound
         return eta * self.norm_B / (1.0 - eta * self.norm_B * norm_M)
 
     def switching(self, x) -> list[float]:

@@ -15,11 +15,14 @@ knows what Wf and A125 were told to do).
 Discretisation (ERRATA 8: the boundary-layer gain rho ||B2|| P2 / delta is about 5.8e3 1/s, too
 stiff for an explicit step at the core's rate):
 
-- ``z1`` uses the exact zero-order-hold discretisation of its linear dynamics;
+- ``z1`` uses the exact discretisation of its linear dynamics, with the commands held over the
+  step and the measurement moving linearly from its previous to its new value;
 - ``e_y`` uses a backward-Euler step, solved exactly (a quadratic for p = 1, a converging
-  fixed point on the scalar gain for p > 1). Backward Euler is L-stable, so the stiff mode is
-  damped at any step, and it keeps the continuous equilibrium exactly, which is what the
-  reconstruction reads.
+  fixed point on the scalar gain for p > 1), with the known terms at their step averages
+  (trapezoid). Backward Euler is L-stable, so the stiff mode is damped at any step, and it keeps
+  the continuous equilibrium exactly. With the averages, the injection it returns is the step
+  average of w to second order, which is what eq. 13 reads; the reconstruction error is then
+  set by delta, not by the step (about 2e-4 on the fig. 4 profile at 1 or 2 ms).
 
 Reconstruction (eq. 15 with the sign of ERRATA 3, diagonal form of ERRATA 4): in the sliding
 mode ``w_eq = -B2 F_loss u_f``, so for each observed actuator i
@@ -27,8 +30,9 @@ mode ``w_eq = -B2 F_loss u_f``, so for each observed actuator i
 .. math:: f_i = 1 - F_{loss,i}, \\quad
           F_{loss,i} = -\\frac{[(B_2^T B_2)^{-1} B_2^T w_\\delta]_i}{u_{f,i}}
 
-valid only while ``|u_f,i| >= excitation_min`` and the observer slides (``||P2 e_y|| < delta``,
-i.e. ``||w|| < rho ||B2|| / 2``). Otherwise the estimate is held and flagged.
+valid only while ``|u_f,i| >= excitation_min`` and the observer slides: ``||P2 e_y|| <
+SLIDING_MARGIN * delta``, i.e. ``||w|| < 0.9 rho ||B2||`` (eq. 8 holds with a margin; beyond
+it w saturates and no longer equals w_eq). Otherwise the estimate is held and flagged.
 """
 
 from __future__ import annotations
@@ -41,6 +45,9 @@ import scipy.linalg as sla
 
 from nodes.core import _small as sm
 from nodes.core.design import ObserverDesign
+
+#: The observer counts as sliding while ||P2 e_y|| < SLIDING_MARGIN * delta (||w|| < 0.9 rho ||B2||).
+SLIDING_MARGIN = 9.0
 
 
 class SlidingModeObserver:
@@ -82,7 +89,7 @@ class SlidingModeObserver:
         self.m_k = Bk.shape[1]
         Bk_t = cf.T @ Bk
         self._A11 = cf.A11
-        self._Gamma_in = np.hstack([cf.A12, cf.B1, Bk_t[:q]])  # inputs of z1: [y, u_f, u_k]
+        self._Gamma_in = np.hstack([cf.A12, cf.B1, Bk_t[:q]])  # inputs of z1: [y | u_f | u_k]
         self._A21 = sm.mat(cf.A21)
         self._A22 = sm.mat(cf.A22)
         self._B2 = sm.mat(cf.B2)
@@ -109,6 +116,7 @@ class SlidingModeObserver:
         z = sm.mv(self._T, [float(v) for v in x0])
         self.z1 = z[: self.q]
         self.z2 = z[self.q :]
+        self._y_prev = list(self.z2)  # the output at the start (y = z2)
         self.e_y = [0.0] * self.p
         self.w = [0.0] * self.p
         self.f_hat = list(self._f_prior if f is None else [float(v) for v in f])
@@ -125,18 +133,26 @@ class SlidingModeObserver:
 
     # ------------------------------------------------------------------ discretisation
     def _discretise(self, h: float):
+        """Exact discretisation of z1' = A11 z1 + A12 y + B1 u_f + Bk1 u_k over h, with y
+        moving linearly over the step (first-order hold) and the commands held:
+        z1+ = Phi z1 + G0 y_start + G1 (y_end - y_start) / h + Gf u_f + Gk u_k."""
         d = self._disc.get(h)
         if d is None:
-            q, k = self.q, self._Gamma_in.shape[1]
-            big = np.zeros((q + k, q + k))
-            big[:q, :q] = self._A11 * h
-            big[:q, q:] = self._Gamma_in * h
-            E = sla.expm(big)
-            Phi, Gam = E[:q, :q], E[:q, q:]
-            p, mf = self.p, self.m_f
-            a22s = self._A22s
-            d = (sm.mat(Phi), sm.mat(Gam[:, :p]), sm.mat(Gam[:, p : p + mf]), sm.mat(Gam[:, p + mf :]) if self.m_k else (),
-                 np.eye(p) - h * a22s)
+            q, p, mf = self.q, self.p, self.m_f
+            k = self._Gamma_in.shape[1]  # columns [y | u_f | u_k]
+            size = q + k + p
+            big = np.zeros((size, size))
+            big[:q, :q] = self._A11
+            big[:q, q : q + k] = self._Gamma_in
+            big[q : q + p, q + k :] = np.eye(p)  # y' = slope, held
+            E = sla.expm(big * h)
+            Phi = E[:q, :q]
+            G0 = E[:q, q : q + p]
+            Gf = E[:q, q + p : q + p + mf]
+            Gk = E[:q, q + p + mf : q + k]
+            G1 = E[:q, q + k :] / h  # multiplies (y_end - y_start)
+            d = (sm.mat(Phi), sm.mat(G0), sm.mat(G1), sm.mat(Gf), sm.mat(Gk) if self.m_k else (),
+                 np.eye(p) - h * self._A22s)
             if len(self._disc) > 16:
                 self._disc.clear()
                 self._scalars.clear()
@@ -183,61 +199,68 @@ class SlidingModeObserver:
             npe = self._advance_scalar(nsub, h, y, u_f, u_k)
         else:
             npe = self._advance(nsub, h, y, u_f, u_k)
-        self.sliding = npe < self._delta
+        self.sliding = npe < SLIDING_MARGIN * self._delta
         self._reconstruct(dt, u_f)
 
     def _advance(self, nsub: int, h: float, y, u_f, u_k) -> float:
         """General dimensions: exact z1, backward-Euler e_y; sets z, e_y and the mean w."""
-        Phi, Gy, Gf, Gk, I_hA = self._discretise(h)
+        Phi, G0, G1, Gf, Gk, I_hA = self._discretise(h)
         c, delta, P2 = self._c, self._delta, self._P2
-        drive2 = sm.add(sm.mv(self._A22, y), sm.mv(self._B2, u_f))
+        drive_u = sm.mv(self._B2, u_f)
+        in_u = sm.mv(Gf, u_f)
         if self.m_k:
-            drive2 = sm.add(drive2, sm.mv(self._Bk2, u_k))
-            in1 = sm.add3(sm.mv(Gy, y), sm.mv(Gf, u_f), sm.mv(Gk, u_k))
-        else:
-            in1 = sm.add(sm.mv(Gy, y), sm.mv(Gf, u_f))
+            drive_u = sm.add(drive_u, sm.mv(self._Bk2, u_k))
+            in_u = sm.add(in_u, sm.mv(Gk, u_k))
+        y0 = self._y_prev
+        dy = [(b - a) / nsub for a, b in zip(y0, y)]
         z1, z2 = self.z1, self.z2
         w_sum = [0.0] * self.p
-        for _ in range(nsub):
-            z1n = sm.add(sm.mv(Phi, z1), in1)
+        for j in range(nsub):
+            ya = [a + j * s_ for a, s_ in zip(y0, dy)]
+            yb = y if j == nsub - 1 else [a + s_ for a, s_ in zip(ya, dy)]
+            z1n = sm.add3(sm.mv(Phi, z1), sm.add(sm.mv(G0, ya), sm.mv(G1, dy)), in_u)
             z1m = [0.5 * (a + b) for a, b in zip(z1, z1n)]
-            d = sm.add(sm.mv(self._A21, z1m), drive2)
-            qv = [zz - yy + h * dd for zz, yy, dd in zip(z2, y, d)]
+            ym = [0.5 * (a + b) for a, b in zip(ya, yb)]
+            d = sm.add3(sm.mv(self._A21, z1m), sm.mv(self._A22, ym), drive_u)
+            qv = [zz - yy + h * dd for zz, yy, dd in zip(z2, yb, d)]
             e = self._implicit(h, qv, I_hA)
-            z2 = [yy + ee for yy, ee in zip(y, e)]
+            z2 = [yy + ee for yy, ee in zip(yb, e)]
             z1 = z1n
             pe = sm.mv(P2, e)
             npe = sm.norm(pe)
             k = -c / (npe + delta)
             w_sum = [ws + k * v for ws, v in zip(w_sum, pe)]  # w_delta of eq. 14
         self.z1, self.z2 = z1, z2
+        self._y_prev = list(y)
         self.e_y = e
-        # the equivalent injection is the average of w over the call: with substeps and a
-        # measurement held over the call, the last substep's w alone would miss y's motion
+        # the equivalent injection is the average of w over the call
         self.w = w_sum if nsub == 1 else [ws / nsub for ws in w_sum]
         return npe
 
     def _advance_scalar(self, nsub: int, h: float, y, u_f, u_k) -> float:
         """The same for n - p = p = 1 (the paper's A8 observer), on plain floats."""
-        Phi, Gy, Gf, Gk, I_hA = self._discretise(h)
+        Phi, G0, G1, Gf, Gk, I_hA = self._discretise(h)
         sc = self._scalars.get(h)
         if sc is None:
-            sc = self._scalars[h] = (Phi[0][0], Gy[0][0], float(I_hA[0, 0]))
-        phi, gy, alpha = sc
-        y0 = y[0]
-        in1 = gy * y0 + sum(map(mul, Gf[0], u_f))
-        drive = self._A22[0][0] * y0 + sum(map(mul, self._B2[0], u_f))
+            sc = self._scalars[h] = (Phi[0][0], G0[0][0], G1[0][0], float(I_hA[0, 0]))
+        phi, g0, g1, alpha = sc
+        y1 = y[0]
+        ya = self._y_prev[0]
+        dy = (y1 - ya) / nsub
+        in_u = sum(map(mul, Gf[0], u_f))
+        drive = sum(map(mul, self._B2[0], u_f))
         if self.m_k:
-            in1 += sum(map(mul, Gk[0], u_k))
+            in_u += sum(map(mul, Gk[0], u_k))
             drive += sum(map(mul, self._Bk2[0], u_k))
-        a21 = self._A21[0][0]
+        a21, a22 = self._A21[0][0], self._A22[0][0]
         c, delta, P2 = self._c, self._delta, self._P2[0][0]
         beta = h * c * P2
         z1, z2 = self.z1[0], self.z2[0]
         w_sum = 0.0
-        for _ in range(nsub):
-            z1n = phi * z1 + in1
-            qv = z2 - y0 + h * (a21 * 0.5 * (z1 + z1n) + drive)
+        for j in range(nsub):
+            yb = y1 if j == nsub - 1 else ya + dy
+            z1n = phi * z1 + g0 * ya + g1 * dy + in_u
+            qv = z2 - yb + h * (a21 * 0.5 * (z1 + z1n) + a22 * 0.5 * (ya + yb) + drive)
             # backward Euler: alpha e + beta e / (P2 |e| + delta) = q, solved for |e| (see _implicit)
             Q = abs(qv)
             if Q == 0.0:
@@ -247,11 +270,13 @@ class SlidingModeObserver:
                 disc = math.sqrt(b * b + 4.0 * alpha * P2 * Q * delta)
                 E = 2.0 * Q * delta / (b + disc) if b >= 0.0 else (disc - b) / (2.0 * alpha * P2)
                 e = E if qv > 0.0 else -E
-            z2 = y0 + e
+            z2 = yb + e
             z1 = z1n
+            ya = yb
             pe = P2 * e
             w_sum -= c * pe / (abs(pe) + delta)
         self.z1, self.z2 = [z1], [z2]
+        self._y_prev = [y1]
         self.e_y = [e]
         self.w = [w_sum if nsub == 1 else w_sum / nsub]
         return abs(pe)

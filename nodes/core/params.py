@@ -121,8 +121,10 @@ class ControllerParams:
     phi: list[list[float]] = num([[5.0, 0.0], [0.0, 5.0]])
     #: eta0 of eq. 25, the assumed bound on ||F-tilde||.
     eta0: float = num(0.25, **NON_NEGATIVE)
-    #: Boundary layer of the SMC switching term s / (||s|| + epsilon) (ERRATA 9).
-    epsilon: float = num(0.01, **POSITIVE)
+    #: Boundary layer of the SMC switching term s / (||s|| + epsilon) (ERRATA 9). ERRATA's 0.01
+    #: suits a 1 ms loop with fresh measurements; with the rig's sensor data at 100 Hz, held
+    #: over five 2 ms periods, 0.01 lets the switching term limit-cycle, 0.02 does not.
+    epsilon: float = num(0.02, **POSITIVE)
     #: Adaptation gain gamma of eq. 40 (diagonal, projected update).
     gamma: float = num(50.0, **POSITIVE)
     #: Time constant (s) with which the bumpless-transfer offset of a start, law switch or

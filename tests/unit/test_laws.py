@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from nodes.core.controller import Controller
 from nodes.core.design import smc_design
-from nodes.core.laws import Allocation, AsmcLaw, CaLaw, LqrLaw, SmcLaw
+from nodes.core.laws import ETA0_CLIP, Allocation, AsmcLaw, CaLaw, LqrLaw, SmcLaw
 from nodes.core.params import ControllerParams
 from nodes.core.sim import discretise, run_case
 from rig.errors import DesignError, RigError, UsageError
@@ -75,7 +75,7 @@ def test_smc_implements_eqs_22_to_25(x_r, x, r, fhat, name):
     Ax = -As @ S1
     u_l = M @ (-(As + PHI) @ s - Ax @ x_r - S1 @ r)
     nB, nM = np.linalg.norm(B45, 2), np.linalg.norm(M, 2)
-    if eta0 < 0.9 / (nB * nM):
+    if eta0 < ETA0_CLIP / (nB * nM):
         rho2 = eta0 * nB / (1 - eta0 * nB * nM) * np.linalg.norm(u_l)
         assert np.allclose(u, u_l - rho2 * M @ s / (np.linalg.norm(s) + eps), atol=1e-12)
         assert not law.eta0_clipped
@@ -93,7 +93,7 @@ def test_theorem2_reaching_condition_with_bounded_residual(x_r, x, r, fhat, ft):
     """Eq. 26: for ||F-tilde|| <= eta0 < eq. 27 bound, s^T s' <= -s^T Phi s (pure switching)."""
     alloc = Allocation("eq34", B45, [1, 1, 1], fhat)
     bound = 1 / (np.linalg.norm(B45, 2) * alloc.norm_M)
-    eta0 = 0.8 * bound
+    eta0 = 0.7 * bound
     law = SmcLaw(SMC, eta0=eta0, epsilon=1e-12)
     law.x_r = list(x_r)
     u = np.array(law.command(x, r, alloc))

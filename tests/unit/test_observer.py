@@ -151,3 +151,20 @@ def test_observer_params_shape_is_checked_at_load():
 
     with pytest.raises(Exception, match="a22s: expected a 1 x 1 matrix"):
         ObserverParams(a22s=[[-1.0, 0.0], [0.0, -1.0]])._check(Where("rig.toml", "controller.observer"))
+
+
+def test_general_path_equals_the_scalar_fast_path():
+    a, b = a8_observer(filter_tau_s=0.02), a8_observer(filter_tau_s=0.02)
+    b._advance_scalar = lambda nsub, h, y, u_f, u_k: b._advance(nsub, h, y, u_f, u_k)  # force the general code
+    Ad, Bd = discretise(A45, B45, 0.002)
+    x = np.zeros(2)
+    a.reset([0.01, 0.0])
+    b.reset([0.01, 0.0])
+    for k in range(1500):
+        u = np.array([0.05 * math.sin(k / 50), 0.1 + 0.05 * math.cos(k / 70), -0.03])
+        x = Ad @ x + Bd @ (np.array([1.0, 0.6 if k > 500 else 1.0, 1.0]) * u)
+        for obs in (a, b):
+            obs.step(0.002, [x[1]], [u[1]], [u[0], u[2]])
+        assert a.z1 == pytest.approx(b.z1, abs=1e-13) and a.z2 == pytest.approx(b.z2, abs=1e-13)
+        assert a.w == pytest.approx(b.w, abs=1e-10) and a.f_hat == pytest.approx(b.f_hat, abs=1e-10)
+    assert a.f_hat[0] == pytest.approx(0.6, abs=1e-3)  # a moving command is reconstructed too

@@ -155,3 +155,27 @@ def test_rig_design_refuses_a_bad_model(tmp_path, capsys, project_root):
     assert main(["design", "--config", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: observer design: condition rank(CB) = m fails")
+
+
+@pytest.mark.parametrize("allocation", ["eq34", "min_effort"])
+def test_fig13_cases_settle_with_measurements_held_at_100_hz(allocation):
+    """The core runs at 500 Hz but the sensors arrive at 100 Hz: held data must not make the
+    switching term limit-cycle (ERRATA 9's boundary layer, the eq. 25 gain clip)."""
+    from nodes.core.controller import Controller
+    from nodes.core.sim import discretise
+
+    dt = 0.002
+    Ad, Bd = discretise(A45, B45, dt)
+    for f, fhat in (([1, 1, 1], [1, 1, 1]), ([1, 0, 1], [1, 0.4, 1]), ([1, 0.5, 1], [1, 0.35, 1])):
+        ctrl = Controller.from_params(dataclasses.replace(ControllerParams(), allocation=allocation, fhat=fhat))
+        ctrl.reset([0.0, 0.0])
+        x, y = np.zeros(2), [0.0, 0.0]
+        us = []
+        for k in range(int(8.0 / dt)):
+            if k % 5 == 0:
+                y = x.tolist()
+            u = ctrl.update(dt, y, [0.0, 0.1] if k * dt >= 1.0 else [0.0, 0.0])
+            us.append(u)
+            x = Ad @ x + Bd @ (np.array(f) * np.array(u))
+        assert np.max(np.abs(x - R)) < 1e-3, (f, fhat)
+        assert np.ptp(np.array(us[-500:]), axis=0).max() < 1e-2, (f, fhat)  # no limit cycle
