@@ -136,7 +136,9 @@ def canonical_form(A, B, C) -> CanonicalForm:
     half-plane). Construction: ``T_c = [N_c^T; C]`` with N_c an orthonormal basis of ker C
     (T_c = I when C is already [0 I_p]), then ``T = [[I, -B_c1 B_c2^+], [0, I]] T_c``, which
     zeroes the first block of T B and keeps ``C T^-1 = [0 I_p]``. For ``p > m`` the left inverse
-    is the pseudo-inverse and A11 also holds p - m modes this choice does not assign.
+    is not unique (``B_c1 B_c2^+`` plus any ``K N^T`` with ``N^T B_c2 = 0``); when the
+    pseudo-inverse leaves A11 unstable, K is chosen by a dual LQR (Q = R = I) to stabilise
+    ``A11 = Abar + K N^T A_c21``, which succeeds exactly when the invariant zeros are stable.
 
     Parameters
     ----------
@@ -185,6 +187,20 @@ def canonical_form(A, B, C) -> CanonicalForm:
     Bc = Tc @ B
     Bc1, Bc2 = Bc[:q], Bc[q:]
     L = -Bc1 @ np.linalg.pinv(Bc2)
+    if p > m:
+        # L is unique only up to K N^T, N^T Bc2 = 0; choose K so that A11 = Abar + K Cbar is
+        # stable (dual LQR, Q = R = I), which works whenever the invariant zeros are stable
+        Ac = Tc @ A @ np.linalg.inv(Tc)
+        N = sla.null_space(Bc2.T)  # p x (p - m)
+        Abar = Ac[:q, :q] + L @ Ac[q:, :q]
+        Cbar = N.T @ Ac[q:, :q]
+        if not is_hurwitz(Abar):
+            try:
+                P = sla.solve_continuous_are(Abar.T, Cbar.T, np.eye(q), np.eye(N.shape[1]))
+            except (np.linalg.LinAlgError, ValueError):
+                P = None
+            if P is not None:
+                L = L - (Cbar @ P).T @ N.T
     T2 = np.block([[np.eye(q), L], [np.zeros((p, q)), np.eye(p)]])
     T = T2 @ Tc
     T_inv = np.linalg.inv(T)
