@@ -261,10 +261,10 @@ def scenario_config(sc: Scenario, cfg_path: str | os.PathLike | None, out_dir: P
     cfg = load_config(cfg_path)
     if not sc.scenario.overrides:
         return cfg
-    from rig.processes import _absolutise, dump_toml
+    from rig.processes import absolutise_paths, dump_toml
 
     raw = tomllib.loads(Path(cfg.path).read_text(encoding="utf-8"))
-    raw = _absolutise(raw, Path(cfg.path).resolve().parent)
+    raw = absolutise_paths(raw, Path(cfg.path).resolve().parent)
     raw = apply_overrides(raw, sc.scenario.overrides, str(sc.path))
     out_dir.mkdir(parents=True, exist_ok=True)
     gen = out_dir / "rig.toml"
