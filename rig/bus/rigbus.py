@@ -62,6 +62,9 @@ _FRAME, _CTRL, _SKIP = wire.FRAME, wire.CTRL, wire.SKIP
 EXT, RTR, ERR, FD, BRS, ESI = wire.EXT, wire.RTR, wire.ERR, wire.FD, wire.BRS, wire.ESI
 RECV_BYTES = 256 * 1024
 RCVBUF_BYTES = 1 << 20
+#: Send buffer: with the broker's 64-frame FIFO this bounds how far a sender can run ahead of
+#: an emulated bus (about 230 frames), like a controller's transmit queue; beyond, send() waits.
+SNDBUF_BYTES = 64 * 1024
 RECONNECT_BACKOFF_S = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 #: A send drains the receive socket at most this often (seconds), so a sender never blocks the bus.
 DRAIN_PERIOD_S = 0.005
@@ -230,10 +233,11 @@ class RigBus(can.BusABC):
 
     def _install(self, sock: socket.socket, welcome: dict, rest: bytes) -> None:
         sock.setblocking(False)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-        except OSError:
-            pass
+        for opt, size in ((socket.SO_RCVBUF, RCVBUF_BYTES), (socket.SO_SNDBUF, SNDBUF_BYTES)):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            except OSError:
+                pass
         # later connections (after a restart) must meet the same bus
         for k in ("bitrate", "data_bitrate", "bit_timing"):
             if self._asked[k] is None:
@@ -533,7 +537,7 @@ class RigBus(can.BusABC):
             if deadline is not None and n == 0:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise CanOperationError(f"{self.channel_info}: send timed out after {timeout} s (the bus is held back)")
+                    raise CanOperationError(f"{self.channel_info}: send timed out after {timeout} s: the transmit queue is full (bus busy or held back)")
                 wait = min(wait, left)
             try:
                 r, w, _ = select.select([sock], [sock], [], wait)
