@@ -276,12 +276,12 @@ def _is_aot(v: Any) -> bool:
     return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
 
 
-def _absolutise(value: Any, base: Path) -> Any:
+def absolutise_paths(value: Any, base: Path) -> Any:
     """Relative file names in a config table -> absolute (those that name an existing file)."""
     if isinstance(value, dict):
-        return {k: _absolutise(v, base) for k, v in value.items()}
+        return {k: absolutise_paths(v, base) for k, v in value.items()}
     if isinstance(value, list):
-        return [_absolutise(v, base) for v in value]
+        return [absolutise_paths(v, base) for v in value]
     if isinstance(value, str) and value and not os.path.isabs(value) and ("/" in value or "." in value):
         p = base / value
         try:
@@ -306,7 +306,7 @@ def write_effective_config(cfg: RigConfig, run_dir: Path, *, bus_backend_overrid
         hint = f' (did you mean "{close[0]}"?)' if close else ""
         raise UsageError(f"rig up --bus: expected one of {', '.join(BACKENDS)}, got {bus_backend_override!r}{hint}")
     raw = tomllib.loads(Path(cfg.path).read_text(encoding="utf-8"))
-    raw = _absolutise(raw, Path(cfg.path).resolve().parent)
+    raw = absolutise_paths(raw, Path(cfg.path).resolve().parent)
     for b in raw.get("bus", {}).values():
         b["backend"] = bus_backend_override
     text = (

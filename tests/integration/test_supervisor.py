@@ -35,6 +35,24 @@ def rig(*args: str, timeout: float = 150.0) -> subprocess.CompletedProcess:
                           env=env(), timeout=timeout)
 
 
+def force_down(name: str | None = None) -> subprocess.CompletedProcess:
+    """``rig down``; if the CLI itself fails, stop the supervisor directly (SIGTERM), so that a
+    broken command elsewhere cannot leave this test's processes running."""
+    r = rig("down", *(["--name", name] if name else []))
+    if r.returncode not in (0, 2) or "Traceback" in r.stderr:
+        from rig import paths
+        from rig.supervisor import supervisor_pid
+
+        d = paths.run_dir(name, create=False)
+        pid = supervisor_pid(d)
+        if pid and pid > 0:
+            os.kill(pid, signal.SIGTERM)
+            deadline = time.monotonic() + 30
+            while supervisor_pid(d) is not None and time.monotonic() < deadline:
+                time.sleep(0.1)
+    return r
+
+
 def status(*args: str) -> dict:
     r = rig("status", "--json", *args)
     assert r.returncode == 0, r.stderr
@@ -83,7 +101,7 @@ def up(toy_config):
     try:
         yield r
     finally:
-        rig("down")
+        force_down()
 
 
 def test_up_status_logs_down(up, toy_config):
@@ -215,8 +233,8 @@ def test_two_rigs_side_by_side_and_up_twice_is_refused(tmp_path, toy_config):
         assert rig("down", "--name", a).returncode == 0
         assert status("--name", b)["phase"] == "up"
     finally:
-        rig("down", "--name", a)
-        rig("down", "--name", b)
+        force_down(a)
+        force_down(b)
 
 
 def test_up_names_the_node_that_failed_and_tears_down(tmp_path):
