@@ -159,6 +159,11 @@ class RigBus(can.BusABC):
         self._err = not ignore_rx_error_frames
         self._receive = bool(receive)
         self._name = client_name or os.path.basename(sys.argv[0] or "python") or "python"
+        for key, v in (("bitrate", bitrate), ("data_bitrate", data_bitrate)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
+                raise can.CanInitializationError(f"rigbus {channel}: {key}: expected a positive integer (bit/s), got {v!r}")
+        if bit_timing is not None and not isinstance(bit_timing, bool):
+            raise can.CanInitializationError(f"rigbus {channel}: bit_timing: expected true or false, got {bit_timing!r}")
         self._asked = {"bitrate": bitrate, "data_bitrate": data_bitrate, "bit_timing": bit_timing}
         self._rx_max = int(rx_queue_bytes)
         self._connect_timeout = float(connect_timeout_s)
@@ -192,6 +197,8 @@ class RigBus(can.BusABC):
             sock, welcome, rest = self._open()
         except BusError as exc:
             raise can.CanInitializationError(str(exc)) from None
+        except OSError as exc:
+            raise can.CanInitializationError(f"{self.channel_info}: cannot reach or start the broker: {exc}") from None
         self._install(sock, welcome, rest)
         self._hello_filters = self._wire_filters
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)

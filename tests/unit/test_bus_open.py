@@ -136,3 +136,21 @@ def test_interface_exists():
 def test_bad_config_type():
     with pytest.raises(BusError, match="expected a RigConfig or a BusConfig"):
         open_bus("dcs", {"backend": "virtual"})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kw, text", [
+    ({"bitrate": 0}, "bitrate: expected a positive integer"),
+    ({"bitrate": "fast"}, "bitrate: expected a positive integer"),
+    ({"data_bitrate": -1}, "data_bitrate: expected a positive integer"),
+    ({"bit_timing": "yes"}, "bit_timing: expected true or false"),
+])
+def test_rigbus_arguments_are_checked_before_any_broker_starts(kw, text, no_leaks):
+    with pytest.raises(can.CanInitializationError, match=text):
+        can.Bus(interface="rigbus", channel="unit/dcs", **kw)
+    assert not list(no_leaks.rglob("bus-*"))
+
+
+def test_rigbus_bad_filters_are_refused(no_leaks):
+    with pytest.raises(ValueError, match="bad filter"):
+        can.Bus(interface="rigbus", channel="unit/dcs", can_filters=[{"can_mask": 1}])
+    assert not list(no_leaks.rglob("bus-*"))
