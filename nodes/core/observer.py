@@ -153,9 +153,8 @@ class SlidingModeObserver:
             G1 = E[:q, q + k :] / h  # multiplies (y_end - y_start)
             d = (sm.mat(Phi), sm.mat(G0), sm.mat(G1), sm.mat(Gf), sm.mat(Gk) if self.m_k else (),
                  np.eye(p) - h * self._A22s)
-            if len(self._disc) > 16:
+            if len(self._disc) > 64:
                 self._disc.clear()
-                self._scalars.clear()
             self._disc[h] = d
         return d
 
@@ -239,18 +238,30 @@ class SlidingModeObserver:
 
     def _advance_scalar(self, nsub: int, h: float, y, u_f, u_k) -> float:
         """The same for n - p = p = 1 (the paper's A8 observer), on plain floats."""
-        Phi, G0, G1, Gf, Gk, I_hA = self._discretise(h)
         sc = self._scalars.get(h)
         if sc is None:
-            sc = self._scalars[h] = (Phi[0][0], G0[0][0], G1[0][0], float(I_hA[0, 0]))
-        phi, g0, g1, alpha = sc
+            # closed form of _discretise for a scalar A11 = a: no expm, so a jittery dt is cheap
+            a = float(self._A11[0, 0])
+            ah = a * h
+            em1 = math.expm1(ah)
+            g_zoh = em1 / a  # int_0^h e^{a (h - t)} dt
+            g_foh = (em1 - ah) / (a * a * h)  # int_0^h e^{a (h - t)} t / h dt
+            row = self._Gamma_in[0]
+            p, mf = self.p, self.m_f
+            sc = (1.0 + em1, g_zoh * float(row[0]), g_foh * float(row[0]),
+                  [g_zoh * float(v) for v in row[p : p + mf]], [g_zoh * float(v) for v in row[p + mf :]],
+                  1.0 - h * float(self._A22s[0, 0]))
+            if len(self._scalars) > 64:
+                self._scalars.clear()
+            self._scalars[h] = sc
+        phi, g0, g1, gf, gk, alpha = sc
         y1 = y[0]
         ya = self._y_prev[0]
         dy = (y1 - ya) / nsub
-        in_u = sum(map(mul, Gf[0], u_f))
+        in_u = sum(map(mul, gf, u_f))
         drive = sum(map(mul, self._B2[0], u_f))
         if self.m_k:
-            in_u += sum(map(mul, Gk[0], u_k))
+            in_u += sum(map(mul, gk, u_k))
             drive += sum(map(mul, self._Bk2[0], u_k))
         a21, a22 = self._A21[0][0], self._A22[0][0]
         c, delta, P2 = self._c, self._delta, self._P2[0][0]

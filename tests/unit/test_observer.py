@@ -168,3 +168,21 @@ def test_general_path_equals_the_scalar_fast_path():
         assert a.z1 == pytest.approx(b.z1, abs=1e-13) and a.z2 == pytest.approx(b.z2, abs=1e-13)
         assert a.w == pytest.approx(b.w, abs=1e-10) and a.f_hat == pytest.approx(b.f_hat, abs=1e-10)
     assert a.f_hat[0] == pytest.approx(0.6, abs=1e-3)  # a moving command is reconstructed too
+
+
+def test_jittery_period_is_handled():
+    """A real-time core passes the measured period; the observer must follow it."""
+    obs = a8_observer()
+    rng = np.random.default_rng(5)
+    x = np.zeros(2)
+    obs.reset(x)
+    u = np.array([0.02, 0.1, -0.05])
+    periods = rng.uniform(0.0015, 0.0025, size=7)
+    plants = {float(dt): discretise(A45, B45, float(dt)) for dt in periods}
+    for _ in range(1500):
+        dt = float(rng.choice(periods))
+        Ad, Bd = plants[dt]
+        x = Ad @ x + Bd @ (np.array([1.0, 0.4, 1.0]) * u)
+        obs.step(dt, [x[1]], [u[1]], [u[0], u[2]])
+    assert obs.sliding and obs.f_hat[0] == pytest.approx(0.4, abs=1e-3)
+    assert len(obs._scalars) == 7
