@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import errno
+import difflib
 import fcntl
 import json
 import logging
@@ -65,6 +65,7 @@ from rig.processes import (
     ManagedProcess,
     NodeProcess,
     bus_backend,
+    node_processes,
     parse_only,
     rig_processes,
     write_effective_config,
@@ -901,12 +902,8 @@ class Supervisor:
             return self.procs[node]
         if node in self.cfg.nodes and self.ctx is not None:
             # A node of the config that `rig up --only` left out: it can be started on request.
-            from rig.processes import node_processes
-
             spec = next(s for s in node_processes(self.cfg) if s.name == node)
             return self._add(spec)
-        import difflib
-
         close = difflib.get_close_matches(node, list(self.procs), n=1)
         hint = f' (did you mean "{close[0]}"?)' if close else ""
         raise UsageError(f'rig "{self.rig}": no process "{node}"{hint}')

@@ -22,6 +22,7 @@ from rig.supervisor import (
     NotUp,
     locate,
     not_up_message,
+    pid_alive,
     read_json,
     supervisor_pid,
 )
@@ -32,16 +33,6 @@ def add_subparser(sub) -> None:
     p.add_argument("--name", help="rig name (default: $RIG_NAME, else [rig].name, else 'default')")
     p.add_argument("--config", help="configuration file, for its [rig] table (name, run_root)")
     p.set_defaults(func=run_down)
-
-
-def _alive(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            st = f.read()
-    except OSError:
-        return False
-    return b") Z " not in st
 
 
 def _is_ours(pid: int, run_dir: Path) -> bool:
@@ -63,7 +54,7 @@ def _kill_leftovers(run_dir: Path, grace_s: float) -> list[int]:
     """Stop processes named in a stale state file (SIGINT, SIGKILL after grace_s)."""
     state = read_json(run_dir / STATE_FILE) or {}
     pids = [p.get("pid") for p in (state.get("processes") or {}).values()]
-    pids = [p for p in pids if isinstance(p, int) and _alive(p) and _is_ours(p, run_dir)]
+    pids = [p for p in pids if isinstance(p, int) and pid_alive(p) and _is_ours(p, run_dir)]
     for p in pids:
         try:
             os.kill(p, signal.SIGINT)
@@ -71,16 +62,16 @@ def _kill_leftovers(run_dir: Path, grace_s: float) -> list[int]:
         except ProcessLookupError:
             pass
     deadline = time.monotonic() + grace_s
-    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.05)
     for p in pids:
-        if _alive(p):
+        if pid_alive(p):
             try:
                 os.kill(p, signal.SIGKILL)
             except ProcessLookupError:
                 pass
     deadline = time.monotonic() + 5.0
-    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.05)
     return pids
 
@@ -118,22 +109,22 @@ def run_down(args) -> int:
     # The supervisor needs grace_s for the nodes and grace_s for the brokers.
     deadline = time.monotonic() + 2 * grace_s + 10.0
     while time.monotonic() < deadline:
-        if supervisor_pid(run_dir) is None and (pid <= 0 or not _alive(pid)):
+        if supervisor_pid(run_dir) is None and (pid <= 0 or not pid_alive(pid)):
             break
         time.sleep(0.05)
     forced = False
-    if pid > 0 and _alive(pid):
+    if pid > 0 and pid_alive(pid):
         forced = True
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
         end = time.monotonic() + 5.0
-        while _alive(pid) and time.monotonic() < end:
+        while pid_alive(pid) and time.monotonic() < end:
             time.sleep(0.05)
     left = _kill_leftovers(run_dir, grace_s)
     _remove_files(run_dir)
-    still = [p for p in left if _alive(p)]
+    still = [p for p in left if pid_alive(p)]
     if still:
         raise RigError(f'rig "{rig}": processes {", ".join(map(str, still))} survived SIGKILL')
     extra = " (supervisor did not stop in time: killed it)" if forced else ""

@@ -15,7 +15,7 @@ from collections import deque
 from pathlib import Path
 
 from rig.errors import UsageError
-from rig.supervisor import STATE_FILE, SUPERVISOR_LOG, locate, read_json, rig_section
+from rig.supervisor import STATE_FILE, SUPERVISOR_LOG, locate, read_json
 
 
 def add_subparser(sub) -> None:
