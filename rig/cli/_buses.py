@@ -42,7 +42,7 @@ def command(prefix: str):
                 return fn(args)
             except UsageError as exc:
                 text = str(exc)
-                if text.startswith("rig "):  # already names its command
+                if text.startswith(prefix + ":") or text.startswith(prefix + " "):  # already names it
                     raise
                 raise UsageError(f"{prefix}: {text}") from None
         return run
@@ -99,6 +99,42 @@ def resolve(name: str, cfg, rig: str, *, what: str = "bus") -> Target:
     close = difflib.get_close_matches(name_bus, buses, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     raise UsageError(f"no {what} or CAN interface named {name!r}; configured buses: {', '.join(buses)}{hint}")
+
+
+def backend_of(t: Target) -> str:
+    """The backend a target will use (``auto`` resolved)."""
+    if t.kind != "rig":
+        return "socketcan"
+    backend = t.config.backend
+    if backend == "auto":
+        from rig.bus import interface_exists
+
+        backend = "socketcan" if interface_exists(t.config.interface) else "rigbus"
+    return backend
+
+
+def check_up(t: Target, run_root: str = "", *, hint: str = "") -> None:
+    """Refuse an embedded bus of a rig that is not up (no supervisor and no broker).
+
+    The first client of an embedded bus would start its broker, and a command would then watch
+    or feed a bus nobody else is on; a typo in ``--name`` would look like a silent rig.
+    """
+    if backend_of(t) != "rigbus":
+        return
+    from rig import paths
+    from rig.bus import rigbus_control
+    from rig.supervisor import supervisor_pid
+
+    run_dir = paths.run_dir(t.rig, run_root, create=False)
+    if supervisor_pid(run_dir) is not None:
+        return
+    try:
+        rigbus_control(t.rig, t.bus, {"op": "stats"}, run_root=run_root, timeout=2.0)
+        return
+    except BusError:
+        pass
+    raise UsageError(f'rig "{t.rig}" is not up: no supervisor and no broker for bus {t.bus} in {run_dir} '
+                     f'(start it with "rig up"{hint})')
 
 
 def open_target(t: Target, *, can_filters: list[dict] | None = None, receive_own_messages: bool = False) -> can.BusABC:

@@ -141,9 +141,9 @@ def _run(args) -> int:
                 target = _buses.resolve(name, cfg, rig)
                 break
         if target is None:
-            raise UsageError("rig cmd: no configured bus has MON_CMD in its DBC")
+            raise UsageError(f"rig cmd {args.what}: no configured bus has MON_CMD in its DBC")
     if target.dbc_path is None:
-        raise UsageError(f"rig cmd: no DBC for {target.shown}")
+        raise UsageError(f"rig cmd {args.what}: no DBC for {target.shown}")
     codec = Codec(target.dbc_path, target.bus)
     mon = codec.message("MON_CMD")
     signals = build_signals(args, mon)
@@ -182,7 +182,7 @@ def _run(args) -> int:
         except Exception as exc:  # CanOperationError while the broker is away, OSError on SocketCAN
             from rig.errors import BusError
 
-            raise BusError(f"rig cmd: {target.describe()}: MON_CMD not sent: {exc}") from None
+            raise BusError(f"rig cmd {args.what}: {target.describe()}: MON_CMD not sent: {exc}") from None
         want = fresh % seq_mod
         deadline = time.monotonic() + args.timeout
         while True:

@@ -50,6 +50,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--interval", type=float, default=1.0, metavar="S", help="--stats refresh interval (default 1 s)")
     p.add_argument("--dbc", metavar="FILE", help="DBC for --decode instead of the bus's own")
     p.add_argument("-r", "--read", metavar="FILE", help="read a recording (.log/.asc/.blf) instead of buses")
+    p.add_argument("--wait", action="store_true",
+                   help="watch the embedded bus even when the rig is not up yet (no 'not up' error)")
     _buses.add_rig_args(p)
     p.set_defaults(func=run)
 
@@ -158,6 +160,9 @@ def run(args) -> int:
         t = _buses.resolve(name, cfg, rig)
         fs = monitor.FilterSet.parse(glob + flt)
         targets.append((t, fs))
+    if not args.wait:
+        for t, _ in targets:
+            _buses.check_up(t, cfg.rig.run_root, hint=", or add --wait to watch it come up")
     dbc_override = load_dbc(args.dbc) if args.dbc else None
     decoders, annotators = {}, {}
     bitrates, data_rates, namers = {}, {}, {}

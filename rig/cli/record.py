@@ -32,6 +32,8 @@ def add_subparser(sub) -> None:
     p.add_argument("-n", dest="count", type=int, metavar="COUNT", help="stop after COUNT frames")
     p.add_argument("--flush-interval", type=float, default=0.5, metavar="S", help="flush to disk this often (default 0.5 s)")
     p.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    p.add_argument("--wait", action="store_true",
+                   help="watch the embedded bus even when the rig is not up yet (no 'not up' error)")
     _buses.add_rig_args(p)
     p.set_defaults(func=run)
 
@@ -52,6 +54,9 @@ def run(args) -> int:
     cfg, rig = _buses.load(args)
     names = args.buses or list(cfg.bus)
     targets = [_buses.resolve(n, cfg, rig) for n in names]
+    if not args.wait:
+        for t in targets:
+            _buses.check_up(t, cfg.rig.run_root, hint=", or add --wait to record it coming up")
     codecs = {t.shown: Codec(t.dbc_path, t.bus) for t in targets if t.dbc_path is not None}
     run_dir = paths.run_dir(rig, cfg.rig.run_root)
     _buses.install_sigterm()

@@ -81,6 +81,8 @@ def run(args) -> int:
     cfg, rig = _buses.load(args)
     mapping = channel_map(rec.channels, args.bus, list(cfg.bus))
     targets = {n: _buses.resolve(n, cfg, rig) for n in sorted(set(mapping.values()))}
+    for t in targets.values():
+        _buses.check_up(t, cfg.rig.run_root)
     items = sorted([(m.timestamp, 1, m) for m in frames] + [(e.t, 0, e) for e in rec.events
                                                           if e.kind not in ("start", "stop", "channels", "recording")],
                    key=lambda x: (x[0], x[1]))

@@ -47,6 +47,7 @@ def run(args) -> int:
     target = _buses.resolve(name, cfg, rig)
     if msg.is_fd and target.config is not None and not target.config.fd:
         raise UsageError(f"rig send: bus {target.bus} is not configured for CAN FD (bus.{target.bus}.fd = false)")
+    _buses.check_up(target, cfg.rig.run_root)
     bus = _buses.open_target(target)
     try:
         try:

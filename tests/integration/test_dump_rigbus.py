@@ -130,8 +130,8 @@ SENT = [
 
 # ============================================================================ tests
 def test_send_then_dump_log_and_screen_formats():
-    dump_l = Proc(rig_cmd("dump", "-L", "dcs", "harness", "-n", str(len(SENT))))
-    dump_s = Proc(rig_cmd("dump", "dcs", "harness", "-n", str(len(SENT))))
+    dump_l = Proc(rig_cmd("dump", "--wait", "-L", "dcs", "harness", "-n", str(len(SENT))))
+    dump_s = Proc(rig_cmd("dump", "--wait", "dcs", "harness", "-n", str(len(SENT))))
     try:
         wait_clients("dcs", 2)
         wait_clients("harness", 2)
@@ -171,8 +171,8 @@ def test_dump_decode_equals_cantools_decode():
     msgs = [codec.encode("CORE_STATUS", {"MODE": 1, "LAW": 3, "FHAT_A8": 0.4, "CMD_SEQ": 5, "CMD_RESULT": 1}),
             codec.encode("DAQ_GASPATH", {"PI_T": 2.5, "P_IN_KPA": 400.0, "T_GAS_K": 900.0, "PI_T_VALID": 1}),
             codec.encode("ACT_A8_STATUS", {"POSITION": 0.09712, "DEMAND": 0.09712, "DRIVE_MA": -1.5})]
-    dec = Proc(rig_cmd("dump", "dcs", "--decode", "-n", "3"))
-    plain = Proc(rig_cmd("dump", "dcs", "-n", "3"))
+    dec = Proc(rig_cmd("dump", "--wait", "dcs", "--decode", "-n", "3"))
+    plain = Proc(rig_cmd("dump", "--wait", "dcs", "-n", "3"))
     try:
         wait_clients("dcs", 2)
         with can.Bus(interface="rigbus", channel="dcs", receive=False) as bus:
@@ -222,6 +222,19 @@ def test_cmd_with_a_wrong_key_is_refused_bad_mac(tmp_path):
         assert resp.line(5).startswith("cmd auth ")
     finally:
         resp.stop()
+
+
+def test_dump_send_record_of_a_rig_that_is_not_up_are_one_line_exit_2(tmp_path):
+    rig = os.environ["RIG_NAME"]
+    run_dir = Path(os.environ["RIG_RUN_ROOT"]) / rig
+    for argv, hint in ((["dump", "dcs"], ", or add --wait to watch it come up"),
+                       (["record", str(tmp_path / "x.log"), "harness"], ", or add --wait to record it coming up"),
+                       (["send", "123#11", "dcs"], "")):
+        bus = "harness" if "harness" in argv else "dcs"
+        r = subprocess.run(rig_cmd(*argv), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert (r.returncode, r.stdout, r.stderr) == (
+            2, "", f'error: rig {argv[0]}: rig "{rig}" is not up: no supervisor and no broker for bus {bus} in '
+                   f'{run_dir} (start it with "rig up"{hint})\n')
 
 
 def test_cmd_without_a_rig_is_one_line_exit_2():

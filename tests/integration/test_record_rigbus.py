@@ -44,7 +44,7 @@ def numbered(rec):
 
 def test_record_sigterm_keeps_everything_and_stamps_faults(tmp_path):
     out = tmp_path / "run.log"
-    p = subprocess.Popen(rig_cmd("record", str(out), "dcs", "harness"), cwd=ROOT, stdout=subprocess.PIPE,
+    p = subprocess.Popen(rig_cmd("record", "--wait", str(out), "dcs", "harness"), cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     try:
         wait_clients("dcs", 1)
@@ -82,7 +82,7 @@ def test_record_sigterm_keeps_everything_and_stamps_faults(tmp_path):
 
 def test_record_sigkill_leaves_a_readable_blf(tmp_path):
     out = tmp_path / "killed.blf"
-    p = subprocess.Popen(rig_cmd("record", str(out), "dcs", "harness", "--flush-interval", "0.2"), cwd=ROOT,
+    p = subprocess.Popen(rig_cmd("record", "--wait", str(out), "dcs", "harness", "--flush-interval", "0.2"), cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_clients("dcs", 1)
@@ -108,7 +108,7 @@ def test_record_sigkill_leaves_a_readable_blf(tmp_path):
 
 def test_broker_restart_is_stamped_as_a_gap(tmp_path):
     out = tmp_path / "gap.log"
-    p = subprocess.Popen(rig_cmd("record", str(out), "dcs"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    p = subprocess.Popen(rig_cmd("record", "--wait", str(out), "dcs"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     try:
         wait_clients("dcs", 1)
@@ -155,7 +155,7 @@ def test_replay_onto_the_bus_keeps_timing(tmp_path):
         for i in range(40):
             rec.record(can.Message(timestamp=t0 + 0.025 * i, arbitration_id=0x400 + i % 4, data=bytes([i]),
                                    is_extended_id=False), "dcs" if i % 2 == 0 else "harness")
-    dump = Proc(rig_cmd("dump", "-L", "dcs", "harness", "-n", "40"))
+    dump = Proc(rig_cmd("dump", "--wait", "-L", "dcs", "harness", "-n", "40"))
     try:
         wait_clients("dcs", 1)
         wait_clients("harness", 1)
