@@ -51,9 +51,16 @@ Units: normalised deviations from the design point, one unit = ``params.norm_uni
 The ``set_*`` calls raise a RigError (UsageError or DesignError) and leave the controller as it
 was when the value is refused, so a node can answer a bad operator command and go on.
 
-Cost: one ``update`` is plain Python on 2 x 2 / 2 x 3 tuples, about 20-40 us on the
-development machine (see ``rig sim`` timings); nothing allocates numpy arrays per step except
-an observer with more than one measured output.
+Cost: one ``update`` is plain Python on 2 x 2 / 2 x 3 tuples; ``python -m nodes.core.bench``
+measures a median of 9-45 us per call (depending on law, allocation and F-hat source) on the
+shared 2-core development machine; nothing allocates numpy arrays per step except an observer
+with more than one measured output. A jittery ``dt`` is fine (the A8 observer discretises in
+closed form).
+
+Notes for the node: sensor data arriving at 100 Hz and held over five 2 ms periods are fine
+with the default boundary layer (epsilon = 0.02; ERRATA 9's 0.01 limit-cycles then). With an
+observer-fed F-hat and a locked actuator, prefer ``allocation = "min_effort"``: eq34 divides by
+F-hat and drives the locked actuator's command towards 1 / fhat_min times its share.
 """
 
 __all__ = ["Controller", "ControllerParams"]
