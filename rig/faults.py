@@ -33,7 +33,7 @@ frame is the moment its INJECT is processed; scenario files and the Python API m
 
 Codes are stable: fault codes are below 32 so that a 32-bit mask (PLANT_STATUS.FAULT_MASK) has
 one bit per fault type. Target codes: 1..15 are node ids (see :meth:`FaultCatalogue.with_nodes`),
-16.. actuators, 32.. sensors, 64.. buses.
+16.. actuators, 32.. sensors, 64.. buses, 96.. nodes off the schedule.
 
 Owners: ``plant`` faults are applied by the plant (``nodes.plant``); ``node`` faults by the
 supervisor or a node's runtime; ``bus`` faults by the bus backends. A receiver acts only on the
@@ -66,6 +66,9 @@ OWNERS = ("plant", "node", "bus")
 #: FIU convention: an intermittent contact burst lasts 20 ms .. 60 s.
 BURST_MIN_MS = 20.0
 BURST_MAX_MS = 60_000.0
+#: Target codes of nodes off the schedule (node id 0): 96, 97, ... in configuration order.
+UNSCHEDULED_NODE_CODE0 = 96
+UNSCHEDULED_NODE_CODE_MAX = 127
 #: Longest duration a fault may be given (one day); 0 means "until cleared".
 DURATION_MAX_MS = 86_400_000.0
 
@@ -340,15 +343,22 @@ class FaultCatalogue:
     def copy(self) -> "FaultCatalogue":
         return FaultCatalogue(self._faults.values(), self._targets.values())
 
-    def with_nodes(self, nodes: Mapping[str, int]) -> "FaultCatalogue":
+    def with_nodes(self, nodes: Mapping[str, int], *, unscheduled: bool = False) -> "FaultCatalogue":
         """A copy with one ``node`` target per node: ``{name: node_id}``, ids 1..15.
 
-        Nodes with id 0 (off the schedule) are skipped.
+        Nodes with id 0 (off the schedule) are skipped, unless ``unscheduled``: then they get
+        target codes from :data:`UNSCHEDULED_NODE_CODE0` on, in the given order (the processes
+        the supervisor kills and stops; the runtime applies its node faults only to scheduled
+        nodes).
         """
         cat = self.copy()
+        extra = UNSCHEDULED_NODE_CODE0
         for name, node_id in nodes.items():
             if node_id:
                 cat.add_target(Target(name, int(node_id), "node", doc=f"node {name} (node id {node_id})"))
+            elif unscheduled and extra <= UNSCHEDULED_NODE_CODE_MAX:
+                cat.add_target(Target(name, extra, "node", doc=f"node {name} (off the schedule, node id 0)"))
+                extra += 1
         return cat
 
     # ----------------------------------------------------------------- lookups
@@ -605,7 +615,9 @@ _BUS_FAULTS = [
     FaultSpec("delay", 28, "bus", ("bus",), "frames are delivered late", (_p("value", "delay", "ms", 0.0, 1000.0, required=True),)),
     FaultSpec("error_frames", 29, "bus", ("bus",), "error frames are injected",
               (_p("value", "rate", "1/s", 0.0, 1000.0, required=True),)),
-    FaultSpec("bus_off", 30, "bus", ("bus",), "the bus carries nothing (all controllers bus-off)"),
+    FaultSpec("bus_off", 30, "bus", ("bus", "node"),
+              "bus-off: on a bus, every controller (the bus carries nothing); on a node, its controller "
+              "on the scheduled bus"),
 ]
 
 _TARGETS = [
@@ -628,8 +640,12 @@ CATALOGUE = FaultCatalogue(_PLANT_FAULTS + _NODE_FAULTS + _BUS_FAULTS, _TARGETS)
 
 
 def catalogue_for_config(cfg: Any) -> FaultCatalogue:
-    """:data:`CATALOGUE` with a node target for each scheduled node of a RigConfig."""
-    return CATALOGUE.with_nodes({name: n.node_id for name, n in cfg.nodes.items()})
+    """:data:`CATALOGUE` with a node target for each node of a RigConfig.
+
+    Scheduled nodes have their node id as target code; nodes off the schedule (node id 0, the
+    plant) get codes from :data:`UNSCHEDULED_NODE_CODE0` on, in file order.
+    """
+    return CATALOGUE.with_nodes({name: n.node_id for name, n in cfg.nodes.items()}, unscheduled=True)
 
 
 # --------------------------------------------------------------------------- TEST_CMD codec
@@ -863,6 +879,7 @@ __all__ = [
     "Target",
     "TestCmdDecoder",
     "TestCmdResult",
+    "UNSCHEDULED_NODE_CODE0",
     "catalogue_for_config",
     "check_timing",
     "decode_param_value",
