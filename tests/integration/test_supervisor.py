@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from rig.supervisor import pid_alive
 from toy_nodes import write_toy_config
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -138,7 +139,7 @@ def test_up_status_logs_down(up, toy_config):
     assert f'rig "{name}" down' in down.stdout
     assert no_rig_files(run_dir) == []
     for pid in [*pids, st["supervisor_pid"]]:
-        assert not Path(f"/proc/{pid}").exists() or b") Z " in Path(f"/proc/{pid}/stat").read_bytes()
+        assert not pid_alive(pid)
     gone = rig("status")
     assert gone.returncode == 2
     assert gone.stderr == f'error: rig "{name}" is not up (no supervisor in {run_dir})\n'
@@ -205,6 +206,25 @@ def test_stop_continue_is_not_a_death_but_a_hang_is(up):
              60, "quiet restarted on request")
     bad = rig("kill", "qiet")
     assert bad.returncode == 2 and 'did you mean "quiet"?' in bad.stderr
+
+
+def test_a_killed_supervisor_takes_its_processes_along(up):
+    st = status()
+    pids = [n["pid"] for n in st["nodes"].values()] + [b["pid"] for b in st["brokers"].values()]
+    os.kill(st["supervisor_pid"], signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    alive = lambda: [p for p in pids if pid_alive(p)]  # noqa: E731
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert alive() == []  # no orphans: every child dies with its supervisor
+    r = rig("status")
+    assert r.returncode == 2 and "is not up" in r.stderr
+    # the socket, state and pid files it could not remove: `rig down` clears them, exit 0
+    d = rig("down")
+    assert d.returncode == 0 and "no supervisor" in d.stdout, d.stdout + d.stderr
+    assert no_rig_files(Path(st["run_dir"])) == []
+    again = rig("up", "--config", str(Path(st["config"])))
+    assert again.returncode == 0, again.stderr
 
 
 def test_two_rigs_side_by_side_and_up_twice_is_refused(tmp_path, toy_config):
