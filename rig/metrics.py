@@ -74,6 +74,14 @@ class Rolling:
         t = np.array(self._t[:n] if n < self.capacity else self._t, dtype=float)
         return v[t >= now - self.horizon_s]
 
+    def items(self) -> tuple[np.ndarray, np.ndarray]:
+        """All kept samples as ``(t, value)`` arrays, oldest first."""
+        n = self._n
+        if n < self.capacity:
+            return np.array(self._t[:n]), np.array(self._v[:n])
+        i = self._i
+        return np.array(self._t[i:] + self._t[:i]), np.array(self._v[i:] + self._v[:i])
+
     def summary(self, now: float | None = None, scale: float = 1.0) -> dict[str, Any]:
         """``{"p50", "p99", "max", "n"}`` of the window, values multiplied by ``scale``.
 

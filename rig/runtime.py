@@ -284,10 +284,12 @@ class NodeShell:
         self._arb: list[tuple[float, float, Window]] = []
         self._heard_now: set[int] = set()
         self.heard_bits = 0
-        self._owners: dict[str, tuple[int, tuple[Window, ...]]] = {}
+        #: per basic cycle of the matrix: node ids of the owners with a slot in it
+        self._owners_in: list[tuple[int, ...]] = []
         if self.tt_bus:
-            for o in s.owners():
-                self._owners[o] = (s.node_ids[o], s.windows_of_node(o))
+            for c in range(s.cycles):
+                self._owners_in.append(tuple(s.node_ids[o] for o in s.owners()
+                                             if any(w.slots_in(c) for w in s.windows_of_node(o))))
         # ----------------------------------------------------------- step state
         self.step_due = t0 + self.period
         self.last_step_t = -_INF
@@ -306,8 +308,12 @@ class NodeShell:
         self._babble_due: float | None = None
         self._babble_seq = 0
         # ----------------------------------------------------------- metrics
-        self.slot_offset = Rolling(60.0, 8192)
-        self.bus_offset = Rolling(60.0, 8192)
+        self.slot_offset = Rolling(60.0, 16384)
+        self.bus_offset = Rolling(60.0, 16384)
+        #: real time only: how late the OS woke the runner before a Tx trigger's spin, and how long
+        #: it then spun
+        self.wake_error = Rolling(60.0, 16384)
+        self.spin = Rolling(60.0, 16384)
         self.ref_jitter = Rolling(60.0, 8192)
         self.tet = Rolling(60.0, max(1024, int(self.rate_hz * 60) + 16))
         self.tet_block = BlockMax(1.0)
@@ -461,16 +467,16 @@ class NodeShell:
     def _close_membership(self) -> int:
         """Close the membership record of the cycle that ends now; return the vector."""
         bits = self.heard_bits
-        cc = self.cycle_count
-        if self.cycle_start is not None:
-            for owner, (nid, wins) in self._owners.items():
-                if any(w.slots_in(cc) for w in wins):
-                    if nid in self._heard_now:
-                        bits |= 1 << nid
-                    else:
-                        bits &= ~(1 << nid)
+        if self.cycle_start is not None and self._owners_in:
+            heard = self._heard_now
+            for nid in self._owners_in[self.cycle_count % len(self._owners_in)]:
+                if nid in heard:
+                    bits |= 1 << nid
+                else:
+                    bits &= ~(1 << nid)
         self.heard_bits = bits
-        self._heard_now = set()
+        if self._heard_now:
+            self._heard_now = set()
         return bits
 
     def _new_cycle(self, start: float, cc: int, master_id: int, gap: bool, mem: int, *, close: bool = True) -> None:
@@ -991,6 +997,8 @@ class NodeShell:
             "status": status,
             # additions to the contract
             "bus_offset_us": self.bus_offset.summary(now, 1e6),
+            "wake_error_us": self.wake_error.summary(now, 1e6),
+            "spin_us": self.spin.summary(now, 1e6),
             "synced": self.synced,
             "counts": dict(c),
             "tx_by_bus": dict(self.tx_by_bus),
@@ -1271,12 +1279,25 @@ class RealTimeRunner:
                 continue
             if precise:
                 shell.prepare(t_next)
+                t_spin = clock()
+                shell.wake_error.add(t_spin, t_spin - (t_next - spin))
                 while clock() < t_next:
                     pass
-                outs = shell.run(clock())
+                t_go = clock()
+                shell.spin.add(t_go, t_go - t_spin)
+                outs = shell.run(t_go)
                 if outs:
                     self._send(outs)
         self.write_metrics(clock())
+
+    def dump_samples(self, path: Path) -> None:
+        """Write the raw samples of the timing windows (``t``, seconds) as JSON (benchmarks)."""
+        out = {}
+        for key in ("slot_offset", "bus_offset", "wake_error", "spin", "tet", "ref_jitter"):
+            t, v = getattr(self.shell, key).items()
+            out[key] = {"t": t.tolist(), "v": v.tolist()}
+        out["counts"] = dict(self.shell.counts)
+        write_json_atomic(path, out)
 
     def close(self) -> None:
         for b in list(self._readers):
@@ -1387,6 +1408,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.info("%s: running (node id %d, %g Hz, buses %s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "")
         runner.run(args.duration)
+        dump = os.environ.get("RIG_RUNTIME_DUMP")
+        if dump:
+            runner.dump_samples(Path(dump) / f"{args.node}.samples.json")
         return 0
     except RigError as exc:
         print(f"error: {str(exc).replace(chr(10), ' ')}", file=sys.stderr)

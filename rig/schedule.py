@@ -140,6 +140,8 @@ class Window:
     width_s: float
     tx_enable_s: float
     slots: tuple[Slot, ...] = ()
+    #: ``by_cycle[c]``: the slots sent in basic cycle ``c`` of the matrix (filled by the builder).
+    by_cycle: tuple[tuple[Slot, ...], ...] = ()
 
     @property
     def end_s(self) -> float:
@@ -147,6 +149,8 @@ class Window:
 
     def slots_in(self, cycle: int) -> tuple[Slot, ...]:
         """The slots of this window sent in basic cycle ``cycle``."""
+        if self.by_cycle:
+            return self.by_cycle[cycle % len(self.by_cycle)]
         return tuple(s for s in self.slots if s.in_cycle(cycle))
 
     def contains(self, start_s: float, duration_s: float, tol_s: float = 1e-6) -> bool:
@@ -428,7 +432,7 @@ def build_schedule(cfg: "RigConfig") -> Schedule | None:
                               s.cycle_offset, worst_frame_s(int(msg.length), bool(msg.is_extended_frame), bitrate),
                               senders))
         w = Window(i, wname, wc.kind, owner, wc.offset_us * 1e-6, wc.width_us * 1e-6, wc.tx_enable_us * 1e-6,
-                   tuple(slots))
+                   tuple(slots), tuple(tuple(x for x in slots if x.in_cycle(c)) for c in range(m)))
         if wc.kind == "reference":
             if ref_slot is not None:
                 raise ScheduleError(f"{label}: a second reference window; expected exactly one")

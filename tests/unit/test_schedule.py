@@ -340,3 +340,33 @@ def test_harness_over_the_limit_is_reported(generic, tmp_path, capsys):
     assert "bus harness (500 kbit/s, untimed): load 78.3 %" in out and out.rstrip().endswith("NOT under 60 %")
     assert main(["schedule", "check", "--config", str(p)]) == 0
     assert "bus harness at or over 60 % load" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- benchmark set-up
+
+
+def test_benchmark_config_runs_bench_nodes_on_the_shipped_schedule(generic, tmp_path):
+    from rig.schedule_bench import BenchNode, bench_config
+
+    src = load(base())
+    path = bench_config(src, "sb", tmp_path)
+    cfg = rc.load_config(path)
+    assert sorted(cfg.nodes) == ["act_a125", "act_a8", "act_wf", "core", "daq1", "daq2"]
+    assert all(n.impl == "rig.schedule_bench:BenchNode" and n.buses == ["dcs"] for n in cfg.nodes.values())
+    assert cfg.bus["dcs"].backend == "rigbus" and cfg.bus["dcs"].bit_timing is True
+    s, s0 = build_schedule(cfg), build_schedule(src)
+    assert [(w.name, w.offset_s, w.width_s, w.tx_enable_s) for w in s.windows] == \
+           [(w.name, w.offset_s, w.width_s, w.tx_enable_s) for w in s0.windows]
+    core = BenchNode("core", cfg)
+    assert [t.name for t in core.step(0.0, [])] == ["CORE_DEMAND", "CORE_STATUS", "CORE_SMC"]
+
+
+def test_bare_loop_records_its_wake_up_error(tmp_path):
+    import json
+
+    from rig.schedule_bench import bare_loop
+
+    out = tmp_path / "bare.json"
+    assert bare_loop(0.1, str(out)) == 0
+    errs = json.loads(out.read_text())
+    assert 8 <= len(errs) <= 11 and all(e >= 0 for e in errs)

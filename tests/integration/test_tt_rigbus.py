@@ -1,0 +1,287 @@
+"""Four toy nodes in four processes on the embedded bus (rigbus): the time-triggered schedule in
+real time, and a time master killed and replaced.
+
+The toy rig of ``tests/unit/test_runtime_toy.py`` runs with a generous layout here (1.2 ms Tx
+enable per slot), since the test machine is shared: the benchmark (``python -m
+rig.schedule_bench``) measures the timing itself. Every process is the runtime's entry point
+(``rig.runtime.main``); each test stops its processes and the brokers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import cantools
+import pytest
+
+HERE = Path(__file__).resolve().parent
+UNIT = HERE.parent / "unit"
+sys.path.insert(0, str(UNIT))
+
+from test_runtime_toy import RUNTIME_LAUNCHER, load_toy, write_toy  # noqa: E402
+
+from rig.schedule import build_schedule, frame_time_s  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+NODES = ("m1", "m2", "n3", "n4")
+
+WIDE = '''
+[schedule]
+bus = "tt"
+basic_cycle_ms = 10.0
+cycles_in_matrix = 4
+time_masters = ["m1", "m2"]
+watch_us = 1000
+takeover_step_us = 2000
+step_lead_us = 1000
+spin_us = 200
+
+[[schedule.windows]]
+kind = "reference"
+name = "REF"
+messages = ["REF"]
+offset_us = 0
+width_us = 500
+tx_enable_us = 250
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "m1"
+messages = ["T1_DATA"]
+offset_us = 500
+width_us = 1600
+tx_enable_us = 1200
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "m2"
+messages = ["T2_DATA"]
+offset_us = 2100
+width_us = 1600
+tx_enable_us = 1200
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "n3"
+messages = ["T3_DATA"]
+offset_us = 3700
+width_us = 1600
+tx_enable_us = 1200
+
+[[schedule.windows]]
+kind = "exclusive"
+owner = "n4"
+messages = [{ name = "T4_DATA", repeat = 2, cycle_offset = 1 }]
+offset_us = 5300
+width_us = 1600
+tx_enable_us = 1200
+
+[[schedule.windows]]
+kind = "arbitrating"
+name = "ARB"
+offset_us = 6900
+width_us = 1800
+'''
+
+
+class Rig:
+    """The toy processes, a spy on the bus and the run directory."""
+
+    def __init__(self, tmp: Path, node_args: dict[str, str] | None = None):
+        self.tmp = tmp
+        self.path = write_toy(tmp, backend="rigbus", rate_hz=200.0, schedule=WIDE, node_args=node_args)
+        self.cfg = load_toy(self.path)
+        self.sched = build_schedule(self.cfg)
+        self.rig = os.environ["RIG_NAME"]
+        from rig.paths import run_dir
+
+        self.run_dir = run_dir(self.rig)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.frames: list[can.Message] = []
+        self._stop = threading.Event()
+        self._spy = None
+        self._thread = None
+
+    def start(self, name: str) -> None:
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(UNIT), os.environ.get("PYTHONPATH", "")]))
+        log = open(self.tmp / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-c", RUNTIME_LAUNCHER, "--config", str(self.path), "--name", self.rig, "--node", name],
+            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=self.tmp)
+        log.close()
+
+    def spy(self) -> None:
+        from rig.bus import open_bus
+
+        self._spy = open_bus("tt", self.cfg, rig=self.rig)
+
+        def loop():
+            while not self._stop.is_set():
+                m = self._spy.recv(0.1)
+                if m is not None and not m.is_error_frame:
+                    self.frames.append(m)
+
+        self._thread = threading.Thread(target=loop, daemon=True)
+        self._thread.start()
+
+    def metrics(self, name: str) -> dict | None:
+        try:
+            return json.loads((self.run_dir / "metrics" / f"{name}.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def wait(self, pred, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pred():
+                return
+            time.sleep(0.1)
+        logs = {n: (self.tmp / f"{n}.log").read_text()[-600:] for n in self.procs}
+        raise AssertionError(f"timed out waiting for {what}; logs: {logs}")
+
+    def full(self, names=NODES) -> bool:
+        for n in names:
+            m = self.metrics(n)
+            if not m or not m.get("synced") or m.get("master") != "m1":
+                return False
+            if not all(m["membership"].get(x) for x in names):
+                return False
+        return True
+
+    def stop(self) -> None:
+        self._stop.set()
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        if self._thread is not None:
+            self._thread.join(2)
+        if self._spy is not None:
+            self._spy.shutdown()
+        from rig.bus.control import broker_pid, rigbus_control
+        from rig.errors import BusError
+
+        for bus in ("tt", "io"):
+            pid = broker_pid(self.rig, bus)
+            try:
+                rigbus_control(self.rig, bus, {"op": "stop"})
+            except BusError:
+                pass
+            deadline = time.monotonic() + 5
+            while pid and time.monotonic() < deadline:
+                try:
+                    os.kill(pid, 0)
+                except OSError:
+                    break
+                time.sleep(0.02)
+
+
+@pytest.fixture
+def toyrig(tmp_path):
+    rigs = []
+
+    def make(**kw):
+        r = Rig(tmp_path, **kw)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.stop()
+
+
+def analyse(rig: Rig, frames: list[can.Message]):
+    """REFs as (start, master id, membership) and the frames outside their window."""
+    db = cantools.database.load_file(str(rig.cfg.bus["tt"].dbc_path))
+    sched = rig.sched
+    by_id = {sl.frame_id: (sl.name, w) for w in sched.exclusive for sl in w.slots}
+    refs, outside, inside = [], [], 0
+    start = None
+    for m in frames:
+        d = frame_time_s(m, sched.bitrate)
+        if m.arbitration_id == sched.ref.frame_id:
+            s = db.decode_message(m.arbitration_id, m.data)
+            start = m.timestamp - d
+            refs.append((start, s["MASTER_ID"], s["MEMBERSHIP"], s["GAP"]))
+        elif m.arbitration_id in by_id and start is not None:
+            name, w = by_id[m.arbitration_id]
+            rel = m.timestamp - d - start
+            if w.contains(rel, d):
+                inside += 1
+            else:
+                outside.append((name, round(rel * 1e6)))
+    return refs, outside, inside
+
+
+def test_four_toy_nodes_for_10_s_lose_no_slot_and_keep_every_frame_in_its_window(toyrig):
+    rig = toyrig()
+    for n in NODES:
+        rig.start(n)
+    rig.wait(rig.full, 30.0, "all four nodes synchronised with full membership")
+    rig.spy()
+    before = {n: rig.metrics(n) for n in NODES}
+    time.sleep(10.0)
+    after = {n: rig.metrics(n) for n in NODES}
+    frames = list(rig.frames)
+    refs, outside, inside = analyse(rig, frames)
+    lost = {n: after[n]["lost_slots"] - before[n]["lost_slots"] for n in NODES}
+    assert lost == {n: 0 for n in NODES}, {n: after[n]["counts"] for n in NODES}
+    assert outside == []
+    # 10 s: ~1000 REFs, 3 frames per cycle plus T4_DATA every other cycle
+    assert 950 <= len(refs) <= 1050 and inside >= 3.3 * len(refs)
+    assert {r[1] for r in refs} == {1} and all(r[2] & 0b11110 == 0b11110 for r in refs)
+    for n in NODES:
+        m = after[n]
+        assert m["guardian_refusals"] == 0 and m["rx"]["crc"] == 0 and m["master"] == "m1"
+        assert m["slot_offset_us"]["n"] > 0 and m["ref_jitter_us"]["n"] > 900
+        print(n, "slot offset us", m["slot_offset_us"], "REF jitter us", m["ref_jitter_us"],
+              "bus offset us", m["bus_offset_us"], "tet us", m["tet_us"])
+
+
+def test_killing_the_master_process_hands_over_within_two_cycles(toyrig):
+    rig = toyrig(node_args={"n4": "rogue = true"})
+    for n in NODES:
+        rig.start(n)
+    rig.wait(rig.full, 30.0, "all four nodes synchronised with full membership")
+    rig.spy()
+    time.sleep(1.0)
+    t_kill = time.time()
+    rig.procs["m1"].send_signal(signal.SIGKILL)
+    rig.procs["m1"].wait(5)
+    rest = ("m2", "n3", "n4")
+
+    def taken_over():
+        ms = [rig.metrics(n) for n in rest]
+        return all(m and m["master"] == "m2" and m["membership"].get("m1") is False and m["t"] > t_kill + 0.1
+                   for m in ms)
+
+    rig.wait(taken_over, 10.0, "m2 as master with m1 out of the membership")
+    time.sleep(0.3)
+    frames = list(rig.frames)
+    refs, outside, _ = analyse(rig, frames)
+    last_m1 = max(r[0] for r in refs if r[1] == 1)
+    first_m2 = min(r for r in refs if r[1] == 2 and r[0] > last_m1)
+    cycle = rig.sched.cycle_s
+    assert first_m2[0] - last_m1 <= 2 * cycle, (first_m2[0] - last_m1)
+    assert first_m2[3] == 1  # GAP
+    later = [r for r in refs if r[0] > first_m2[0] + 2.5 * cycle]
+    assert later and all(r[1] == 2 for r in later)
+    assert all(not r[2] & 0b10 and r[2] & 0b11100 == 0b11100 for r in later)  # m1 out, the others in
+    assert all(name != "T3_DATA" for name, _ in outside)  # n4's rogue T3_DATA never reached the bus
+    m2 = rig.metrics("m2")
+    assert m2["time_master"] is True and m2["counts"]["takeovers"] >= 1
+    assert rig.metrics("n4")["guardian_refusals"] > 100
