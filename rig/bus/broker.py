@@ -158,6 +158,10 @@ class Broker:
         self.stats_period_s = stats_period_s
         self.conns: dict[int, Conn] = {}
         self.receivers: list[Conn] = []
+        #: connections given output this round, and connections with output left to write
+        self.touched: set[Conn] = set()
+        self.waiting: set[Conn] = set()
+        self.rl_dirty = True
         self.next_id = 1
         self.seq = 0
         self.started = time.time()
@@ -307,18 +311,21 @@ class Broker:
         signal.signal(signal.SIGPIPE, signal.SIG_IGN)
         self.log(f"serving {self.paths.sock} at {self.bitrate} bit/s, bit timing {'on' if self.bit_timing else 'off'}")
         next_stats = time.monotonic()
+        lfd = self.listener.fileno()
+        rl: list[int] = []
         try:
             while not self.stopping:
                 mono = time.monotonic()
-                now = time.time()
                 if mono >= next_stats:
-                    self._write_stats(now)
+                    self._write_stats(time.time())
                     next_stats = mono + self.stats_period_s
                 timeout = next_stats - mono
-                if self.cur is not None:
-                    timeout = min(timeout, self.cur_end - now)
-                if self.delayq:
-                    timeout = min(timeout, self.delayq[0][0] - now)
+                if self.cur is not None or self.delayq:
+                    now = time.time()
+                    if self.cur is not None:
+                        timeout = min(timeout, self.cur_end - now)
+                    if self.delayq:
+                        timeout = min(timeout, self.delayq[0][0] - now)
                 if not self.conns and self.cur is None and not self.delayq and not any(self.orphans):
                     left = self.idle_s - (mono - self.idle_since)
                     if left <= 0:
@@ -328,17 +335,19 @@ class Broker:
                     timeout = min(timeout, left)
                 if self.blocked:
                     timeout = min(timeout, 0.1)
-                rl = [self.listener.fileno(), rpipe]
-                wl = []
-                blocked = self.blocked
-                for c in self.conns.values():
-                    if c.role == "data" and c.hello:
-                        if not blocked and len(c.txq) < TXQ_FRAMES:
+                if self.rl_dirty or self.bit_timing:
+                    # who may be read: everyone, except senders while the bus holds them back and
+                    # (bit timing) clients whose transmit FIFO is full
+                    rl = [lfd, rpipe]
+                    blocked = self.blocked
+                    for c in self.conns.values():
+                        if c.role == "data" and c.hello:
+                            if not blocked and len(c.txq) < TXQ_FRAMES:
+                                rl.append(c.fd)
+                        else:
                             rl.append(c.fd)
-                    else:
-                        rl.append(c.fd)
-                    if c.out:
-                        wl.append(c.fd)
+                    self.rl_dirty = False
+                wl = [c.fd for c in self.waiting] if self.waiting else []
                 if timeout < 0:
                     timeout = 0
                 try:
@@ -352,20 +361,38 @@ class Broker:
                             os.read(rpipe, 512)
                         except BlockingIOError:
                             pass
-                        continue
-                    if fd == self.listener.fileno():
+                    elif fd == lfd:
                         self._accept(now)
-                        continue
-                    c = self.conns.get(fd)
-                    if c is not None:
-                        self._read(c, now)
-                self._advance(now)
-                self._flush()
-                for c in list(self.conns.values()):
-                    if c.out:
-                        self._write(c, now)
-                self._account()
-                self._check_pressure(time.time(), time.monotonic())
+                    else:
+                        c = self.conns.get(fd)
+                        if c is not None:
+                            self._read(c, now)
+                if self.bit_timing or self.delayq:
+                    self._advance(now)
+                if self.metas:
+                    self._flush()
+                if self.touched or w:
+                    touched = self.touched
+                    for fd in w:
+                        c = self.conns.get(fd)
+                        if c is not None:
+                            touched.add(c)
+                    waiting = self.waiting
+                    conns = self.conns
+                    for c in touched:
+                        if c.out and conns.get(c.fd) is c:
+                            self._write(c)
+                            if c.out and conns.get(c.fd) is c:
+                                waiting.add(c)
+                            else:
+                                waiting.discard(c)
+                        else:
+                            waiting.discard(c)
+                    touched.clear()
+                if self.unaccounted:
+                    self._account()
+                if self.waiting or self.blocked:
+                    self._check_pressure(time.monotonic())
         finally:
             self._shutdown()
             os.close(rpipe)
@@ -432,10 +459,13 @@ class Broker:
                 pass
             c = Conn(s, now)
             self.conns[c.fd] = c
+            self.rl_dirty = True
 
     def _drop(self, c: Conn, why: str) -> None:
         if self.conns.pop(c.fd, None) is None:
             return
+        self.rl_dirty = True
+        self.waiting.discard(c)
         if c in self.receivers:
             self.receivers.remove(c)
         if c.role == "data" and c.txq:
@@ -719,6 +749,7 @@ class Broker:
                         and (c.err or not rflags & ERR)):
                     c.out += mv
                     c.rx_frames += len(metas)
+                    self.touched.add(c)
                     continue
                 cid_self = c.id
                 own = c.own
@@ -743,12 +774,14 @@ class Broker:
                             k += 1
                     o += RECORD
                 c.rx_frames += k
+                if k:
+                    self.touched.add(c)
         R.clear()
         metas.clear()
         srcs.clear()
         self.round_flags = 0
 
-    def _write(self, c: Conn, now: float) -> None:
+    def _write(self, c: Conn) -> None:
         try:
             n = c.sock.send(c.out)
         except (BlockingIOError, InterruptedError):
@@ -763,9 +796,12 @@ class Broker:
             else:
                 del c.out[:n]
 
-    def _check_pressure(self, now: float, mono: float) -> None:
+    def _check_pressure(self, mono: float) -> None:
+        """Hold senders back while a receiver is over the mark; drop one stalled beyond the bound."""
         blocked = False
-        for c in list(self.receivers):
+        for c in list(self.waiting):
+            if not c.receive:
+                continue
             if len(c.out) > HWM_BYTES:
                 if c.full_since is None:
                     c.full_since = mono
@@ -784,18 +820,21 @@ class Broker:
         elif not blocked and self.blocked and self.bp_since is not None:
             self.bp_s += mono - self.bp_since
             self.bp_since = None
+        if blocked != self.blocked:
+            self.rl_dirty = True
         self.blocked = blocked
 
     # ------------------------------------------------------------------ control
     def _send_ctrl(self, c: Conn, obj: dict, serial: int = 0) -> None:
         c.out += wire.ctrl_records(obj, serial)
+        self.touched.add(c)
 
     def _control(self, c: Conn, msg: dict, now: float) -> None:
         op = msg.get("op")
         if not c.hello:
             if op != "hello":
                 self._send_ctrl(c, {"ok": False, "error": f"expected a hello first, got {op!r}"})
-                self._write(c, now)
+                self._write(c)
                 self._drop(c, "protocol error before hello")
                 return
             self._hello(c, msg, now)
@@ -810,7 +849,7 @@ class Broker:
     def _hello(self, c: Conn, msg: dict, now: float) -> None:
         def refuse(why: str) -> None:
             self._send_ctrl(c, {"ok": False, "error": why})
-            self._write(c, now)
+            self._write(c)
             self._drop(c, "refused")
 
         if msg.get("v") != wire.PROTOCOL_VERSION:
@@ -835,6 +874,7 @@ class Broker:
         c.receive = role == "data" and bool(msg.get("receive", True))
         c.filters = filters
         c.hello = True
+        self.rl_dirty = True
         if role == "data":
             c.id = self._new_id()
             self.clients_total += 1
@@ -937,6 +977,7 @@ class Broker:
         rec = bytearray(self._error_record(can_id, bytes(8)))
         STAMP.pack_into(rec, 8, now, 0, 0, 0)
         c.out += rec
+        self.touched.add(c)
 
     def _bus_off(self, msg: dict, now: float) -> dict:
         target = msg.get("target")
