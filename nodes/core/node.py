@@ -125,7 +125,7 @@ class CoreNode(Node):
         self.degraded_reason = ""
         self.start_t: float | None = None
         self.counts = {"steps": 0, "updates": 0, "starts": 0, "degraded": 0, "recoveries": 0, "rx_bad": 0,
-                       "law_switches": 0, "fhat_changes": 0, "setpoints": 0}
+                       "law_switches": 0, "fhat_changes": 0, "setpoint_changes": 0}
         self._sensor_s = self.p.sensor_timeout_ms * 1e-3
         self._act_s = self.p.act_timeout_ms * 1e-3
         self._recover_s = self.p.recover_ms * 1e-3
@@ -213,7 +213,7 @@ class CoreNode(Node):
         """Carry out an accepted command; a RigError turns the answer into bad_value."""
         if cmd.kind == "setpoint":
             self.sp = (cmd.sp_nh_dpct, cmd.sp_pi_t_dpct)
-            self.counts["setpoints"] += 1
+            self.counts["setpoint_changes"] += 1
         elif cmd.kind == "law":
             if cmd.law != self.ctrl.law.name:
                 self.ctrl.set_law(cmd.law)
