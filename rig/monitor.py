@@ -833,7 +833,6 @@ class Progress:
         self.t0 = clock()
         self._last = -math.inf
         self._recent: deque[tuple[float, int]] = deque(maxlen=32)
-        self._shown = False
 
     def text(self, frames: int, extra: str = "") -> str:
         now = self.clock()
@@ -851,4 +850,3 @@ class Progress:
         self._last = now
         self.stream.write("\r\x1b[K" + self.text(frames, extra) + ("\n" if final else ""))
         self.stream.flush()
-        self._shown = not final

@@ -184,7 +184,7 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
-def check_suffix(path: str | Path, *, for_reading: bool = False) -> str:
+def check_suffix(path: str | Path) -> str:
     """The recording format of ``path`` by suffix; UsageError for an unknown or unavailable one."""
     p = Path(path)
     s = _suffix(p)
@@ -739,7 +739,7 @@ def iter_recording(path: str | Path, counters: dict | None = None) -> Iterator[c
     ``counters["bad"]`` counts lines or blocks that could not be read (a torn tail after a crash).
     """
     p = Path(path)
-    fmt = check_suffix(p, for_reading=True)
+    fmt = check_suffix(p)
     if not p.is_file():
         raise UsageError(f"{p}: no such recording")
     counters = counters if counters is not None else {}

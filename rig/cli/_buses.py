@@ -215,20 +215,48 @@ def reconnect_count(bus: can.BusABC) -> int | None:
     return None
 
 
-def install_sigterm() -> None:
-    """Make SIGTERM (and SIGHUP) end the command like Ctrl-C, so ``finally`` blocks run."""
-    import signal
+class Signals:
+    """Signal handling of a long-running command, restored when it is done.
 
-    def _raise(signum, frame):
-        raise KeyboardInterrupt
+    ``with Signals() as sig:`` makes SIGTERM and SIGHUP end the command like Ctrl-C (a
+    KeyboardInterrupt, so ``finally`` blocks close buses and files); ``sig.quiet()`` then ignores
+    SIGINT and SIGTERM while the command writes its last bytes. Outside the main thread (a
+    command run from a test's thread) nothing is changed.
+    """
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _raise)
+    def __init__(self):
+        self._saved: dict = {}
+
+    def _set(self, sig, handler) -> None:
+        import signal
+
+        if threading.current_thread() is not threading.main_thread():
+            return
         try:
-            signal.signal(signal.SIGHUP, _raise)
-        except (AttributeError, ValueError):
-            pass
+            old = signal.signal(sig, handler)
+        except (ValueError, OSError):
+            return
+        self._saved.setdefault(sig, old)
 
+    def __enter__(self) -> "Signals":
+        import signal
 
-def monotonic_deadline(seconds: float | None) -> float | None:
-    return None if seconds is None else time.monotonic() + seconds
+        def _raise(signum, frame):
+            raise KeyboardInterrupt
+
+        self._set(signal.SIGTERM, _raise)
+        self._set(signal.SIGHUP, _raise)
+        return self
+
+    def quiet(self) -> None:
+        import signal
+
+        self._set(signal.SIGINT, signal.SIG_IGN)
+        self._set(signal.SIGTERM, signal.SIG_IGN)
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, old in self._saved.items():
+            signal.signal(sig, old)
+        self._saved.clear()

@@ -26,7 +26,12 @@ import time
 
 from rig import monitor
 from rig.cli import _buses
-from rig.errors import UsageError
+from rig.errors import RigError, UsageError
+
+#: Frames waiting between the receive threads and the printer; beyond that they are dropped and
+#: counted (a DROPCOUNT line on stderr, as candump -d prints), so a slow terminal never holds the
+#: embedded bus back.
+QUEUE_FRAMES = 100_000
 
 
 def add_subparser(sub) -> None:
@@ -56,7 +61,7 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _split(args, cfg_names: list[str] | None) -> tuple[list[tuple[str, list[str]]], list[str]]:
+def _split(args) -> tuple[list[tuple[str, list[str]]], list[str]]:
     """Positional arguments -> [(name, per-bus filter specs)], global filter specs."""
     named: list[tuple[str, list[str]]] = []
     glob: list[str] = []
@@ -149,7 +154,7 @@ def run(args) -> int:
     _check_args(args)
     from rig.dbc import load_dbc
 
-    named, glob = _split(args, None)
+    named, glob = _split(args)
     if args.read:
         return _run_file(args, named, glob)
     cfg, rig = _buses.load(args)
@@ -185,26 +190,35 @@ def run(args) -> int:
         raise UsageError("rig dump: --schedule: none of the buses carries REF (the dcs bus does)")
     stats = monitor.BusStats(bitrates, namers, data_rates) if args.stats else None
     sink = _Sink(args, [t.shown for t, _ in targets], decoders, annotators, stats)
-    _buses.install_sigterm()
     buses = []
-    q: queue.Queue = queue.Queue(maxsize=100_000)
+    q: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
     filters = {t.shown: fs for t, fs in targets}
-    pump = None
-    try:
-        for t, fs in targets:
-            buses.append((t.shown, _buses.open_target(t, can_filters=fs.python_can_filters())))
-        pump = _buses.Pump(buses, lambda n, m: q.put((n, m))).start()
-        return _loop(args, q, filters, sink, stats)
-    except KeyboardInterrupt:
-        return 0
-    finally:
-        if pump is not None:
-            pump.stop()
-        _buses.close_all(b for _, b in buses)
+    drops = {t.shown: 0 for t, _ in targets}
+
+    def take(name, msg):
+        # a monitor that cannot keep up drops (and says so) rather than hold the bus back
         try:
-            sys.stdout.flush()
-        except (BrokenPipeError, ValueError):
-            pass
+            q.put_nowait((name, msg))
+        except queue.Full:
+            drops[name] += 1
+
+    pump = None
+    with _buses.Signals():
+        try:
+            for t, fs in targets:
+                buses.append((t.shown, _buses.open_target(t, can_filters=fs.python_can_filters())))
+            pump = _buses.Pump(buses, take).start()
+            return _loop(args, q, filters, sink, stats, drops)
+        except KeyboardInterrupt:
+            return 0
+        finally:
+            if pump is not None:
+                pump.stop()
+            _buses.close_all(b for _, b in buses)
+            try:
+                sys.stdout.flush()
+            except (BrokenPipeError, ValueError):
+                pass
 
 
 def _namer(db):
@@ -218,7 +232,18 @@ def _namer(db):
     return lookup
 
 
-def _loop(args, q, filters, sink, stats) -> int:
+def _report_drops(drops: dict, shown: dict) -> None:
+    for name, total in drops.items():
+        n = total - shown.get(name, 0)
+        if n > 0:
+            shown[name] = total
+            print(f"DROPCOUNT: dropped {n} CAN frame{'s' if n > 1 else ''} on '{name}' socket (total drops {total})",
+                  file=sys.stderr)
+
+
+def _loop(args, q, filters, sink, stats, drops=None) -> int:
+    drops = drops if drops is not None else {}
+    drops_shown: dict = {}
     count = 0
     timeout_s = args.timeout_ms / 1000.0 if args.timeout_ms is not None else None
     last_rx = time.monotonic()
@@ -244,6 +269,8 @@ def _loop(args, q, filters, sink, stats) -> int:
                     break
         elif timeout_s is not None and now - last_rx >= timeout_s:
             break
+        if drops and (name is None or q.empty()):
+            _report_drops(drops, drops_shown)
         if stats is not None and now >= next_stats:
             next_stats = now + args.interval
             _print_stats(stats, tty)
@@ -280,8 +307,8 @@ def _run_file(args, named, glob) -> int:
     if need_cfg:
         try:
             cfg, _ = _buses.load(args)
-        except Exception:
-            if not args.dbc:
+        except RigError:
+            if not args.dbc:  # without a configuration, --dbc still decodes
                 raise
     override = load_dbc(args.dbc) if args.dbc else None
     for n in wanted:

@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass, field
 
 from rig.cli import _buses
-from rig.errors import UsageError
+from rig.errors import RigError, UsageError
 
 
 def add_subparser(sub) -> None:
@@ -122,8 +122,8 @@ def run(args) -> int:
     cfg = None
     try:
         cfg, _ = _buses.load(args)
-    except Exception:
-        if not args.dbc:
+    except RigError:
+        if not args.dbc:  # without a configuration, --dbc still decodes
             raise
     dbs = {}
     override = load_dbc(args.dbc) if args.dbc else None
@@ -142,7 +142,7 @@ def run(args) -> int:
     empty = [s.spec for s in series if not s.t]
     if len(empty) == len(series):
         raise UsageError(f"rig plot: {args.file}: none of {', '.join(empty)} was found in the recording")
-    t0, t1 = rec.span()
+    t1 = rec.span()[1]
     t0 = min(f.timestamp for f in rec.frames)
     intervals = fault_intervals(rec.events, t1)
     gaps = [e for e in rec.events if e.kind == "gap"]

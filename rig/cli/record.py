@@ -59,11 +59,11 @@ def run(args) -> int:
             _buses.check_up(t, cfg.rig.run_root, hint=", or add --wait to record it coming up")
     codecs = {t.shown: Codec(t.dbc_path, t.bus) for t in targets if t.dbc_path is not None}
     run_dir = paths.run_dir(rig, cfg.rig.run_root)
-    _buses.install_sigterm()
     buses = []
     pump = None
     rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval)
     progress = monitor.Progress(sys.stderr, "recording", force=False)
+    sig = _buses.Signals().__enter__()
     try:
         for t in targets:
             buses.append((t.shown, _buses.open_target(t)))
@@ -110,10 +110,14 @@ def run(args) -> int:
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the normal way to stop a recording
         pass
     finally:
-        if pump is not None:
-            pump.stop()
-        _buses.close_all(b for _, b in buses)
-        rec.stop()
+        sig.quiet()  # a second Ctrl-C or SIGTERM must not cut the file's trailer short
+        try:
+            if pump is not None:
+                pump.stop()
+            _buses.close_all(b for _, b in buses)
+            rec.stop()
+        finally:
+            sig.__exit__()
     progress.update(rec.frames, f"{len(rec.events)} events", final=True)
     if not args.quiet:
         more = f", {rec.errors} not written" if rec.errors else ""

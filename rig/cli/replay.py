@@ -87,11 +87,11 @@ def run(args) -> int:
                                                           if e.kind not in ("start", "stop", "channels", "recording")],
                    key=lambda x: (x[0], x[1]))
     t_first = items[0][0]
-    _buses.install_sigterm()
     buses: dict[str, object] = {}
     progress = monitor.Progress(sys.stderr, "replaying") if not args.quiet else None
     sent = 0
     failed = 0
+    sig = _buses.Signals().__enter__()
     try:
         for n, t in targets.items():
             buses[n] = _buses.open_target(t, receive_own_messages=False)
@@ -129,6 +129,7 @@ def run(args) -> int:
         pass
     finally:
         _buses.close_all(buses.values())
+        sig.__exit__()
     if progress is not None:
         progress.update(sent, final=True)
     if not args.quiet:

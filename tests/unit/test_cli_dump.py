@@ -389,3 +389,36 @@ def test_errors_that_need_a_recording(capsys, recording, tmp_path, project_root,
     for argv, line in cases:
         rc, out, err = run_cli(capsys, *argv)
         assert (rc, out, err) == (2, "", line + "\n"), argv
+
+
+def test_dump_timeout_ends_a_silent_dump(capsys, vconfig):
+    t0 = time.monotonic()
+    rc, out, err = run_cli(capsys, "dump", "dcs", "-T", "300", "--config", str(vconfig))
+    took = time.monotonic() - t0
+    assert (rc, out, err) == (0, "", "")
+    assert 0.3 <= took < 5.0
+
+
+def test_dump_live_stats_refreshes(capsys, vconfig, monkeypatch):
+    rig = "tt" + str(time.monotonic_ns())[-6:]
+    monkeypatch.setenv("RIG_NAME", rig)
+    th, box = _in_thread(lambda: main(["dump", "dcs", "--stats", "--interval", "0.3", "-T", "400",
+                                       "--config", str(vconfig)]))
+    tx = can.Bus(interface="virtual", channel=f"{rig}/dcs")
+    codec = Codec(DCS, "dcs")
+    try:
+        time.sleep(0.2)
+        due = time.monotonic()
+        for i in range(100):  # 1 s of REF at 100 Hz, on absolute deadlines
+            tx.send(codec.encode("REF", {"CYCLE_COUNT": i % 4}, timestamp=time.time()))
+            due += 0.01
+            time.sleep(max(0.0, due - time.monotonic()))
+    finally:
+        th.join(10)
+        tx.shutdown()
+    out, err = capsys.readouterr()
+    assert box.get("rc") == 0, err
+    blocks = [b for b in out.split("\n\n") if b.strip()]
+    assert len(blocks) >= 3, out  # refreshed every 0.3 s, plus the final table
+    rates = [float(line.split()[3]) for b in blocks[1:-1] for line in b.splitlines() if " REF " in line]
+    assert rates and all(50 < r < 150 for r in rates), rates
