@@ -278,6 +278,7 @@ class NodeShell:
         self.handover_due: float | None = None
         self._lower_refs = 0
         self._lower_id: int | None = None
+        self._gap_next = False
         self.watch_due: float | None = (t0 + s.takeover_s(self.rank)) if self.potential_master else None
         self._trig: list[tuple[float, float, Window]] = []  # (trigger time incl. slip, planned, window)
         self._arb: list[tuple[float, float, Window]] = []
@@ -319,7 +320,7 @@ class NodeShell:
         self.counts = {
             "lost_slots": 0, "guardian_refusals": 0, "late_steps": 0, "overruns": 0, "empty_slots": 0,
             "silenced_slots": 0, "steps": 0, "step_errors": 0, "tx_frames": 0, "tx_errors": 0, "ref_missing": 0,
-            "ref_sent": 0, "late_refs": 0, "late_handovers": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
+            "ref_sent": 0, "late_refs": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
             "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "input_overflow": 0,
             "unknown_frames": 0, "filtered_frames": 0, "cmd_refused": 0, "bus_reconnects": 0,
         }
@@ -864,10 +865,6 @@ class NodeShell:
             self.handover_due = None
             if self._silenced(now) or self.is_master:
                 return
-            if now - planned > s.ref_window.tx_enable_s:
-                # woken too late: the backup's next REF may be on its way; try in the next cycle
-                self.counts["late_handovers"] += 1
-                return
             self.is_master = True
             self.counts["takeovers"] += 1
             log.info("%s: takes the time master role back (handover)", self.name)
@@ -876,15 +873,15 @@ class NodeShell:
             return
         planned = self.ref_due
         self.ref_due = planned + s.cycle_s
-        gap = False
-        if now - self.ref_due >= 0:  # missed whole cycles: skip ahead, and say so in GAP
+        if now - self.ref_due >= 0:  # missed whole cycles: skip ahead
             self.counts["overruns"] += 1
             self.ref_due = now + s.cycle_s
-            gap = True
         if self._silenced(now):
             return
         if now - planned > s.ref_window.tx_enable_s:
             self.counts["late_refs"] += 1
+        gap = self._gap_next
+        self._gap_next = False
         self._send_ref(now, planned, gap=gap, outs=outs)
 
     def _watch(self, now: float, outs: list[Out]) -> None:

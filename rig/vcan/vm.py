@@ -50,9 +50,6 @@ DEFAULT_MEM_MB = 512
 DEFAULT_CPUS = 2
 
 #: Variables passed from the caller's environment into the guest when they are set.
-#: PYTHONDONTWRITEBYTECODE is left out on purpose: in the guest, byte code goes to the RAM
-#: overlay (never to the host), and compiling a module once per VM instead of once per process
-#: saves seconds per Python start under TCG.
 PASSED_ENV = (
     "PATH",
     "HOME",
@@ -64,6 +61,7 @@ PASSED_ENV = (
     "VIRTUAL_ENV",
     "PYTHONPATH",
     "PYTHONHASHSEED",
+    "PYTHONDONTWRITEBYTECODE",
     "PYTHONUNBUFFERED",
     "PYTEST_ADDOPTS",
     "CI",
