@@ -53,6 +53,11 @@ HEALTH_NAMES = ("ok", "tracking_error", "lock_in_place", "hard_over", "lvdt_faul
                 "safe_position", "init")
 
 
+def _finite(x: float) -> float | None:
+    """``x``, or None when it is not a finite number (status goes into JSON)."""
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
 class _Value:
     """The last intact reading of one measured value."""
 
@@ -345,9 +350,9 @@ class CoreNode(Node):
             "s": list(self._s),
             "u": list(self.u),
             "demand": dict(self.demand),
-            "measured": {"nh_pct": self.nh.value, "nh_valid": self.nh.valid, "pi_t": self.pi_t.value,
-                         "pi_t_valid": self.pi_t.valid},
-            "actuators": {a: {"position": self.act[a].value, "health": self.health[a]} for a in ACTUATORS},
+            "measured": {"nh_pct": _finite(self.nh.value), "nh_valid": self.nh.valid,
+                         "pi_t": _finite(self.pi_t.value), "pi_t_valid": self.pi_t.valid},
+            "actuators": {a: {"position": _finite(self.act[a].value), "health": self.health[a]} for a in ACTUATORS},
             "membership": self.membership,
             "master_id": self.master_id,
             **self.counts,
