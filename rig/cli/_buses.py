@@ -15,7 +15,6 @@ from __future__ import annotations
 import difflib
 import os
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -61,7 +60,9 @@ def load(args):
 
 def socketcan_exists(iface: str) -> bool:
     """Is there a network interface of that name (a SocketCAN device)?"""
-    return bool(iface) and "/" not in iface and os.path.exists(f"/sys/class/net/{iface}")
+    from rig.bus import interface_exists
+
+    return interface_exists(iface)
 
 
 @dataclass
