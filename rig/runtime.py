@@ -138,6 +138,21 @@ class ActiveFault:
         }
 
 
+class _Emitter(list):
+    """A list of outgoing frames that hands each one on as it is appended."""
+
+    def __init__(self, emit: Callable[[Out], None]):
+        super().__init__()
+        self.emit = emit
+
+    def append(self, out: Out) -> None:  # noqa: D401 - list API
+        self.emit(out)
+
+    def extend(self, outs) -> None:
+        for o in outs:
+            self.emit(o)
+
+
 class _Limiter:
     """Log a kind of problem at most once per ``every_s`` seconds (of the shell's clock)."""
 
@@ -278,7 +293,6 @@ class NodeShell:
         self.handover_due: float | None = None
         self._lower_refs = 0
         self._lower_id: int | None = None
-        self._gap_next = False
         self.watch_due: float | None = (t0 + s.takeover_s(self.rank)) if self.potential_master else None
         self._trig: list[tuple[float, float, Window]] = []  # (trigger time incl. slip, planned, window)
         self._arb: list[tuple[float, float, Window]] = []
@@ -302,6 +316,7 @@ class NodeShell:
         self.fresh: set[str] = set()
         self._buf_version = 0
         self._prepared: tuple[float, int, list] | None = None
+        self._prepared_ref: tuple | None = None
         self.events: deque[tuple[str, Mapping[str, float]]] = deque()
         # ----------------------------------------------------------- faults
         self.faults: list[ActiveFault] = []
@@ -320,7 +335,7 @@ class NodeShell:
         self.counts = {
             "lost_slots": 0, "guardian_refusals": 0, "late_steps": 0, "overruns": 0, "empty_slots": 0,
             "silenced_slots": 0, "steps": 0, "step_errors": 0, "tx_frames": 0, "tx_errors": 0, "ref_missing": 0,
-            "ref_sent": 0, "late_refs": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
+            "ref_sent": 0, "late_refs": 0, "late_handovers": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
             "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "input_overflow": 0,
             "unknown_frames": 0, "filtered_frames": 0, "cmd_refused": 0, "bus_reconnects": 0,
         }
@@ -641,9 +656,13 @@ class NodeShell:
             best_t, best_p = st, _P_STEP
         return best_t, best_p
 
-    def run(self, now: float) -> list[Out]:
-        """Perform everything due at ``now`` (in time order) and return the frames to send now."""
-        outs: list[Out] = []
+    def run(self, now: float, emit: Callable[[Out], None] | None = None) -> list[Out]:
+        """Perform everything due at ``now`` (in time order) and return the frames to send now.
+
+        ``emit``: called with each frame as soon as it is ready (the real-time runner sends it
+        at once, before the shell's bookkeeping); the returned list is then empty.
+        """
+        outs: list[Out] = _Emitter(emit) if emit is not None else []
         for _ in range(10_000):
             t, kind = self._next_action(now)
             if t > now:
@@ -763,8 +782,12 @@ class NodeShell:
             st.counters[name] = (st.counters.get(name, 0) + 1) % enc.counter_mod
 
     def prepare(self, t: float) -> None:
-        """Encode the frames of the Tx trigger at ``t`` ahead of time (the real-time runner calls
-        this before its final spin, so the trigger costs only the send)."""
+        """Encode the frames of the Tx trigger or REF at ``t`` ahead of time (the real-time runner
+        calls this before its final spin, so the trigger costs little more than the send)."""
+        if self.ref_due is not None and self.ref_due == t and self.is_master:
+            built = self._ref_frame(t, False)
+            self._prepared_ref = (t, *built) if built is not None else None
+            return
         if not self._trig or self._trig[0][0] != t:
             return
         w = self._trig[0][2]
@@ -844,6 +867,9 @@ class NodeShell:
         bus = self.tt_bus or self.buses[0]
         n = 0
         due = self._babble_due if self._babble_due is not None else now
+        if self._silenced(now):  # silence wins: nothing at all goes out
+            self._babble_due = max(due, now) + period
+            return
         while due <= now and n < BABBLE_BURST_MAX:
             self._babble_seq += 1
             msg = can.Message(arbitration_id=cid, is_extended_id=False, data=struct.pack("<Q", self._babble_seq),
@@ -855,8 +881,6 @@ class NodeShell:
         if due <= now:  # too far behind: do not try to catch up
             due = now + period
         self._babble_due = due
-        if self._silenced(now):
-            del outs[len(outs) - n:]
 
     def _ref_action(self, now: float, outs: list[Out]) -> None:
         s = self.sched
@@ -864,6 +888,10 @@ class NodeShell:
             planned = self.handover_due
             self.handover_due = None
             if self._silenced(now) or self.is_master:
+                return
+            if now - planned > s.ref_window.tx_enable_s:
+                # woken too late: the backup's next REF may be on its way; try in the next cycle
+                self.counts["late_handovers"] += 1
                 return
             self.is_master = True
             self.counts["takeovers"] += 1
@@ -873,15 +901,15 @@ class NodeShell:
             return
         planned = self.ref_due
         self.ref_due = planned + s.cycle_s
-        if now - self.ref_due >= 0:  # missed whole cycles: skip ahead
+        gap = False
+        if now - self.ref_due >= 0:  # missed whole cycles: skip ahead, and say so in GAP
             self.counts["overruns"] += 1
             self.ref_due = now + s.cycle_s
+            gap = True
         if self._silenced(now):
             return
         if now - planned > s.ref_window.tx_enable_s:
             self.counts["late_refs"] += 1
-        gap = self._gap_next
-        self._gap_next = False
         self._send_ref(now, planned, gap=gap, outs=outs)
 
     def _watch(self, now: float, outs: list[Out]) -> None:
@@ -905,33 +933,63 @@ class NodeShell:
             self.integrating = True
             self._limit("ref_missing", now, "%s: REF missing (watch trigger)", self.name)
 
-    def _send_ref(self, now: float, planned: float, *, gap: bool, outs: list[Out]) -> None:
+    def _ref_content(self, now: float, gap: bool) -> tuple[int, int, int | None]:
+        """(cycle count, membership vector, counter) of a REF sent at ``now`` (no side effect)."""
         s = self.sched
-        st = self.bus[self.tt_bus]
         if self.cycle_start is None:
             cc = 0
         else:
             n = max(1, round((now - self.cycle_start) / s.cycle_s))
             cc = (self.cycle_count + (1 if not gap else n)) % s.cycles
-        bits = self._close_membership()
-        enc = st.encoders.get(s.ref.name)
-        if enc is None:
-            enc = st.encoders[s.ref.name] = Encoder(st.codec, s.ref.name)
-        sig = {"CYCLE_COUNT": cc, "MASTER_ID": self.node_id, "GAP": 1 if gap else 0, "MEMBERSHIP": bits}
-        kw: dict[str, Any] = {"timestamp": now}
+        bits = self.heard_bits
+        if self.cycle_start is not None and self._owners_in:
+            for nid in self._owners_in[self.cycle_count % len(self._owners_in)]:
+                bits = bits | (1 << nid) if nid in self._heard_now else bits & ~(1 << nid)
+        enc = self._ref_encoder()
         counter = None
         if enc.has_counter:
             counter = ((self._ref_counter + 1) if self._ref_counter is not None else 0) % enc.counter_mod
+        return cc, bits, counter
+
+    def _ref_encoder(self) -> Encoder:
+        st = self.bus[self.tt_bus]
+        name = self.sched.ref.name
+        enc = st.encoders.get(name)
+        if enc is None:
+            enc = st.encoders[name] = Encoder(st.codec, name)
+        return enc
+
+    def _ref_frame(self, now: float, gap: bool) -> tuple[can.Message, int, int, int | None] | None:
+        cc, bits, counter = self._ref_content(now, gap)
+        sig = {"CYCLE_COUNT": cc, "MASTER_ID": self.node_id, "GAP": 1 if gap else 0, "MEMBERSHIP": bits}
+        kw: dict[str, Any] = {"timestamp": now}
+        if counter is not None:
             kw["counter"] = counter
         try:
-            msg = enc.encode(sig, **kw)
+            return self._ref_encoder().encode(sig, **kw), cc, bits, counter
         except DbcError as exc:
             self.counts["tx_errors"] += 1
             self._limit("ref", now, "%s: cannot encode REF: %s", self.name, exc)
-            return
+            return None
+
+    def _send_ref(self, now: float, planned: float, *, gap: bool, outs: list[Out]) -> None:
+        s = self.sched
+        prep = self._prepared_ref
+        self._prepared_ref = None
+        built = None
+        if prep is not None and prep[0] == planned and not gap:
+            content = self._ref_content(now, gap)
+            if content == (prep[2], prep[3], prep[4]):
+                built = prep[1:]
+        if built is None:
+            built = self._ref_frame(now, gap)
+            if built is None:
+                return
+        msg, cc, bits, counter = built
         self._ref_counter = counter
         self.counts["ref_sent"] += 1
         outs.append(Out(self.tt_bus, msg, planned, "ref", s.ref_window))
+        self._close_membership()
         self._new_cycle(now, cc, self.node_id, gap, bits, close=False)
         self._ref_open_own = True
 
@@ -1168,26 +1226,28 @@ class RealTimeRunner:
             self._drain(b)
 
     def _send(self, outs: list[Out]) -> None:
-        shell = self.shell
-        clock = self.clock
         for out in outs:
-            bus = self.buses.get(out.bus)
-            t = clock()
-            if bus is None:
-                shell.record_send(out, t, ok=False)
-                continue
-            try:
-                bus.send(out.msg, timeout=0.0 if out.kind == "babble" else 0.005)
-            except can.CanError as exc:  # disconnected, bus-off, held back: counted, not fatal
-                shell.record_send(out, t, ok=False)
-                if out.kind != "babble":
-                    shell._limit("send:" + out.bus, t, "%s: send on %s failed: %s", shell.name, out.bus, exc)
-                continue
-            except (OSError, ValueError) as exc:
-                shell.record_send(out, t, ok=False)
-                self._bus_failed(out.bus, exc)
-                continue
-            shell.record_send(out, t)
+            self._send_one(out)
+
+    def _send_one(self, out: Out) -> None:
+        shell = self.shell
+        bus = self.buses.get(out.bus)
+        t = self.clock()
+        if bus is None:
+            shell.record_send(out, t, ok=False)
+            return
+        try:
+            bus.send(out.msg, timeout=0.0 if out.kind == "babble" else 0.005)
+        except can.CanError as exc:  # disconnected, bus-off, held back: counted, not fatal
+            shell.record_send(out, t, ok=False)
+            if out.kind != "babble":
+                shell._limit("send:" + out.bus, t, "%s: send on %s failed: %s", shell.name, out.bus, exc)
+            return
+        except (OSError, ValueError) as exc:
+            shell.record_send(out, t, ok=False)
+            self._bus_failed(out.bus, exc)
+            return
+        shell.record_send(out, t)
 
     # ----------------------------------------------------------------- metrics
     def snapshot(self, now: float | None = None) -> dict[str, Any]:
@@ -1236,11 +1296,10 @@ class RealTimeRunner:
                 for b in list(self.buses):
                     if b != tt:
                         self._drain(b)
-            outs = shell.run(now)
-            if outs:
-                self._send(outs)
-                if tt is not None and tt in self.buses:
-                    self._drain(tt)  # a send may have moved received frames into a local queue
+            sent = shell.counts["tx_frames"] + shell.counts["tx_errors"]
+            shell.run(now, emit=self._send_one)
+            if tt is not None and tt in self.buses and shell.counts["tx_frames"] + shell.counts["tx_errors"] != sent:
+                self._drain(tt)  # a send may have moved received frames into a local queue
             now = clock()
             t_next, precise = shell.next_event(now)
             if now - self._last_metrics >= self.metrics_period and (t_next - now > 0.003 or
@@ -1250,7 +1309,10 @@ class RealTimeRunner:
                     self._reconnect(now)
                 continue
             wake = t_next - spin if precise else t_next
-            wake = min(wake, end, self._last_metrics + self.metrics_period)
+            t_metrics = self._last_metrics + self.metrics_period
+            if t_metrics > now:  # (when already due, it waits for a gap after the coming trigger)
+                wake = min(wake, t_metrics)
+            wake = min(wake, end)
             timeout = wake - now
             if timeout > 0:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
@@ -1285,9 +1347,7 @@ class RealTimeRunner:
                     pass
                 t_go = clock()
                 shell.spin.add(t_go, t_go - t_spin)
-                outs = shell.run(t_go)
-                if outs:
-                    self._send(outs)
+                shell.run(t_go, emit=self._send_one)
         self.write_metrics(clock())
 
     def dump_samples(self, path: Path) -> None:

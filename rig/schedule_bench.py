@@ -342,6 +342,53 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
     return res
 
 
+def lockstep_speed(sim_s: float = 10.0, config: str | None = None, seed: int = 0) -> dict[str, Any]:
+    """How much faster than real time the lockstep harness runs the configured rig.
+
+    Returns the simulated and wall/CPU seconds, the speed-up, and the share of the time spent in
+    the nodes' own ``step`` (the rest is the runtime shells, the codec and the simulated buses).
+    """
+    import logging
+
+    from rig.config import load_config
+    from rig.lockstep import Lockstep
+
+    cfg = load_config(config)
+    logging.getLogger("rig.runtime").setLevel(logging.ERROR)
+    ls = Lockstep(cfg, seed=seed)
+    spent = {n: 0.0 for n in ls.nodes}
+    for n, node in ls.nodes.items():
+        orig = node.step
+
+        def timed(t, inputs, orig=orig, n=n, clock=time.perf_counter):
+            t0 = clock()
+            try:
+                return orig(t, inputs)
+            finally:
+                spent[n] += clock() - t0
+
+        node.step = timed
+    ls.run_until(0.5)  # start-up: master elected, membership full
+    for n in spent:
+        spent[n] = 0.0
+    frames = sum(b.frames for b in ls.buses.values())
+    w0, c0 = time.perf_counter(), time.process_time()
+    ls.run_until(0.5 + sim_s)
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    frames = sum(b.frames for b in ls.buses.values()) - frames
+    steps = sum(sh.counts["steps"] for sh in ls.shells.values())
+    node_s = sum(spent.values())
+    return {
+        "nodes": len(ls.nodes), "sim_s": sim_s, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
+        "x_wall": round(sim_s / wall, 2), "x_cpu": round(sim_s / cpu, 2),
+        "frames_per_sim_s": round(frames / sim_s), "steps_per_sim_s": round(steps / (0.5 + sim_s)),
+        "node_step_share": round(node_s / wall, 3),
+        "node_step_s": {n: round(v, 3) for n, v in spent.items()},
+        "x_without_node_steps": round(sim_s / max(wall - node_s, 1e-9), 2),
+        "lost_slots": sum(sh.counts["lost_slots"] for sh in ls.shells.values()),
+    }
+
+
 def report(res: dict[str, Any]) -> str:
     """The figures as a table."""
     def f(d: dict, k: str) -> str:
@@ -382,10 +429,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="measure 10 s instead of 60 s")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE")
     p.add_argument("--config", metavar="FILE", help="configuration whose schedule is measured")
+    p.add_argument("--lockstep", type=float, metavar="SIM_S", help="instead: measure the lockstep harness's speed "
+                   "over SIM_S simulated seconds of the configured rig")
     p.add_argument("--bare-loop", nargs=2, metavar=("SECONDS", "OUT"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.bare_loop:
         return bare_loop(float(args.bare_loop[0]), args.bare_loop[1])
+    if args.lockstep:
+        r = lockstep_speed(args.lockstep, args.config)
+        print(f"lockstep, {r['nodes']} nodes, {r['sim_s']:g} simulated s: {r['wall_s']} s wall ({r['x_wall']}x real "
+              f"time), {r['cpu_s']} s CPU ({r['x_cpu']}x); {r['frames_per_sim_s']} frames and {r['steps_per_sim_s']} "
+              f"steps per simulated second; the nodes' own steps take {r['node_step_share'] * 100:.0f} % "
+              f"({r['x_without_node_steps']}x without them); lost slots {r['lost_slots']}")
+        print("node step seconds: " + ", ".join(f"{n} {v}" for n, v in r["node_step_s"].items()))
+        if args.json:
+            Path(args.json).write_text(json.dumps(r, indent=1) + "\n")
+        return 0
     from rig.errors import RigError
 
     try:
