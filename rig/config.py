@@ -308,6 +308,8 @@ class NodeConfig:
     autostart: bool = True
     #: Real-time niceness hint: lower = more important (passed to os.nice as an increment).
     nice: int = 0
+    #: SCHED_FIFO priority 1..99 when [supervisor].realtime is on (0: normal scheduling).
+    rt_priority: int = num(0, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
     #: Keyword arguments for the node's ``from_config`` (the node class checks them).
     args: dict[str, Any] = num({})
     name: str = field(default="", metadata={"derived": True})
@@ -328,6 +330,11 @@ class SupervisorConfig:
     watchdog_s: float = num(2.0, **POSITIVE)
     #: ``rig up`` waits at most this long for full membership.
     up_timeout_s: float = num(20.0, **POSITIVE)
+    #: Run brokers and nodes with SCHED_FIFO at their rt_priority, as a real-time target would
+    #: (needs root or CAP_SYS_NICE; without it they run at normal priority and their log says so).
+    realtime: bool = True
+    #: SCHED_FIFO priority of the embedded-bus brokers (every frame passes through them).
+    broker_rt_priority: int = num(30, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
 
 
 #: Section name -> "module:Class" (trailing * = table of named tables).

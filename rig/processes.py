@@ -78,6 +78,8 @@ class ManagedProcess:
         The process writes ``RUN_DIR/metrics/NAME.json`` at >= 2 Hz; its mtime is the watchdog stamp.
     nice : int
         Niceness increment applied in the child before exec.
+    rt_priority : int
+        SCHED_FIFO priority applied in the child before exec (0: normal scheduling).
     """
 
     name: str
@@ -86,6 +88,7 @@ class ManagedProcess:
     restart: bool = True
     heartbeat: bool = False
     nice: int = 0
+    rt_priority: int = 0
 
     def argv(self, ctx: LaunchContext) -> list[str]:
         """The command line of the process."""
@@ -191,6 +194,7 @@ def node_processes(cfg: RigConfig) -> list[NodeProcess]:
             should_run=autostart_or_only(name),
             restart=nc.restart,
             nice=nc.nice,
+            rt_priority=nc.rt_priority if cfg.supervisor.realtime else 0,
             node_id=nc.node_id,
         )
         for name, nc in cfg.nodes.items()
@@ -204,7 +208,8 @@ def broker_processes(ctx: LaunchContext, nodes: Sequence[NodeProcess]) -> list[B
         for b in ctx.cfg.nodes[n.name].buses:
             if b not in used:
                 used.append(b)
-    return [BrokerProcess(f"bus-{b}", bus=b) for b in used if bus_backend(ctx.cfg, b) == "rigbus"]
+    prio = ctx.cfg.supervisor.broker_rt_priority if ctx.cfg.supervisor.realtime else 0
+    return [BrokerProcess(f"bus-{b}", bus=b, rt_priority=prio) for b in used if bus_backend(ctx.cfg, b) == "rigbus"]
 
 
 def rig_processes(ctx: LaunchContext) -> list[ManagedProcess]:

@@ -235,8 +235,10 @@ except OSError:  # pragma: no cover - every Linux has a libc
 _PR_SET_PDEATHSIG = 1
 
 
-def _child_setup(nice: int, parent: int) -> Callable[[], None]:
-    """Runs in the child before exec: die with the supervisor, apply the niceness increment."""
+def _child_setup(nice: int, parent: int, rt_priority: int = 0) -> Callable[[], None]:
+    """Runs in the child before exec: die with the supervisor, apply the niceness increment and
+    the SCHED_FIFO priority (a real-time target's scheduling; the kernel's RT throttling keeps
+    5 % of each core for everything else)."""
 
     def setup() -> None:
         if _libc is not None:
@@ -248,6 +250,12 @@ def _child_setup(nice: int, parent: int) -> Callable[[], None]:
                 os.nice(nice)
             except OSError:
                 pass  # a negative increment needs privileges; run at the inherited priority
+        if rt_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+            except (OSError, AttributeError) as exc:
+                os.write(2, f"rig: SCHED_FIFO priority {rt_priority} not available ({exc}); "
+                            f"running with normal scheduling\n".encode())
 
     return setup
 
@@ -447,7 +455,7 @@ class Supervisor:
                     env=env,
                     cwd=str(self.run_dir),
                     start_new_session=True,
-                    preexec_fn=_child_setup(p.spec.nice, os.getpid()),
+                    preexec_fn=_child_setup(p.spec.nice, os.getpid(), p.spec.rt_priority),
                     close_fds=True,
                 )
             except OSError as exc:
