@@ -295,6 +295,10 @@ QUANTITIES: dict[str, tuple[str, str, str | None]] = {
 }
 
 
+#: (message, signal) -> the validity bit that must be 1 for a sample to count
+VALIDITY = {("DAQ_SPOOL", "NH_PCT"): "NH_VALID", ("DAQ_GASPATH", "PI_T"): "PI_T_VALID"}
+
+
 def member_ids(cfg) -> tuple[int, ...]:
     return tuple(n.node_id for n in cfg.nodes.values() if n.node_id)
 
@@ -353,6 +357,10 @@ class Trace:
         else:
             raise UsageError(f"signal {ref!r}: expected one of {', '.join(QUANTITIES)} or MESSAGE.SIGNAL")
         ts, vs = self.series.get(msg, ([], []))
+        valid = VALIDITY.get((msg, sig))
+        if valid is not None:  # a sample its DAQ node flagged invalid is not a measurement
+            keep = [i for i, s in enumerate(vs) if s.get(valid, 1)]
+            ts, vs = [ts[i] for i in keep], [vs[i] for i in keep]
         t = np.asarray(ts, dtype=float)
         v = np.asarray([s.get(sig, math.nan) for s in vs], dtype=float)
         if dkey is not None:
