@@ -6,7 +6,8 @@ event on stdout.
 
 Phases
 ------
-1. raw Unix-socket ping-pong between two processes with 88-byte records (the floor);
+1. raw Unix-socket ping-pong between two processes with 88-byte records (the floor), and the
+   same through a relay process (the floor of any broker: four hops per round trip);
 2. rigbus ping-pong (send, the other process echoes, receive), bit timing off;
 3. the same with bit timing on (500 kbit/s: the round trip includes two frame times);
 4. lossless throughput from one sender to 3 receiver processes, bit timing off: every
@@ -94,13 +95,19 @@ def _emit(obj: dict) -> None:
     sys.stdout.flush()
 
 
-def _worker_raw_echo(path: str) -> int:
-    ls = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    ls.bind(path)
-    ls.listen(1)
-    _emit({"ready": True})
-    s, _ = ls.accept()
-    ls.close()
+def _worker_raw_echo(path: str, mode: str = "listen") -> int:
+    if mode == "connect":
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(path)
+        s.sendall(b"B")
+        _emit({"ready": True})
+    else:
+        ls = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        ls.bind(path)
+        ls.listen(1)
+        _emit({"ready": True})
+        s, _ = ls.accept()
+        ls.close()
     buf = b""
     while True:
         data = s.recv(65536)
@@ -110,6 +117,31 @@ def _worker_raw_echo(path: str) -> int:
         while len(buf) >= wire.RECORD:
             rec, buf = buf[: wire.RECORD], buf[wire.RECORD :]
             s.sendall(rec)
+
+
+def _worker_raw_relay(path: str) -> int:
+    """Forward bytes between two connections: the broker's topology with no bus logic."""
+    import select as _sel
+
+    ls = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    ls.bind(path)
+    ls.listen(2)
+    _emit({"ready": True})
+    peers = {}
+    while len(peers) < 2:
+        c, _ = ls.accept()
+        peers[c.recv(1)] = c
+    ls.close()
+    a, b = peers[b"A"], peers[b"B"]
+    other = {a.fileno(): b, b.fileno(): a}
+    socks = [a, b]
+    while True:
+        r, _, _ = _sel.select(socks, [], [])
+        for s in r:
+            data = s.recv(65536)
+            if not data:
+                return 0
+            other[s.fileno()].sendall(data)
 
 
 def _worker_echo(channel: str) -> int:
@@ -205,14 +237,19 @@ def _stop_broker(rig: str, bus: str) -> None:
         time.sleep(0.01)
 
 
-def raw_pingpong(n: int, prog: Progress) -> dict:
+def raw_pingpong(n: int, prog: Progress, relay: bool = False) -> dict:
+    """Round trips of 88-byte records to an echo process (``relay``: through a relay process)."""
     d = tempfile.mkdtemp(prefix="rigbench-")
     path = os.path.join(d, "raw.sock")
-    w = _Worker("raw-echo", path)
+    ws = [_Worker("raw-relay", path)] if relay else [_Worker("raw-echo", path)]
     try:
-        w.line()
+        ws[0].line()
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         s.connect(path)
+        if relay:
+            s.sendall(b"A")
+            ws.append(_Worker("raw-echo", path, "connect"))
+            ws[1].line()
         rec = wire.frame_record(PING_ID, 0, 8, bytes(8))
         samples = []
         for i in range(n + n // 10):
@@ -226,7 +263,8 @@ def raw_pingpong(n: int, prog: Progress) -> dict:
             prog.update(f"{i + 1}/{n + n // 10}")
         s.close()
     finally:
-        w.close()
+        for w in ws:
+            w.close()
         shutil.rmtree(d, ignore_errors=True)
     return summarize(samples)
 
@@ -322,6 +360,7 @@ def run(quick: bool = False, progress: Progress | None = None) -> dict:
                  "bitrate": BITRATE}
     phases = [
         ("raw", "raw Unix-socket ping-pong", lambda: raw_pingpong(n_pp, prog)),
+        ("raw_relay", "raw Unix-socket ping-pong via a relay process", lambda: raw_pingpong(n_pp, prog, relay=True)),
         ("pingpong_off", "rigbus ping-pong, bit timing off", lambda: rigbus_pingpong(rig, "pp-off", n_pp, False, prog)),
         ("pingpong_on", "rigbus ping-pong, bit timing on", lambda: rigbus_pingpong(rig, "pp-on", n_pp // 4, True, prog)),
         ("throughput_off", "throughput to 3 receivers, bit timing off", lambda: throughput(rig, "tp-off", n_tp, False, prog)),
@@ -346,6 +385,7 @@ def run(quick: bool = False, progress: Progress | None = None) -> dict:
         "pingpong_off_p50_vs_raw": res["pingpong_off"]["p50_us"] / raw,
         "pingpong_on_p50_vs_raw": res["pingpong_on"]["p50_us"] / raw,
         "pingpong_off_p99_vs_raw": res["pingpong_off"]["p99_us"] / res["raw"]["p99_us"],
+        "pingpong_off_p50_vs_raw_relay": res["pingpong_off"]["p50_us"] / res["raw_relay"]["p50_us"],
     }
     res["goals"] = {
         "p50_us": GOAL_P50_US, "p50_met": res["pingpong_off"]["p50_us"] <= GOAL_P50_US,
@@ -362,8 +402,8 @@ def report(res: dict) -> str:
              f"{res['bitrate'] // 1000} kbit/s when bit timing is on ({res['elapsed_s']:.1f} s)", "",
              "ping-pong round trip            n      p50 us    p99 us    max us   p50/raw"]
     raw = res["raw"]["p50_us"]
-    for key, title in (("raw", "raw Unix socket"), ("pingpong_off", "rigbus, bit timing off"),
-                       ("pingpong_on", "rigbus, bit timing on")):
+    for key, title in (("raw", "raw Unix socket"), ("raw_relay", "raw, via a relay process"),
+                       ("pingpong_off", "rigbus, bit timing off"), ("pingpong_on", "rigbus, bit timing on")):
         r = res[key]
         lines.append(f"{title:<26} {r['n']:>7} {r['p50_us']:>11.1f} {r['p99_us']:>9.1f} {r['max_us']:>9.1f} "
                      f"{r['p50_us'] / raw:>8.2f}x")
@@ -384,11 +424,14 @@ def report(res: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
-        print("usage: python -m rig.bus.bench {raw-echo PATH | echo CHANNEL | count CHANNEL N}", file=sys.stderr)
+        print("usage: python -m rig.bus.bench {raw-echo PATH [connect] | raw-relay PATH | echo CHANNEL | count CHANNEL N}",
+              file=sys.stderr)
         return 2
     role, args = argv[0], argv[1:]
     if role == "raw-echo":
-        return _worker_raw_echo(args[0])
+        return _worker_raw_echo(*args[:2])
+    if role == "raw-relay":
+        return _worker_raw_relay(args[0])
     if role == "echo":
         return _worker_echo(args[0])
     if role == "count":

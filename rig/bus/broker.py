@@ -335,6 +335,8 @@ class Broker:
                     timeout = min(timeout, left)
                 if self.blocked:
                     timeout = min(timeout, 0.1)
+                if self.unaccounted:
+                    timeout = min(timeout, 0.002)
                 if self.rl_dirty or self.bit_timing:
                     # who may be read: everyone, except senders while the bus holds them back and
                     # (bit timing) clients whose transmit FIFO is full
@@ -389,7 +391,9 @@ class Broker:
                         else:
                             waiting.discard(c)
                     touched.clear()
-                if self.unaccounted:
+                # bus time of frames sent without bit timing: in idle time, or in batches, so that
+                # it never competes with the clients for the CPU while a frame is on its way
+                if self.unaccounted and (not r or len(self.unaccounted) >= 256):
                     self._account()
                 if self.waiting or self.blocked:
                     self._check_pressure(time.monotonic())
@@ -587,22 +591,60 @@ class Broker:
     def _frames_direct(self, c: Conn, data, n: int, now: float) -> None:
         """No bit timing: the frames of one read are transmitted at once, in order.
 
-        Their bus time (bit stuffing) only feeds the statistics, so it is computed after the
-        frames have been written to the receivers (:meth:`_account`), off the latency path.
+        Their bus time (bit stuffing) only feeds the statistics, so it is computed later, off
+        the latency path (:meth:`_account`). Plain classical frames with no fault active take
+        an inlined path; everything else goes through :meth:`_transmit`.
         """
         unpack = HEAD.unpack_from
         src = c.id
         later = self.unaccounted
+        fast = not (self.drop_pct or self.corrupt_pct or self.delay_s)
+        R = self.R
+        metas = self.metas
+        per_id = self.per_id
+        pack = STAMP.pack_into
+        seq = self.seq
+        k = 0
+        nbytes = 0
         for off in range(0, n, RECORD):
             kind, flags, ln, dlc, cid = unpack(data, off)
+            if fast and (flags == 0 and cid <= 0x7FF or flags == EXT and cid <= 0x1FFFFFFF) and ln <= 8 and dlc <= 15:
+                meta = src << 40 | flags << 32 | cid
+                later.append((flags, cid, dlc, data[off + 24 : off + 24 + ln], now))
+                key = cid | flags << 29
+                per_id[key] = per_id.get(key, 0) + 1
+                nbytes += ln
+                o = len(R)
+                R += data[off : off + RECORD]
+                seq = (seq + 1) & 0xFFFFFFFF
+                pack(R, o + 8, now, src, 0, seq)
+                metas.append(meta)
+                k += 1
+                continue
+            if k:
+                self._fast_done(src, k, nbytes, seq, c)
+                k = nbytes = 0
             self.frames_in += 1
             why = self._check(c, flags, ln, dlc, cid)
             if why is not None:
                 self._bad_frame(c, why)
+                seq = self.seq
                 continue
             c.tx_frames += 1
             later.append((flags, cid, dlc, data[off + 24 : off + 24 + ln], now))
             self._transmit(data, off, src << 40 | flags << 32 | cid, 0.0, now)
+            seq = self.seq
+        if k:
+            self._fast_done(src, k, nbytes, seq, c)
+
+    def _fast_done(self, src: int, k: int, nbytes: int, seq: int, c: Conn) -> None:
+        """Book ``k`` frames that took the inlined path of :meth:`_frames_direct`."""
+        self.seq = seq
+        self.frames += k
+        self.frames_in += k
+        self.bytes += nbytes
+        c.tx_frames += k
+        self.round_srcs.add(src)
 
     def _account(self) -> None:
         """Add the bus time of frames sent without bit timing to the statistics."""

@@ -90,15 +90,16 @@ def test_rig_bench_bus_quick_writes_json(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "ping-pong round trip" in p.stdout and "throughput, 1 sender -> 3 receivers" in p.stdout
-    assert "[5/5]" in p.stderr
+    assert "[6/6]" in p.stderr
     res = json.loads(out.read_text())
-    for key in ("raw", "pingpong_off", "pingpong_on"):
+    for key in ("raw", "raw_relay", "pingpong_off", "pingpong_on"):
         assert res[key]["n"] > 0 and res[key]["p50_us"] <= res[key]["p99_us"] <= res[key]["max_us"]
     for key in ("throughput_off", "throughput_on"):
         assert res[key]["lossless"] is True and res[key]["in_order"] is True
     # bit timing on: the bus, not the software, limits the rate
     assert res["throughput_on"]["pct_of_capacity"] <= 101.0
-    assert set(res["ratios"]) == {"pingpong_off_p50_vs_raw", "pingpong_on_p50_vs_raw", "pingpong_off_p99_vs_raw"}
+    assert set(res["ratios"]) == {"pingpong_off_p50_vs_raw", "pingpong_on_p50_vs_raw", "pingpong_off_p99_vs_raw",
+                                  "pingpong_off_p50_vs_raw_relay"}
 
 
 def test_rig_bench_argument_errors_are_one_line(capsys):
