@@ -527,7 +527,7 @@ class Broker:
                 self._frames_direct(c, data, n, now)
             return
         for off in range(0, n, RECORD):
-            if c.fd not in self.conns:
+            if self.conns.get(c.fd) is not c:
                 return
             kind = data[off]
             if kind == CTRL:

@@ -6,7 +6,8 @@
 
 ``bus``: the embedded CAN bus (:mod:`rig.bus.bench`): ping-pong round-trip latency (p50, p99,
 max) and lossless throughput from one sender to 3 receivers, with bit-timing emulation off and
-on, against a raw Unix-socket ping-pong measured in the same run. A live status line on stderr
+on, against a raw Unix-socket ping-pong measured in the same run (direct, and through a relay
+process, which is the floor of any broker), with the ratios. A live status line on stderr
 shows the progress; the table goes to stdout, and ``--json FILE`` writes every figure.
 
 Each benchmark is one entry of :data:`BENCHMARKS` (``name -> (help, add_arguments, run)``), so
