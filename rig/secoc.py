@@ -126,7 +126,7 @@ class SecOC:
         last = self.last_accepted.get(can_id, -1)
         # inside the acceptance window (a small allowance for a sender clock a little ahead)
         for cand in (base + self.mod, base):
-            if cand > now_ms + 20 or cand < now_ms - self.window_ms:
+            if cand > now_ms + 20 or cand < now_ms - self.window_ms or cand < 0:
                 continue
             if hmac.compare_digest(self.mac(can_id, payload, cand).to_bytes(self.tag_bits // 8, "big"),
                                    int(tag).to_bytes(self.tag_bits // 8, "big")):
@@ -137,7 +137,8 @@ class SecOC:
                 self.counts["ok"] += 1
                 return "ok"
         cand = base
-        oldest = now_ms - self.history_ms
+        # freshness values are never negative (a clock near its epoch: lockstep, simulated time)
+        oldest = max(now_ms - self.history_ms, 0)
         while cand >= oldest:
             if cand < now_ms - self.window_ms and self.mac(can_id, payload, cand) == tag:
                 self.counts["stale"] += 1
