@@ -208,10 +208,10 @@ class CoreNode(Node):
         signals = rx.signals
         status = rx.status
         if not signals and rx.frame is not None and len(rx.frame.data) >= 4:
-            # undecodable (an unknown CMD multiplexer value): answer from the raw bytes
+            # undecodable (an unknown CMD multiplexer value, a wrong length): answer from the raw
+            # bytes, with the frame's own status; its MAC was never checked, so it is never "ok"
             data = bytes(rx.frame.data)
             signals = {"CMD": data[0] & 0xF, "FRESHNESS": data[3]}
-            status = status if status in ("auth", "replay", "stale") else "ok"
         self.gate.admit(t, status, signals, mode=self.mode, sp=self.sp, apply=self._apply)
 
     def _apply(self, cmd) -> None:
