@@ -309,6 +309,8 @@ class Broker:
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             signal.signal(sig, self._on_signal)
         signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+        if self.bit_timing:
+            _low_timer_slack()
         self.log(f"serving {self.paths.sock} at {self.bitrate} bit/s, bit timing {'on' if self.bit_timing else 'off'}")
         next_stats = time.monotonic()
         lfd = self.listener.fileno()
@@ -1113,6 +1115,20 @@ class Broker:
             os.replace(tmp, self.paths.stats)
         except OSError as exc:
             self.log(f"cannot write {self.paths.stats}: {exc}", key="stats")
+
+
+def _low_timer_slack() -> None:
+    """Ask Linux for 1 ns timer slack (default 50 us), so an emulated frame ends on time.
+
+    Frames are stamped with their computed end of transmission in any case; this only makes
+    their delivery closer to it. Best effort: nothing happens where prctl is missing.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError, TypeError):
+        pass
 
 
 def _env_float(name: str, default: float) -> float:
