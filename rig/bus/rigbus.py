@@ -511,6 +511,8 @@ class RigBus(can.BusABC):
         if now - self._last_drain > DRAIN_PERIOD_S:
             self._last_drain = now
             self._drain()
+        if self._closing:
+            raise CanOperationError(f"{self.channel_info}: the bus is shut down; frame not sent")
         if self._bus_off:
             raise CanOperationError(f"{self.channel_info}: this node is bus-off (fault injection); frame not sent")
         if not self._connected.is_set():
@@ -519,6 +521,8 @@ class RigBus(can.BusABC):
         with self._tx_lock:
             sock = self._sock
             gen = self._gen
+            if sock is None:
+                raise CanOperationError(f"{self.channel_info}: the bus is shut down; frame not sent")
             try:
                 n = sock.send(rec)
             except (BlockingIOError, InterruptedError):
@@ -574,6 +578,8 @@ class RigBus(can.BusABC):
             return  # the reconnection's hello carries them
         data = wire.ctrl_records({"op": "set_filters", "filters": self._wire_filters})
         with self._tx_lock:
+            if self._sock is None:
+                return
             try:
                 self._send_slow(self._sock, self._gen, data, 0, None)
             except CanOperationError:

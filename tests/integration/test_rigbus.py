@@ -478,3 +478,12 @@ def test_bad_channel_is_one_line():
         can.Bus(interface="rigbus", channel="a/b/c")
     with pytest.raises(can.CanInitializationError, match="a channel is needed"):
         can.Bus(interface="rigbus", channel="")
+
+
+def test_send_after_shutdown_is_a_clear_error():
+    b = rb()
+    b.shutdown()
+    with pytest.raises(can.CanOperationError, match="the bus is shut down"):
+        b.send(can.Message(arbitration_id=0x1, is_extended_id=False))
+    b.shutdown()  # a second shutdown is harmless
+    wait_broker_gone()
