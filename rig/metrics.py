@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +25,8 @@ import numpy as np
 class Rolling:
     """Samples over a sliding time window, with percentiles.
 
-    Samples live in two preallocated Python lists used as a ring (adding one costs two list
-    stores); a summary converts the window to NumPy once.
+    Samples live in two preallocated ``array('d')`` rings (adding one costs two stores); a
+    summary views them as NumPy arrays without copying and computes the percentiles in one pass.
 
     Parameters
     ----------
@@ -47,8 +49,8 @@ class Rolling:
     def __init__(self, horizon_s: float = 60.0, capacity: int = 8192):
         self.horizon_s = float(horizon_s)
         self.capacity = int(capacity)
-        self._t = [0.0] * self.capacity
-        self._v = [0.0] * self.capacity
+        self._t = array("d", bytes(8 * self.capacity))
+        self._v = array("d", bytes(8 * self.capacity))
         self._i = 0
         self._n = 0
         #: Samples ever added.
@@ -65,22 +67,24 @@ class Rolling:
             self._n += 1
         self.total += 1
 
-    def values(self, now: float | None = None) -> np.ndarray:
-        """The samples inside the window at ``now`` (all kept samples when ``now`` is None)."""
+    def _views(self) -> tuple[np.ndarray, np.ndarray]:
         n = self._n
-        v = np.array(self._v[:n] if n < self.capacity else self._v, dtype=float)
+        return np.frombuffer(self._t, dtype=float)[:n], np.frombuffer(self._v, dtype=float)[:n]
+
+    def values(self, now: float | None = None) -> np.ndarray:
+        """The samples inside the window at ``now`` (all kept samples when ``now`` is None), a copy."""
+        t, v = self._views()
         if now is None:
-            return v
-        t = np.array(self._t[:n] if n < self.capacity else self._t, dtype=float)
+            return v.copy()
         return v[t >= now - self.horizon_s]
 
     def items(self) -> tuple[np.ndarray, np.ndarray]:
         """All kept samples as ``(t, value)`` arrays, oldest first."""
-        n = self._n
-        if n < self.capacity:
-            return np.array(self._t[:n]), np.array(self._v[:n])
+        t, v = self._views()
+        if self._n < self.capacity:
+            return t.copy(), v.copy()
         i = self._i
-        return np.array(self._t[i:] + self._t[:i]), np.array(self._v[i:] + self._v[:i])
+        return np.concatenate((t[i:], t[:i])), np.concatenate((v[i:], v[:i]))
 
     def summary(self, now: float | None = None, scale: float = 1.0) -> dict[str, Any]:
         """``{"p50", "p99", "max", "n"}`` of the window, values multiplied by ``scale``.
@@ -90,8 +94,10 @@ class Rolling:
         v = self.values(now)
         if v.size == 0:
             return {"p50": None, "p99": None, "max": None, "n": 0}
-        p50, p99 = np.percentile(v, (50.0, 99.0))
-        return {"p50": _r(p50 * scale), "p99": _r(p99 * scale), "max": _r(float(v.max()) * scale), "n": int(v.size)}
+        k50, k99 = (v.size - 1) // 2, min(v.size - 1, int(round(0.99 * (v.size - 1))))
+        part = np.partition(v, (k50, k99, v.size - 1))
+        return {"p50": _r(part[k50] * scale), "p99": _r(part[k99] * scale), "max": _r(part[-1] * scale),
+                "n": int(v.size)}
 
     def clear(self) -> None:
         self._i = 0
@@ -138,16 +144,72 @@ def metrics_path(run_dir: Path, node: str) -> Path:
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     """Write ``data`` as JSON to ``path`` through ``.NAME.tmp`` and a rename (atomic on POSIX)."""
+    write_text_atomic(path, dumps(data))
+
+
+def dumps(data: dict[str, Any]) -> str:
+    """``data`` as compact JSON, non-finite numbers as null."""
+    try:
+        return json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default)
+    except ValueError:  # a NaN or infinity somewhere (a node's status): write null instead
+        return json.dumps(_finite(data), separators=(",", ":"), allow_nan=False, default=_default)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through ``.NAME.tmp`` and a rename."""
     path = Path(path)
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp")
-    try:
-        text = json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default)
-    except ValueError:  # a NaN or infinity somewhere (a node's status): write null instead
-        text = json.dumps(_finite(data), separators=(",", ":"), allow_nan=False, default=_default)
     with open(tmp, "w", encoding="utf-8") as f:
         f.write(text)
     os.replace(tmp, path)
+
+
+class FileWriter:
+    """Writes files atomically in a background thread, the latest content of each path winning.
+
+    The file system calls (open, write, rename) release the GIL, so a slow disk delays the thread,
+    not the caller: the real-time runner hands its metrics here and goes back to its schedule.
+    """
+
+    def __init__(self) -> None:
+        self._pending: dict[Path, str] = {}
+        self._cv = threading.Condition()
+        self._stop = False
+        self.errors = 0
+        self.last_error: str = ""
+        self.writes = 0
+        self._thread = threading.Thread(target=self._run, name="metrics-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, path: Path, text: str) -> None:
+        with self._cv:
+            self._pending[Path(path)] = text
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._pending and not self._stop:
+                    self._cv.wait()
+                if not self._pending and self._stop:
+                    return
+                items = list(self._pending.items())
+                self._pending.clear()
+            for path, text in items:
+                try:
+                    write_text_atomic(path, text)
+                    self.writes += 1
+                except OSError as exc:
+                    self.errors += 1
+                    self.last_error = str(exc)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Write what is pending, then stop the thread."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
 
 
 def _finite(obj: Any) -> Any:
@@ -181,4 +243,5 @@ def read_metrics(run_dir: Path, node: str) -> dict[str, Any] | None:
         return None
 
 
-__all__ = ["BlockMax", "Rolling", "metrics_path", "read_metrics", "write_json_atomic"]
+__all__ = ["BlockMax", "FileWriter", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
+           "write_text_atomic"]

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import logging
 import math
 import os
@@ -69,7 +70,7 @@ import can
 from rig.dbc import Codec, Encoder, RxTracker
 from rig.errors import DbcError, RigError, UsageError
 from rig.faults import TestCmdDecoder, catalogue_for_config
-from rig.metrics import BlockMax, Rolling, write_json_atomic
+from rig.metrics import BlockMax, FileWriter, Rolling, dumps, write_json_atomic, write_text_atomic
 from rig.node import Node, Rx, Tx
 from rig.schedule import Schedule, Window, build_schedule, frame_time_s, worst_frame_s
 from rig.secoc import SecOC
@@ -329,8 +330,14 @@ class NodeShell:
         #: it then spun
         self.wake_error = Rolling(60.0, 16384)
         self.spin = Rolling(60.0, 16384)
+        #: real time only: work between two waits of the runner's loop, and metrics writes
+        self.loop_busy = Rolling(60.0, 16384)
+        self.metrics_write = Rolling(60.0, 1024)
+        self.gc_time = Rolling(60.0, 4096)
+        self._summary_cache: dict[str, dict[str, Any]] = {}
+        self._summary_t: dict[str, float] = {}
         self.ref_jitter = Rolling(60.0, 8192)
-        self.tet = Rolling(60.0, max(1024, int(self.rate_hz * 60) + 16))
+        self.tet = Rolling(60.0, min(16384, max(1024, int(self.rate_hz * 60) + 16)))
         self.tet_block = BlockMax(1.0)
         self.counts = {
             "lost_slots": 0, "guardian_refusals": 0, "late_steps": 0, "overruns": 0, "empty_slots": 0,
@@ -1013,8 +1020,29 @@ class NodeShell:
         ids = self.sched.node_ids if self.sched is not None else {}
         return {n: bool(self.membership_bits >> i & 1) for n, i in sorted(ids.items(), key=lambda x: x[1])}
 
-    def snapshot(self, now: float) -> dict[str, Any]:
-        """The metrics of the contract (without ``pid`` and ``started``, which the runner adds)."""
+    #: timing windows of the metrics, by key
+    _WINDOWS = (("slot_offset_us", "slot_offset"), ("ref_jitter_us", "ref_jitter"), ("tet_us", "tet"),
+                ("bus_offset_us", "bus_offset"), ("wake_error_us", "wake_error"), ("spin_us", "spin"),
+                ("loop_busy_us", "loop_busy"), ("metrics_write_us", "metrics_write"), ("gc_us", "gc_time"))
+
+    def summaries(self, now: float, budget: int | None = None) -> dict[str, dict[str, Any]]:
+        """p50/p99/max of every timing window. With ``budget``, only that many windows (those
+        summarised longest ago) are recomputed and the others repeat their last figures, so
+        that one metrics write stays short (the real-time runner writes between Tx triggers)."""
+        cache = self._summary_cache
+        order = sorted(self._WINDOWS, key=lambda kw: self._summary_t.get(kw[0], -_INF))
+        for i, (key, attr) in enumerate(order):
+            if budget is not None and i >= budget and key in cache:
+                continue
+            cache[key] = getattr(self, attr).summary(now, 1e6)
+            self._summary_t[key] = now
+        return cache
+
+    def snapshot(self, now: float, budget: int | None = None) -> dict[str, Any]:
+        """The metrics of the contract (without ``pid`` and ``started``, which the runner adds).
+
+        ``budget``: recompute at most that many timing windows (see :meth:`summaries`)."""
+        sums = self.summaries(now, budget)
         s = self.sched
         self.faults = [f for f in self.faults if not f.expired(now)]
         rx = {"frames": 0, "crc": 0, "counter": 0, "length": 0, "auth": 0, "timeouts": 0, "unknown": 0}
@@ -1044,9 +1072,9 @@ class NodeShell:
             "lost_slots": c["lost_slots"],
             "guardian_refusals": c["guardian_refusals"],
             "late_steps": c["late_steps"],
-            "slot_offset_us": self.slot_offset.summary(now, 1e6),
-            "ref_jitter_us": self.ref_jitter.summary(now, 1e6),
-            "tet_us": {k: v for k, v in self.tet.summary(now, 1e6).items() if k != "n"},
+            "slot_offset_us": dict(sums["slot_offset_us"]),
+            "ref_jitter_us": dict(sums["ref_jitter_us"]),
+            "tet_us": {k: v for k, v in sums["tet_us"].items() if k != "n"},
             "overruns": c["overruns"],
             "rx": rx,
             "tx": {"frames": c["tx_frames"], "errors": c["tx_errors"]},
@@ -1054,9 +1082,12 @@ class NodeShell:
             "bus_reconnects": c["bus_reconnects"],
             "status": status,
             # additions to the contract
-            "bus_offset_us": self.bus_offset.summary(now, 1e6),
-            "wake_error_us": self.wake_error.summary(now, 1e6),
-            "spin_us": self.spin.summary(now, 1e6),
+            "bus_offset_us": dict(sums["bus_offset_us"]),
+            "wake_error_us": dict(sums["wake_error_us"]),
+            "spin_us": dict(sums["spin_us"]),
+            "loop_busy_us": dict(sums["loop_busy_us"]),
+            "metrics_write_us": dict(sums["metrics_write_us"]),
+            "gc_us": dict(sums["gc_us"]),
             "synced": self.synced,
             "counts": dict(c),
             "tx_by_bus": dict(self.tx_by_bus),
@@ -1064,6 +1095,18 @@ class NodeShell:
 
 
 # ======================================================================= real time
+
+
+def set_realtime(priority: int) -> bool:
+    """Run this process with SCHED_FIFO at ``priority`` (1..99); False when not permitted."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (OSError, ValueError) as exc:
+        log.info("SCHED_FIFO priority %d refused (%s): normal scheduling", priority, exc)
+        return False
 
 
 def set_timer_slack(ns: int = 1) -> bool:
@@ -1119,7 +1162,7 @@ class RealTimeRunner:
 
     def __init__(self, shell: NodeShell, buses: dict[str, can.BusABC], *, metrics_path: Path | None = None,
                  opener: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
-                 metrics_hz: float = 4.0, clock: Callable[[], float] = time.time):
+                 metrics_hz: float = 3.0, clock: Callable[[], float] = time.time):
         self.shell = shell
         self.buses = dict(buses)
         self.metrics_path = metrics_path
@@ -1138,6 +1181,11 @@ class RealTimeRunner:
         self._queues: dict[str, deque] = {}
         self._down: dict[str, float] = {}
         self._last_metrics = -_INF
+        self._metrics_cost = 2e-3
+        self._running = False
+        self._writer: FileWriter | None = None
+        self._gc_manual = False
+        self._gc_full = self._gc_mid = clock()
         for b in self.buses:
             self._attach(b)
 
@@ -1250,10 +1298,10 @@ class RealTimeRunner:
         shell.record_send(out, t)
 
     # ----------------------------------------------------------------- metrics
-    def snapshot(self, now: float | None = None) -> dict[str, Any]:
+    def snapshot(self, now: float | None = None, budget: int | None = None) -> dict[str, Any]:
         """The metrics file's content."""
         now = self.clock() if now is None else now
-        m = self.shell.snapshot(now)
+        m = self.shell.snapshot(now, budget)
         m["pid"] = os.getpid()
         m["started"] = self.started
         m["bus_reconnects"] += sum(int(getattr(b, "reconnects", 0) or 0) for b in self.buses.values())
@@ -1263,11 +1311,35 @@ class RealTimeRunner:
         self._last_metrics = now
         if self.metrics_path is None:
             return
-        m = self.snapshot(now)
+        t0 = time.perf_counter()
         try:
-            write_json_atomic(self.metrics_path, m)
-        except (OSError, ValueError, TypeError) as exc:
+            self._write_metrics(now)
+        finally:
+            cost = time.perf_counter() - t0
+            self._metrics_cost = max(cost, 0.8 * self._metrics_cost)
+            self.shell.metrics_write.add(now, cost)
+
+    def _write_metrics(self, now: float) -> None:
+        # two timing windows per write: each is at most ~3 writes (1 s) old, a write stays short;
+        # the file itself is written by a thread (a slow disk must not hold up the schedule)
+        m = self.snapshot(now, budget=2 if self._running else None)
+        try:
+            text = dumps(m)
+        except (ValueError, TypeError) as exc:
             self.shell._limit("metrics", now, "%s: cannot write metrics: %s", self.shell.name, exc)
+            return
+        if self._running:
+            if self._writer is None:
+                self._writer = FileWriter()
+            self._writer.submit(self.metrics_path, text)
+            if self._writer.errors:
+                self.shell._limit("metrics", now, "%s: cannot write metrics: %s", self.shell.name,
+                                  self._writer.last_error)
+        else:
+            try:
+                write_text_atomic(self.metrics_path, text)
+            except OSError as exc:
+                self.shell._limit("metrics", now, "%s: cannot write metrics: %s", self.shell.name, exc)
 
     # ----------------------------------------------------------------- loop
     def request_stop(self, *_: Any) -> None:
@@ -1286,8 +1358,10 @@ class RealTimeRunner:
         end = clock() + duration_s if duration_s is not None else _INF
         tt = shell.tt_bus
         self.write_metrics(clock())
+        busy = shell.loop_busy
+        self._running = True
         while not self.stop:
-            now = clock()
+            now = t_top = clock()
             if now >= end:
                 break
             if tt is not None and tt in self.buses:
@@ -1302,18 +1376,25 @@ class RealTimeRunner:
                 self._drain(tt)  # a send may have moved received frames into a local queue
             now = clock()
             t_next, precise = shell.next_event(now)
-            if now - self._last_metrics >= self.metrics_period and (t_next - now > 0.003 or
-                                                                     now - self._last_metrics > 0.45):
-                self.write_metrics(now)
-                if self._down:
-                    self._reconnect(now)
-                continue
+            if now - self._last_metrics >= self.metrics_period:
+                # a metrics write (percentiles, JSON, rename) only where it cannot delay a Tx
+                # trigger: before the next one by more than its own cost (measured) and a margin
+                gap = shell._precise_next() - now
+                if gap > 1.5 * self._metrics_cost + 0.5e-3 or now - self._last_metrics > 1.0:
+                    self.write_metrics(now)
+                    if self._down:
+                        self._reconnect(now)
+                    continue
             wake = t_next - spin if precise else t_next
             t_metrics = self._last_metrics + self.metrics_period
             if t_metrics > now:  # (when already due, it waits for a gap after the coming trigger)
                 wake = min(wake, t_metrics)
             wake = min(wake, end)
             timeout = wake - now
+            busy.add(now, now - t_top)
+            if timeout > 2e-3 and self._gc_manual:
+                self._idle_gc(now, shell._precise_next() - now)
+                timeout = wake - clock()
             if timeout > 0:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
                 # their own timestamps and are read before each step
@@ -1348,7 +1429,32 @@ class RealTimeRunner:
                 t_go = clock()
                 shell.spin.add(t_go, t_go - t_spin)
                 shell.run(t_go, emit=self._send_one)
+        self._running = False
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
         self.write_metrics(clock())
+
+    def manual_gc(self) -> None:
+        """Take the garbage collector off automatic: it runs in the loop's idle time instead
+        (young objects whenever 500 have piled up, a full pass every 10 s where the next Tx
+        trigger is more than 6 ms away), so it never starts just before a trigger."""
+        gc.disable()
+        self._gc_manual = True
+
+    def _idle_gc(self, now: float, precise_gap: float) -> None:
+        t0 = time.perf_counter()
+        if now - self._gc_full >= 10.0 and precise_gap > 6e-3:
+            gc.collect()
+            self._gc_full = self._gc_mid = now
+        elif now - self._gc_mid >= 1.0 and precise_gap > 3e-3:
+            gc.collect(1)
+            self._gc_mid = now
+        elif gc.get_count()[0] > 500:
+            gc.collect(0)
+        else:
+            return
+        self.shell.gc_time.add(now, time.perf_counter() - t0)
 
     def dump_samples(self, path: Path) -> None:
         """Write the raw samples of the timing windows (``t``, seconds) as JSON (benchmarks)."""
@@ -1360,6 +1466,9 @@ class RealTimeRunner:
         write_json_atomic(path, out)
 
     def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
         for b in list(self._readers):
             self._detach(b)
         for fd in (self._wake_r, self._wake_w):
@@ -1450,6 +1559,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except OSError as exc:
                 log.info("%s: nice %+d refused: %s", args.node, nc.nice, exc)
         set_timer_slack(1)
+        rt = os.sched_getscheduler(0) == os.SCHED_FIFO if hasattr(os, "sched_getscheduler") else False
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None
         shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
@@ -1463,10 +1573,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         for b in nc.buses:
             buses[b] = opener(b)
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener)
+        # everything built so far lives as long as the process: keep it out of the collector's
+        # full passes (which would otherwise stall the loop for milliseconds)
+        gc.collect()
+        gc.freeze()
+        runner.manual_gc()
+        sys.setswitchinterval(0.0005)  # the metrics writer thread never holds the loop up long
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)
-        log.info("%s: running (node id %d, %g Hz, buses %s%s)", args.node, nc.node_id, nc.rate_hz,
-                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "")
+        log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
+                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "",
+                 f", SCHED_FIFO {os.sched_getparam(0).sched_priority}" if rt else "")
         runner.run(args.duration)
         dump = os.environ.get("RIG_RUNTIME_DUMP")
         if dump:
@@ -1489,7 +1606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["ActiveFault", "NodeShell", "Out", "RUNTIME_FAULTS", "RealTimeRunner", "main", "send_in_arbitrating_window",
-           "set_timer_slack"]
+           "set_realtime", "set_timer_slack"]
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -3,7 +3,8 @@ real time, and a time master killed and replaced.
 
 The toy rig of ``tests/unit/test_runtime_toy.py`` runs with a generous layout here (1.2 ms Tx
 enable per slot), since the test machine is shared: the benchmark (``python -m
-rig.schedule_bench``) measures the timing itself. Every process is the runtime's entry point
+rig.schedule_bench``) measures the timing itself. As under the supervisor, the node processes
+and the brokers run with SCHED_FIFO when the system permits it. Every process is the runtime's entry point
 (``rig.runtime.main``); each test stops its processes and the brokers.
 """
 
@@ -33,6 +34,16 @@ from rig.schedule import build_schedule, frame_time_s  # noqa: E402
 pytestmark = pytest.mark.integration
 
 NODES = ("m1", "m2", "n3", "n4")
+#: SCHED_FIFO priorities as the supervisor gives them ([nodes.*].rt_priority, [supervisor].broker_rt_priority)
+RT_NODE, RT_BROKER = 20, 30
+
+
+def realtime(pid: int, prio: int) -> None:
+    """SCHED_FIFO for ``pid`` (0: this process) when permitted; otherwise normal scheduling."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError):
+        pass
 
 WIDE = '''
 [schedule]
@@ -98,7 +109,9 @@ class Rig:
 
     def __init__(self, tmp: Path, node_args: dict[str, str] | None = None):
         self.tmp = tmp
-        self.path = write_toy(tmp, backend="rigbus", rate_hz=200.0, schedule=WIDE, node_args=node_args)
+        args = {n: ", ".join(x for x in ("keep_log = false", (node_args or {}).get(n, "")) if x) for n in NODES}
+        self.path = write_toy(tmp, backend="rigbus", rate_hz=200.0, schedule=WIDE, node_args=args,
+                              rt_priority=RT_NODE)
         self.cfg = load_toy(self.path)
         self.sched = build_schedule(self.cfg)
         self.rig = os.environ["RIG_NAME"]
@@ -114,10 +127,20 @@ class Rig:
     def start(self, name: str) -> None:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(UNIT), os.environ.get("PYTHONPATH", "")]))
         log = open(self.tmp / f"{name}.log", "ab")
+        prio = self.cfg.nodes[name].rt_priority
         self.procs[name] = subprocess.Popen(
             [sys.executable, "-c", RUNTIME_LAUNCHER, "--config", str(self.path), "--name", self.rig, "--node", name],
-            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=self.tmp)
+            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=self.tmp, preexec_fn=lambda: realtime(0, prio))
         log.close()
+
+    def broker_priority(self) -> None:
+        """Give the brokers the supervisor's SCHED_FIFO priority (every frame passes through them)."""
+        from rig.bus.control import broker_pid
+
+        for bus in ("tt", "io"):
+            pid = broker_pid(self.rig, bus)
+            if pid:
+                realtime(pid, RT_BROKER)
 
     def spy(self) -> None:
         from rig.bus import open_bus
@@ -232,6 +255,7 @@ def test_four_toy_nodes_for_10_s_lose_no_slot_and_keep_every_frame_in_its_window
     for n in NODES:
         rig.start(n)
     rig.wait(rig.full, 30.0, "all four nodes synchronised with full membership")
+    rig.broker_priority()
     rig.spy()
     before = {n: rig.metrics(n) for n in NODES}
     time.sleep(10.0)
@@ -257,6 +281,7 @@ def test_killing_the_master_process_hands_over_within_two_cycles(toyrig):
     for n in NODES:
         rig.start(n)
     rig.wait(rig.full, 30.0, "all four nodes synchronised with full membership")
+    rig.broker_priority()
     rig.spy()
     time.sleep(1.0)
     t_kill = time.time()

@@ -263,7 +263,7 @@ def test_rolling_window_and_atomic_metrics_file(tmp_path):
     for i in range(300):
         r.add(i * 0.01, float(i))
     s = r.summary(2.99)
-    assert s["n"] == 100 and s["max"] == 299.0 and s["p50"] == pytest.approx(249.5)
+    assert s["n"] == 100 and s["max"] == 299.0 and s["p50"] == 249.0 and s["p99"] == 298.0
     assert Rolling().summary(0.0) == {"p50": None, "p99": None, "max": None, "n": 0}
     p = tmp_path / "metrics" / "x.json"
     write_json_atomic(p, {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})

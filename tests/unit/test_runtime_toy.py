@@ -14,6 +14,7 @@ it through PYTHONPATH).
 from __future__ import annotations
 
 import textwrap
+from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -186,16 +187,19 @@ class ToyNode(Node):
         Also return another node's message every step (the bus guardian must refuse it).
     event_every : int
         Return a T_EVENT every this many steps (0: never; only n3 may send it).
+    keep_log : bool
+        Keep every step and received frame (lockstep tests); False: the last 100 only.
     """
 
-    def __init__(self, name: str, cfg: Any, rogue: bool = False, event_every: int = 0):
+    def __init__(self, name: str, cfg: Any, rogue: bool = False, event_every: int = 0, keep_log: bool = True):
         self.name = name
         self.rogue = rogue
         self.event_every = int(event_every)
         self.steps = 0
         self.prev_value = 0.0
-        self.log: list[tuple[float, int, float]] = []
-        self.rx_log: list[tuple[float, str, str, tuple]] = []
+        # a long real-time run keeps only the recent past
+        self.log: list | deque = [] if keep_log else deque(maxlen=100)
+        self.rx_log: list | deque = [] if keep_log else deque(maxlen=100)
         subs = [m for n, m in OWN.items() if n != name]
         self.subscriptions = {"tt": subs}
         if name == "m1":
@@ -224,7 +228,7 @@ class ToyNode(Node):
 
 def write_toy(tmp: Path, *, backend: str = "virtual", nodes: Sequence[str] = ("m1", "m2", "n3", "n4"),
               rate_hz: float = 500.0, schedule: str | None = None, t4_ms: int = 20, extra: str = "",
-              node_args: dict[str, str] | None = None, bit_timing: bool = True) -> Path:
+              node_args: dict[str, str] | None = None, bit_timing: bool = True, rt_priority: int = 0) -> Path:
     """Write toy.dbc, io.dbc and toy.toml into ``tmp``; returns the config path."""
     tmp = Path(tmp)
     (tmp / "toy.dbc").write_text(TOY_DBC.replace("{t4_id}", "259").replace("{t4_ms}", str(t4_ms)))
@@ -255,6 +259,7 @@ buses = {buses}
 rate_hz = {rate_hz}
 node_id = {ids[n]}
 restart = false
+rt_priority = {rt_priority}
 args = {{ {args} }}
 ''')
     parts.append(TOY_SCHEDULE if schedule is None else schedule)
