@@ -81,7 +81,7 @@ class Conn:
 
     __slots__ = (
         "sock", "fd", "id", "name", "pid", "role", "hello", "own", "fdok", "err", "receive",
-        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "last_progress", "full_since",
+        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "txfull", "last_progress", "full_since",
         "connected_at", "tx_frames", "rx_frames", "bad",
     )
 
@@ -104,6 +104,7 @@ class Conn:
         self.asm = wire.CtrlAssembler()
         self.bus_off = False
         self.txq: deque = deque()
+        self.txfull = False
         self.last_progress = time.monotonic()
         self.full_since = None
         self.connected_at = now
@@ -179,6 +180,8 @@ class Broker:
         self.bus_free = 0.0
         self.broker_q: deque = deque()
         self.orphans: list[deque] = []
+        #: clients with frames in their transmit FIFO
+        self.tx_active: set[Conn] = set()
         # faults
         self.drop_pct = 0.0
         self.corrupt_pct = 0.0
@@ -339,14 +342,14 @@ class Broker:
                     timeout = min(timeout, 0.1)
                 if self.unaccounted:
                     timeout = min(timeout, 0.002)
-                if self.rl_dirty or self.bit_timing:
+                if self.rl_dirty:
                     # who may be read: everyone, except senders while the bus holds them back and
-                    # (bit timing) clients whose transmit FIFO is full
+                    # (bit timing) clients whose transmit FIFO is full (until it is half empty)
                     rl = [lfd, rpipe]
                     blocked = self.blocked
                     for c in self.conns.values():
                         if c.role == "data" and c.hello:
-                            if not blocked and len(c.txq) < TXQ_FRAMES:
+                            if not blocked and not c.txfull:
                                 rl.append(c.fd)
                         else:
                             rl.append(c.fd)
@@ -474,6 +477,7 @@ class Broker:
         self.waiting.discard(c)
         if c in self.receivers:
             self.receivers.remove(c)
+        self.tx_active.discard(c)
         if c.role == "data" and c.txq:
             # frames a controller has queued still go out after its socket closed
             self.orphans.append(c.txq)
@@ -679,6 +683,10 @@ class Broker:
         dur = self._duration(flags, cid, dlc, bytes(data[off + 24 : off + 24 + ln]))
         key = -1 if flags & ERR else bits.arbitration_key(cid, bool(flags & EXT), bool(flags & RTR))
         c.txq.append((now, key, dur, bytes(data[off : off + RECORD]), c.id << 40 | flags << 32 | cid))
+        self.tx_active.add(c)
+        if not c.txfull and len(c.txq) >= TXQ_FRAMES:
+            c.txfull = True
+            self.rl_dirty = True
 
     def _bad_frame(self, c: Conn, why: str) -> None:
         self.n_bad += 1
@@ -697,27 +705,31 @@ class Broker:
                     self.cur = None
                     self.bus_free = self.cur_end
                     self._transmit(rec, 0, meta, dur, self.cur_end)
-                best = None
-                t_first = None
-                queues = [c.txq for c in self.conns.values() if c.txq]
+                cands = [(c, c.txq) for c in self.tx_active]
                 if self.broker_q:
-                    queues.append(self.broker_q)
+                    cands.append((None, self.broker_q))
                 if self.orphans:
                     self.orphans = [q for q in self.orphans if q]
-                    queues += self.orphans
-                if not queues:
+                    cands += [(None, q) for q in self.orphans]
+                if not cands:
                     break
-                for q in queues:
-                    a = q[0][0]
-                    if t_first is None or a < t_first:
-                        t_first = a
+                t_first = min(q[0][0] for _, q in cands)
                 t0 = max(self.bus_free, t_first)
-                for q in queues:
+                best = None
+                for owner, q in cands:
                     head = q[0]
-                    if head[0] <= t0 and (best is None or head[1] < best[0][1]):
-                        best = (head, q)
-                head, q = best
+                    # lowest identifier wins; equal identifiers (a design error on a real bus)
+                    # go in arrival order
+                    if head[0] <= t0 and (best is None or (head[1], head[0]) < (best[2][1], best[2][0])):
+                        best = (owner, q, head)
+                owner, q, head = best
                 q.popleft()
+                if owner is not None:
+                    if not q:
+                        self.tx_active.discard(owner)
+                    if owner.txfull and len(q) <= TXQ_FRAMES // 2:
+                        owner.txfull = False
+                        self.rl_dirty = True
                 self.cur = (head[3], head[4], head[2])
                 self.cur_end = t0 + head[2]
         while self.delayq and self.delayq[0][0] <= now:
@@ -1043,6 +1055,10 @@ class Broker:
                 if c.txq:
                     self.n_bus_off_dropped += len(c.txq)
                     c.txq.clear()
+                self.tx_active.discard(c)
+                if c.txfull:
+                    c.txfull = False
+                    self.rl_dirty = True
                 self._local_error(c, wire.CAN_ERR_BUSOFF, now)
             else:
                 self._local_error(c, wire.CAN_ERR_RESTARTED, now)
