@@ -91,6 +91,8 @@ LATE_FRACTION = 0.5
 # priorities of actions due at the same instant (lower first)
 _P_REF, _P_TRIG, _P_WATCH, _P_ARB, _P_BABBLE, _P_STEP = 0, 1, 2, 3, 4, 5
 _INF = math.inf
+#: How long a send may wait while the bus holds senders back, by kind of frame.
+_SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
 
 @dataclass(slots=True)
@@ -1285,7 +1287,8 @@ class RealTimeRunner:
             shell.record_send(out, t, ok=False)
             return
         try:
-            bus.send(out.msg, timeout=0.0 if out.kind == "babble" else 0.005)
+            # a slot or REF that the bus holds back for long is of no use any more
+            bus.send(out.msg, timeout=_SEND_TIMEOUT_S.get(out.kind, 0.005))
         except can.CanError as exc:  # disconnected, bus-off, held back: counted, not fatal
             shell.record_send(out, t, ok=False)
             if out.kind != "babble":
@@ -1519,6 +1522,23 @@ def send_in_arbitrating_window(bus: can.BusABC, sched: Schedule, msgs: Sequence[
 # ======================================================================= entry point
 
 
+def _log_in_background(level: int):
+    """Log to stderr from a thread: a write to a log file on a busy disk can block for tens of
+    milliseconds, which the loop must never wait for. Returns the listener (stop it at exit)."""
+    import logging.handlers
+    import queue
+
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    out = logging.StreamHandler(sys.stderr)
+    out.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
+    listener = logging.handlers.QueueListener(q, out, respect_handler_level=False)
+    root = logging.getLogger()
+    root.handlers[:] = [logging.handlers.QueueHandler(q)]
+    root.setLevel(level)
+    listener.start()
+    return listener
+
+
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m rig.runtime", description="Run one node of the rig.")
     p.add_argument("--config", help="rig configuration (default: config/rig.toml)")
@@ -1533,8 +1553,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
     args = _parse(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    listener = _log_in_background(getattr(logging, str(args.log_level).upper(), logging.INFO))
     from rig.config import load_config
     from rig.node import build_node
     from rig.paths import rig_name, run_dir
@@ -1603,6 +1622,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 b.shutdown()
             except Exception:  # best effort at exit
                 pass
+        listener.stop()
 
 
 __all__ = ["ActiveFault", "NodeShell", "Out", "RUNTIME_FAULTS", "RealTimeRunner", "main", "send_in_arbitrating_window",

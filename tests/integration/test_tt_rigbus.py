@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -117,6 +119,14 @@ class Rig:
         self.rig = os.environ["RIG_NAME"]
         from rig.paths import run_dir
 
+        # the run directory on tmpfs, where the rig puts it by default ($XDG_RUNTIME_DIR): sockets,
+        # metrics and stats files written on a shared disk can stall a writer for milliseconds
+        self.shm = None
+        target = run_dir(self.rig, create=False)
+        if Path("/dev/shm").is_dir() and not target.exists():
+            self.shm = Path(tempfile.mkdtemp(prefix="rig-tt-", dir="/dev/shm"))
+            target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            target.symlink_to(self.shm, target_is_directory=True)
         self.run_dir = run_dir(self.rig)
         self.procs: dict[str, subprocess.Popen] = {}
         self.frames: list[can.Message] = []
@@ -211,6 +221,8 @@ class Rig:
                 except OSError:
                     break
                 time.sleep(0.02)
+        if self.shm is not None:
+            shutil.rmtree(self.shm, ignore_errors=True)
 
 
 @pytest.fixture
@@ -306,7 +318,10 @@ def test_killing_the_master_process_hands_over_within_two_cycles(toyrig):
     later = [r for r in refs if r[0] > first_m2[0] + 2.5 * cycle]
     assert later and all(r[1] == 2 for r in later)
     assert all(not r[2] & 0b10 and r[2] & 0b11100 == 0b11100 for r in later)  # m1 out, the others in
-    assert all(name != "T3_DATA" for name, _ in outside)  # n4's rogue T3_DATA never reached the bus
+    # n4's rogue T3_DATA (VALUE 1, ECHO 0) never reached the bus: its guardian refused it
+    db = cantools.database.load_file(str(rig.cfg.bus["tt"].dbc_path))
+    t3 = [db.decode_message(m.arbitration_id, m.data) for m in frames if m.arbitration_id == 0x102]
+    assert t3 and not any(x["VALUE"] == 1 and x["ECHO"] == 0 for x in t3)
     m2 = rig.metrics("m2")
     assert m2["time_master"] is True and m2["counts"]["takeovers"] >= 1
     assert rig.metrics("n4")["guardian_refusals"] > 100
