@@ -253,6 +253,100 @@ class _Held:
         return min(t, self.next_check)
 
 
+# --------------------------------------------------------------------------- bus listener
+
+
+class _Listener:
+    """Keeps one open bus drained: the newest REF and the recent PLANT_STATUS frames.
+
+    A client of the embedded bus that stops reading is disconnected by the broker, so every bus
+    the injector opens is read all the time by this thread (it receives only REF and
+    PLANT_STATUS, by acceptance filter).
+    """
+
+    def __init__(self, name: str, bus: Any, codec: Any, ref_id: int | None, status_id: int | None):
+        from collections import deque
+
+        self.name = name
+        self.bus = bus
+        self.codec = codec
+        self.ref_id = ref_id
+        self.status_id = status_id
+        self.last_ref: Any = None
+        #: (timestamp, FAULT_MASK, ACTIVE_FAULTS) of the PLANT_STATUS frames of the last ~20 s.
+        self.status: Any = deque(maxlen=400)
+        self.rx_errors = 0
+        self.cond = threading.Condition()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"rig-fault-rx-{name}", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                m = self.bus.recv(0.1)
+            except Exception:  # the bus reconnects on its own; count, wait, retry
+                self.rx_errors += 1
+                if self._stop.wait(0.05):
+                    return
+                continue
+            if m is None or m.is_error_frame or m.is_remote_frame or m.is_extended_id:
+                continue
+            if m.arbitration_id == self.ref_id:
+                with self.cond:
+                    self.last_ref = m
+                    self.cond.notify_all()
+            elif m.arbitration_id == self.status_id:
+                d = self.codec.decode(m)
+                if d.name == "PLANT_STATUS" and d.status == "ok":
+                    with self.cond:
+                        self.status.append((m.timestamp, int(d.signals.get("FAULT_MASK", 0)),
+                                            int(d.signals.get("ACTIVE_FAULTS", 0))))
+                        self.cond.notify_all()
+
+    def wait_ref(self, max_age_s: float, wait_s: float):
+        """The newest REF if younger than ``max_age_s``, else the next one within ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        with self.cond:
+            while True:
+                r = self.last_ref
+                if r is not None and time.time() - r.timestamp < max_age_s:
+                    return r
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
+
+    def wait_status(self, after_t: float, wait_s: float):
+        """The first PLANT_STATUS with a timestamp after ``after_t`` (waiting up to ``wait_s``)."""
+        deadline = time.monotonic() + wait_s
+        with self.cond:
+            while True:
+                for st in self.status:
+                    if st[0] > after_t:
+                        return st
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
+
+    def statuses_after(self, t: float) -> list:
+        with self.cond:
+            return [st for st in self.status if st[0] > t]
+
+    def latest_status(self):
+        with self.cond:
+            return self.status[-1] if self.status else None
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=1.0)
+        try:
+            self.bus.shutdown()
+        except Exception:  # a bus that is already gone
+            pass
+
+
 # --------------------------------------------------------------------------- the injector
 
 
@@ -268,9 +362,13 @@ class LiveInjector:
         Rig name (default ``$RIG_NAME``, else ``[rig].name``).
     announce : bool
         Announce kill, stop and bus faults as TEST_CMD frames on the scheduled bus.
+    read_back : bool
+        Prepare the read-back of :meth:`confirm_inject` (wait for the plant's current
+        PLANT_STATUS before a plant fault is sent, up to 0.25 s). Off for callers that need the
+        injection on time (the scenario runner); confirmation then relies on the metrics files.
     """
 
-    def __init__(self, cfg: Any, rig: str | None = None, *, announce: bool = True):
+    def __init__(self, cfg: Any, rig: str | None = None, *, announce: bool = True, read_back: bool = False):
         from rig.secoc import SecOC, load_or_create_key
         from rig.supervisor import Control
 
@@ -281,6 +379,7 @@ class LiveInjector:
         self.control = Control(self.run_dir, self.rig)
         self.registry = Registry(self.run_dir)
         self.announce_enabled = announce
+        self.read_back = read_back
         self._key_loader = lambda: SecOC(load_or_create_key(self.run_dir))
         self._secoc = None
         try:
@@ -289,7 +388,7 @@ class LiveInjector:
             self.sched = build_schedule(cfg)
         except RigError:
             self.sched = None
-        self._buses: dict[str, Any] = {}
+        self._buses: dict[str, _Listener] = {}
         self._codecs: dict[str, Any] = {}
         self._tx_lock = threading.RLock()
         self._cond = threading.Condition()
@@ -398,12 +497,15 @@ class LiveInjector:
             return interface_exists(self.cfg.bus[bus].interface)
         return True
 
-    def _bus(self, bus: str):
-        """The open bus ``bus`` (opened on first use, with the filters this injector needs)."""
+    def _bus(self, bus: str) -> _Listener:
+        """The open bus ``bus`` and its listener (opened on first use)."""
         with self._tx_lock:
             b = self._buses.get(bus)
             if b is None:
-                b = self._buses[bus] = self._open(bus)
+                codec = self._codec(bus)
+                ref_id = self.sched.ref.frame_id if (self.sched is not None and bus == self.sched.bus) else None
+                status_id = codec.message("PLANT_STATUS").frame_id if codec.has("PLANT_STATUS") else None
+                b = self._buses[bus] = _Listener(bus, self._open(bus), codec, ref_id, status_id)
             return b
 
     def _open(self, bus: str):
@@ -420,7 +522,11 @@ class LiveInjector:
                                 "extended": bool(m.is_extended_frame)})
         kw: dict[str, Any] = {}
         if self.backend(bus) == "rigbus":
-            kw["client_name"] = "rig-fault"
+            kw.update(client_name="rig-fault", ignore_rx_error_frames=True)
+            if not filters:
+                kw["receive"] = False
+        elif not filters:  # receive nothing: an extended id no DBC of the rig uses
+            filters = [{"can_id": 0x1FFFFFFF, "can_mask": 0x1FFFFFFF, "extended": True}]
         try:
             b = open_bus(bus, self.cfg, rig=self.rig, can_filters=filters or None, **kw)
         except RigError:
@@ -478,11 +584,11 @@ class LiveInjector:
         Returns the number of frames sent; raises :class:`BusError` when the bus refuses them.
         """
         with self._tx_lock:
-            b = self._bus(bus)
+            lst = self._bus(bus)
             if self.sched is not None and bus == self.sched.bus and self.sched.arbitrating:
-                return self._send_scheduled(b, frames)
+                return self._send_scheduled(lst, frames)
             for f in frames:
-                self._send_one(b, bus, f)
+                self._send_one(lst.bus, bus, f)
             return len(frames)
 
     def _send_one(self, b, bus: str, signals: Mapping[str, int]) -> None:
@@ -492,26 +598,7 @@ class LiveInjector:
         except Exception as exc:  # CanOperationError while the broker is away, OSError on SocketCAN
             raise BusError(f'rig "{self.rig}": TEST_CMD not sent on {bus}: {exc}') from None
 
-    def _latest_ref(self, b, wait_s: float):
-        """The newest REF received (waiting up to ``wait_s`` for one if none is queued)."""
-        ref_id = self.sched.ref.frame_id
-        last = None
-        while True:
-            m = b.recv(0.0)
-            if m is None:
-                break
-            if m.arbitration_id == ref_id and not m.is_extended_id and not m.is_error_frame:
-                last = m
-        if last is not None and time.time() - last.timestamp < 4 * self.sched.cycle_s:
-            return last
-        deadline = time.monotonic() + wait_s
-        while time.monotonic() < deadline:
-            m = b.recv(max(0.0, deadline - time.monotonic()))
-            if m is not None and m.arbitration_id == ref_id and not m.is_extended_id and not m.is_error_frame:
-                return m
-        return None
-
-    def _send_scheduled(self, b, frames: list[dict[str, int]]) -> int:
+    def _send_scheduled(self, lst: _Listener, frames: list[dict[str, int]]) -> int:
         from rig.schedule import frame_time_s, worst_frame_s
 
         s = self.sched
@@ -519,8 +606,9 @@ class LiveInjector:
         pending = list(frames)
         worst = worst_frame_s(8, False, s.bitrate)
         deadline = time.monotonic() + 1.0
+        b = lst.bus
         while pending:
-            ref = self._latest_ref(b, REF_WAIT_S)
+            ref = lst.wait_ref(4 * s.cycle_s, REF_WAIT_S)
             if ref is None or time.monotonic() > deadline:
                 break  # no time master: nothing to keep out of the way of
             start = ref.timestamp - frame_time_s(ref, s.bitrate)
@@ -652,8 +740,15 @@ class LiveInjector:
             snap["test_cmd"] = dict(st.get("test_cmd") or {})
             snap["cmd_refused"] = (m.get("counts") or {}).get("cmd_refused")
         if bus and bus == self.harness_bus():
-            ps = self.plant_status(timeout_s=PLANT_STATUS_WAIT_S)
-            snap["mask"] = ps["fault_mask"] if ps else None
+            snap["mask"] = None
+            try:
+                lst = self._bus(bus)
+            except RigError:
+                return snap
+            st = lst.latest_status()
+            if (st is None or time.time() - st[0] > 0.5) and self.read_back:
+                st = lst.wait_status(time.time() - 0.5, PLANT_STATUS_WAIT_S)
+            snap["mask"] = st[1] if st is not None else None
         return snap
 
     def _kill(self, req: FaultRequest) -> str:
@@ -1220,7 +1315,10 @@ class LiveInjector:
                     elif not f.get("live"):
                         d = "pending"
                     if f.get("captured") is not None:
-                        d = (d + "; " if d else "") + f"captured {_fmt(f.get('captured'))}"
+                        tt = tgt(f.get("target_code"))
+                        where = "piston held at" if (tt and tt.kind == "actuator") else "output frozen at"
+                        unit = "mm" if (tt and tt.kind == "actuator") else (tt.unit if tt else "")
+                        d = (d + "; " if d else "") + f"{where} {_fmt(f.get('captured'))} {unit}".rstrip()
                     out.append({
                         "fault": f.get("fault"), "code": f.get("code"), "owner": "plant",
                         "target": f.get("target"), "target_code": f.get("target_code"), "source": "plant",
@@ -1314,30 +1412,19 @@ class LiveInjector:
         bus = self.harness_bus()
         if bus is None or not self._reachable(bus):
             return None
+        if not self._codec(bus).has("PLANT_STATUS"):
+            return None
         try:
-            b = self._bus(bus)
+            lst = self._bus(bus)
         except RigError:
             return None
-        codec = self._codec(bus)
-        if not codec.has("PLANT_STATUS"):
+        st = lst.latest_status()
+        if st is None or time.time() - st[0] > 0.5:
+            st = lst.wait_status(time.time() - 0.5, timeout_s)
+        if st is None:
             return None
-        last = None
-        deadline = time.monotonic() + timeout_s
-        while True:
-            m = b.recv(0.0 if last is not None else max(0.0, deadline - time.monotonic()))
-            if m is None:
-                if last is not None or time.monotonic() >= deadline:
-                    break
-                continue
-            d = codec.decode(m)
-            if d.name == "PLANT_STATUS" and d.status == "ok":
-                last = (m.timestamp, d.signals)
-        if last is None:
-            return None
-        mask = int(last[1].get("FAULT_MASK", 0))
-        names = [s.name for s in self.catalogue.faults() if mask >> s.code & 1]
-        return {"t": last[0], "fault_mask": mask, "active_faults": int(last[1].get("ACTIVE_FAULTS", 0)),
-                "faults": sorted(set(names), key=names.index)}
+        names = [s.name for s in self.catalogue.faults() if st[1] >> s.code & 1]
+        return {"t": st[0], "fault_mask": st[1], "active_faults": st[2], "faults": sorted(set(names), key=names.index)}
 
     # ================================================================= confirmation
     def confirm_inject(self, req: FaultRequest, timeout_s: float = 1.0) -> Confirmation:
@@ -1445,24 +1532,14 @@ class LiveInjector:
         bit = 1 << code
         pre_mask = before.get("mask")
         pre_cmd = before.get("test_cmd") or {}
-        codec = self._codec(bus)
-        b = None
+        lst = None
         try:
-            b = self._bus(bus)
+            lst = self._bus(bus)
         except RigError:
             pass
         while True:
             # PLANT_STATUS on the bus
-            while b is not None:
-                msg = b.recv(0.0)
-                if msg is None:
-                    break
-                if msg.timestamp <= t_sent:
-                    continue
-                d = codec.decode(msg)
-                if d.name != "PLANT_STATUS" or d.status != "ok":
-                    continue
-                mask = int(d.signals.get("FAULT_MASK", 0))
+            for _ts, mask, _n in (lst.statuses_after(t_sent) if lst is not None else ()):
                 if inject and mask & bit and pre_mask is not None and not pre_mask & bit:
                     return Confirmation(True, f"PLANT_STATUS FAULT_MASK bit {code} ({req.fault.name}) set",
                                         time.monotonic() - t0)
@@ -1547,11 +1624,8 @@ class LiveInjector:
                 self._end(h, announce=True)
             except RigError as exc:
                 self.errors.append(f"{h.key}: {exc}")
-        for b in self._buses.values():
-            try:
-                b.shutdown()
-            except Exception:  # a bus that is already gone
-                pass
+        for lst in self._buses.values():
+            lst.close()
         self._buses.clear()
 
     def __enter__(self) -> "LiveInjector":
