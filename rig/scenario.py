@@ -332,7 +332,7 @@ class Trace:
 
     def on_frame(self, bus: str, t: float, msg: can.Message) -> None:
         self.frames += 1
-        if self.t0 is None or bus not in self.decode_buses:
+        if self.t0 is None or bus not in self.decode_buses or t < self.t0:
             return
         d = self.codecs[bus].decode(msg)
         if d.status not in ("ok", "auth", "replay", "stale"):
@@ -558,6 +558,8 @@ class LiveDriver(Driver):
         self._notifiers: list[can.Notifier] = []
         self._up = False
         self._injector = None
+        self._sched: tuple | None = None
+        self.answers: list[dict] = []
         self.progress = progress or (lambda s: None)
 
     def _rig_cli(self, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
@@ -580,6 +582,14 @@ class LiveDriver(Driver):
         cfg = self.cfg
         if self.bus_override:
             cfg = load_config(self.run_dir / "rig.toml")
+        if cfg.supervisor.realtime:
+            # the recorder is a node of the rig too: give its threads a real-time priority below
+            # the nodes', so that a loaded machine does not leave holes in the recording
+            try:
+                self._sched = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+            except (OSError, AttributeError):
+                self._sched = None
         for b in cfg.bus:
             self._buses[b] = open_bus(b, cfg.bus[b], rig=self.rig)
         if self._rec_path is not None:
@@ -616,8 +626,10 @@ class LiveDriver(Driver):
 
         enc = self.codecs[bus].encoder(name)
         kw: dict[str, Any] = {}
+        fresh = 0
         if enc.has_mac:
-            kw = {"secoc": self._secoc, "freshness": secoc.next_freshness(self.run_dir)}
+            fresh = secoc.next_freshness(self.run_dir)
+            kw = {"secoc": self._secoc, "freshness": fresh}
         msg = enc.encode(signals, **kw)
         self._buses[bus].send(msg, timeout=1.0)
         # the recorder hears our own frames only through the bus echo; keep them in the trace too
@@ -625,9 +637,41 @@ class LiveDriver(Driver):
         msg.channel = bus
         if self._writer is not None:
             self._writer.record(msg, bus)
+        return fresh
+
+    #: CORE_STATUS.CMD_RESULT codes after which a command is sent again (the core could not
+    #: take it now), and how often.
+    RETRY_RESULTS = {2: "rate_limited", 9: "busy"}
+    RETRIES = 4
 
     def command(self, signals: dict[str, float]) -> None:
-        self._send("dcs", "MON_CMD", signals)
+        """Send MON_CMD and read the core's answer back from CORE_STATUS; a command the core
+        could not take now (rate_limited, busy) is sent again after its minimum interval.
+        The answers are kept in :attr:`answers` and the trace's events."""
+        names = {int(k): v for k, v in self.codecs["dcs"].message("CORE_STATUS").get_signal_by_name("CMD_RESULT").choices.items()} \
+            if self.codecs["dcs"].message("CORE_STATUS").get_signal_by_name("CMD_RESULT").choices else {}
+        wait_s = max(0.25, getattr(getattr(self.cfg, "core", None), "min_cmd_interval_ms", 200.0) / 1000.0 + 0.05)
+        for attempt in range(self.RETRIES + 1):
+            fresh = self._send("dcs", "MON_CMD", signals)
+            res = self._answer(fresh & 0xF, timeout_s=0.5)
+            text = names.get(res, "no answer" if res is None else str(res))
+            self.answers.append({"t_s": round(self.now(), 4), "signals": dict(signals), "result": text,
+                                 "attempt": attempt + 1})
+            if res not in self.RETRY_RESULTS:
+                return
+            self.advance(self.now() + wait_s)
+
+    def _answer(self, seq: int, timeout_s: float) -> int | None:
+        """The CMD_RESULT of the first CORE_STATUS after now whose CMD_SEQ is ``seq``."""
+        start = len(self.trace.series.get("CORE_STATUS", ([], []))[0])
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            ts, vs = self.trace.series.get("CORE_STATUS", ([], []))
+            for s in vs[start:]:
+                if int(s.get("CMD_SEQ", -1)) == seq and int(s.get("CMD_RESULT", 0)) != 0:
+                    return int(s["CMD_RESULT"])
+            time.sleep(0.005)
+        return None
 
     def fault(self, fa: FaultAction) -> str:
         from rig import faults
@@ -701,6 +745,12 @@ class LiveDriver(Driver):
                 except Exception:  # noqa: BLE001 - shutting down: nothing more to do with a bus
                     pass
             self._buses.clear()
+            if self._sched is not None:
+                try:
+                    os.sched_setscheduler(0, self._sched[0], self._sched[1])
+                except OSError:
+                    pass
+                self._sched = None
             if self._up:
                 self._rig_cli("down", "--name", self.rig, timeout=60.0)
                 self._up = False
@@ -788,9 +838,14 @@ def run(sc: Scenario, driver: Driver, *, progress: Callable[[float, float, str],
             t = driver.now()
             kind = a.kind()
             if kind in ("setpoint", "law", "fhat"):
+                n0 = len(getattr(driver, "answers", []))
                 for s in _action_signals(a):
                     driver.command(s)
                 text = f"{kind} {a.setpoint or a.law or a.fhat}"
+                answers = getattr(driver, "answers", [])[n0:]
+                if answers:
+                    text += " -> " + ", ".join(f"{x['result']}" + (f" (try {x['attempt']})" if x["attempt"] > 1 else "")
+                                               for x in answers)
             elif kind == "fault":
                 text = "fault " + driver.fault(a.fault)
             elif kind == "clear":
