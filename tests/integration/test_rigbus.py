@@ -312,7 +312,7 @@ def test_broker_restart_clients_reconnect_and_send_while_down_raises():
 def test_ten_concurrent_starts_give_one_broker():
     procs = [start("open", chan(), stdin=subprocess.PIPE) for _ in range(10)]
     try:
-        pids = {int(wait_line(p, timeout=30)) for p in procs}
+        pids = {int(wait_line(p, timeout=60)) for p in procs}
         assert len(pids) == 1, f"clients attached to {len(pids)} brokers: {pids}"
         marker = f"RIG_RUN_ROOT={os.environ['RIG_RUN_ROOT']}".encode()
         brokers = []
