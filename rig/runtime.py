@@ -292,6 +292,7 @@ class NodeShell:
         self.membership_bits = 0
         self._ref_counter: int | None = None
         self._ref_open_own = False  # the current cycle was opened by our own REF (echo refines it)
+        self._own_ref_start: float | None = None
         self.ref_due: float | None = None
         self.handover_due: float | None = None
         self._lower_refs = 0
@@ -422,6 +423,10 @@ class NodeShell:
         if self.cycle_start is None:
             return
         shift = start - self.cycle_start
+        prev = self._own_ref_start
+        if prev is not None and 0.5 * self.sched.cycle_s < start - prev < 1.5 * self.sched.cycle_s:
+            self.ref_jitter.add(start, abs((start - prev) - self.sched.cycle_s))
+        self._own_ref_start = start
         self.cycle_start = start
         self._trig = [(t + shift, p + shift, w) for (t, p, w) in self._trig]
         self._arb = [(a + shift, e + shift, w) for (a, e, w) in self._arb]
@@ -511,7 +516,8 @@ class NodeShell:
             # triggers of the old cycle that never fired: those slots are lost
             self.counts["lost_slots"] += len(self._trig)
         if self.cycle_start is not None and not gap and master_id == self.master_id \
-                and cc == (self.cycle_count + 1) % s.cycles:
+                and cc == (self.cycle_count + 1) % s.cycles and master_id != self.node_id:
+            # (our own REF: measured on its echo, where its start on the bus is known)
             self.ref_jitter.add(start, abs((start - self.cycle_start) - s.cycle_s))
         self.cycle_start = start
         self.cycle_count = cc
@@ -608,6 +614,14 @@ class NodeShell:
         if not self.realtime:
             return 0.0
         return min(self.tet_block.value + 150e-6, 0.5 * self.period)
+
+    def expected_ref_s(self) -> float | None:
+        """When the next REF is due on the bus (None: not synchronised, it may come any time)."""
+        if not self.synced or self.cycle_start is None or self.sched is None:
+            return None
+        if self.is_master and self.ref_due is not None:
+            return self.ref_due
+        return self.cycle_start + self.sched.cycle_s
 
     def _precise_next(self) -> float:
         t = _INF
@@ -1402,7 +1416,11 @@ class RealTimeRunner:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
                 # their own timestamps and are read before each step
                 fds = [self._wake_r]
-                if tt is not None and tt in self._fds:
+                # wake on the scheduled bus only when a REF may come before the planned wake-up
+                # (it moves the triggers); other frames carry their timestamps and are read at
+                # the next wake-up anyway, so they need not cost one each
+                expect = shell.expected_ref_s()
+                if tt is not None and tt in self._fds and (expect is None or wake >= expect - 1.5e-3):
                     fd = self._fds[tt]
                     if fd < 0:
                         sock = getattr(self.buses.get(tt), "_sock", None)

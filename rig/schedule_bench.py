@@ -126,6 +126,17 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def _fifo(prio: int):
+    """A preexec_fn giving the child SCHED_FIFO at ``prio`` (when permitted; 0: none)."""
+    def setup() -> None:
+        if prio:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError):
+                pass
+    return setup
+
+
 def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
     """The baseline: ``due += period; sleep(due - now)``, wake-up error recorded (worker role)."""
     from rig.runtime import set_timer_slack
@@ -174,13 +185,25 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         cfg = load_config(path)
         sched = build_schedule(cfg)
         names = [n for n in cfg.nodes]
+        target = run_dir(rig, cfg.rig.run_root, create=False)
+        if Path("/dev/shm").is_dir() and not target.exists():
+            # the run directory on tmpfs, as with $XDG_RUNTIME_DIR: no disk stalls in the brokers
+            shm = Path(tempfile.mkdtemp(prefix="schedbench-", dir="/dev/shm"))
+            target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            target.symlink_to(shm, target_is_directory=True)
         rd = run_dir(rig, cfg.rig.run_root)
         env = dict(os.environ, RIG_RUNTIME_DUMP=str(tmp), RIG_NAME=rig)
+        # scheduling as under the supervisor: SCHED_FIFO at [nodes.*].rt_priority when
+        # [supervisor].realtime is on, the brokers at [supervisor].broker_rt_priority
+        realtime = bool(getattr(src.supervisor, "realtime", False))
+        prios = {n: (getattr(src.nodes[n], "rt_priority", 0) if realtime else 0) for n in names}
+        res["realtime"] = {"nodes": prios, "broker": getattr(src.supervisor, "broker_rt_priority", 0) if realtime else 0}
         prog.start(f"starting {len(names)} node processes on the embedded bus")
         for n in names:
             log = open(tmp / f"{n}.log", "wb")
             procs[n] = subprocess.Popen([sys.executable, "-m", "rig.runtime", "--config", str(path), "--name", rig,
-                                         "--node", n], stdout=log, stderr=subprocess.STDOUT, env=env)
+                                         "--node", n], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                        preexec_fn=_fifo(prios[n]))
             log.close()
 
         def metrics(n: str) -> dict | None:
@@ -203,6 +226,14 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         else:
             raise RuntimeError("the nodes did not reach full membership in 60 s")
         prog.done("full membership")
+        if res["realtime"]["broker"]:
+            for b in (sched.bus,):
+                pid = broker_pid(rig, b)
+                if pid:
+                    try:
+                        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(res["realtime"]["broker"]))
+                    except (OSError, AttributeError):
+                        res["realtime"]["broker"] = 0
 
         from rig.bus import open_bus
 
@@ -218,7 +249,7 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         th.start()
         bare_out = tmp / "bare.json"
         bare = subprocess.Popen([sys.executable, "-m", "rig.schedule_bench", "--bare-loop", str(duration),
-                                 str(bare_out)])
+                                 str(bare_out)], preexec_fn=_fifo(max(prios.values(), default=0)))
         pids = {n: p.pid for n, p in procs.items()}
         bp = broker_pid(rig, sched.bus)
         if bp:
@@ -334,7 +365,11 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
                 except OSError:
                     break
                 time.sleep(0.02)
-        shutil.rmtree(run_dir(rig, create=False), ignore_errors=True)
+        rdir = run_dir(rig, create=False)
+        if rdir.is_symlink():
+            shutil.rmtree(rdir.resolve(), ignore_errors=True)
+            rdir.unlink()
+        shutil.rmtree(rdir, ignore_errors=True)
         shutil.rmtree(tmp, ignore_errors=True)
     res["elapsed_s"] = round(time.time() - t_begin, 1)
     if json_path is not None:
@@ -415,7 +450,10 @@ def report(res: dict[str, Any]) -> str:
                      f"{f(p['ref_jitter_us'], 'p99'):>12}{f(p['tet_us'], 'p99'):>9}"
                      f"{'-' if p['cpu_pct'] is None else p['cpu_pct']:>7}")
     cpu = res["cpu_pct"]
+    rt = res.get("realtime") or {}
     lines.append("")
+    lines.append("scheduling: " + (f"SCHED_FIFO (nodes {sorted(set(rt['nodes'].values()))}, broker {rt['broker']})"
+                                   if any(rt.get("nodes", {}).values()) else "normal (no SCHED_FIFO)"))
     lines.append(f"CPU: nodes {res['cpu_pct_nodes_total']} % in total, broker {cpu.get('broker')} %, "
                  f"bare loop {cpu.get('bare_loop')} % (of one core)")
     g = res["goals"]

@@ -182,9 +182,9 @@ GOLDEN = [
     ("ARB messages", lambda d: win(d, "ARB").update(messages=["MON_CMD"]),
      "window ARB: an arbitrating window carries any event message; expected no messages, got MON_CMD"),
     ("past the cycle", lambda d: win(d, "ARB").update(width_us=3000),
-     "window ARB: ends at 10600 us, after the end of the basic cycle (10000 us)"),
-    ("overlap", lambda d: win(d, "DAQ_GASPATH").update(offset_us=1300),
-     "window DAQ_GASPATH (1300 .. 2200 us) overlaps window DAQ_SPOOL (500 .. 1400 us)"),
+     "window ARB: ends at 10700 us, after the end of the basic cycle (10000 us)"),
+    ("overlap", lambda d: win(d, "DAQ_GASPATH").update(offset_us=1400),
+     "window DAQ_GASPATH (1400 .. 2300 us) overlaps window DAQ_SPOOL (600 .. 1500 us)"),
     ("fit", lambda d: win(d, "CORE").update(width_us=1000),
      "window CORE: Tx enable 400 us + 3 frames of 810 us (worst-case stuffing at 500 kbit/s) = 1210 us; "
      "expected <= the window's 1000 us"),
@@ -196,13 +196,13 @@ GOLDEN = [
     ("unscheduled periodic", lambda d: win(d, "CORE").update(messages=["CORE_DEMAND", "CORE_STATUS"]),
      "CORE_SMC: periodic message of dcs.dbc (sent by core) has no window in the schedule"),
     ("watch", lambda d: d["schedule"].update(watch_us=100),
-     "schedule.watch_us: expected at least the reference window's width (500 us), got 100"),
+     "schedule.watch_us: expected at least the reference window's width (600 us), got 100"),
     ("takeover", lambda d: d["schedule"].update(takeover_step_us=9500),
      "schedule.takeover_step_us: the last potential master would take over 20500 us after the last REF; "
      "expected within 2 basic cycles (watch_us + 1 x takeover_step_us < 10000 us)"),
-    ("handover tail", lambda d: win(d, "ARB").update(width_us=2400),
+    ("handover tail", lambda d: win(d, "ARB").update(width_us=2000),
      "schedule: 2 time masters need a free tail after the last window for a master handover; "
-     "expected >= 500 us (the reference window's width), got 0 us"),
+     "expected >= 600 us (the reference window's width), got 300 us"),
     ("step lead", lambda d: d["schedule"].update(step_lead_us=10000),
      "schedule.step_lead_us: expected less than the basic cycle (10000 us), got 10000"),
 ]
@@ -303,13 +303,13 @@ def test_rig_schedule_show_prints_matrix_timing_and_load(generic, tmp_path, caps
     assert heads[:9] == ["window", "kind", "owner", "offset_us", "end_us", "width_us", "tx_enable_us", "frames_us",
                          "slack_us"]
     core = next(ln for ln in lines if ln.startswith("CORE "))
-    assert core.split()[:9] == ["CORE", "exclusive", "core", "6000", "7600", "1600", "400", "810", "390"]
+    assert core.split()[:9] == ["CORE", "exclusive", "core", "6100", "7700", "1600", "400", "810", "390"]
     assert "CORE_DEMAND 1/0, CORE_STATUS 1/0, CORE_SMC 1/0" in core
     assert any(ln.split()[:4] == ["(free)", "idle", "-", "9400"] for ln in lines)
     assert any(ln.split() == ["DAQ_SPOOL", "DAQ_SPOOL", "0x100", "x", "x", "x", "x"] for ln in lines)
     assert any(ln.split() == ["frames_us", "2310", "2310", "2310", "2310"] for ln in lines)
     assert ("bus dcs: scheduled load 23.1 % (busiest basic cycle: 2310 us of frames per 10000 us, worst-case "
-            "stuffing); arbitrating windows 1800 us per cycle (room for 6 8-byte frames)") in lines
+            "stuffing); arbitrating windows 1700 us per cycle (room for 6 8-byte frames)") in lines
     assert ("bus-limited minimum basic cycle: 2.580 ms (frames back to back); 5.230 ms with this layout's "
             "Tx enable intervals") in lines
     harness = next(ln for ln in lines if ln.startswith("bus harness"))
@@ -322,11 +322,11 @@ def test_rig_schedule_check_exit_codes(generic, tmp_path, capsys):
     assert capsys.readouterr().out.strip().endswith(
         "schedule of bus dcs: 8 windows, basic cycle 10 ms x 4, scheduled load 23.1 %")
     data = base()
-    win(data, "DAQ_GASPATH")["offset_us"] = 1300
+    win(data, "DAQ_GASPATH")["offset_us"] = 1400
     bad = _copy_rig(tmp_path / "bad", data)
     assert main(["schedule", "check", "--config", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert err == "error: window DAQ_GASPATH (1300 .. 2200 us) overlaps window DAQ_SPOOL (500 .. 1400 us)\n"
+    assert err == "error: window DAQ_GASPATH (1400 .. 2300 us) overlaps window DAQ_SPOOL (600 .. 1500 us)\n"
     assert main(["schedule", "show", "--config", str(bad)]) == 2
     assert main(["schedule", "check", "--config", str(tmp_path / "nope.toml")]) == 2
 
