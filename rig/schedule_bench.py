@@ -305,6 +305,9 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
                 "late_steps": after[n]["late_steps"] - before[n]["late_steps"],
                 "overruns": after[n]["overruns"] - before[n]["overruns"],
                 "cpu_pct": None if c0 is None or c1 is None else round(100 * (c1 - c0) / (t1 - t0), 1),
+                "counts": {k: after[n]["counts"].get(k, 0) - before[n]["counts"].get(k, 0)
+                           for k in ("ref_missing", "takeovers", "yields", "dual_master_refs", "late_refs",
+                                     "empty_slots", "tx_errors")},
             }
         off = np.concatenate(all_off) if all_off else np.array([])
         bare_err = np.array(json.loads(bare_out.read_text())) * 1e6

@@ -340,3 +340,35 @@ def test_schedule_of_the_shell_is_the_configs(cfg):
     sh = shell(cfg, "m2")
     assert sh.sched.masters == build_schedule(cfg).masters and sh.rank == 1 and sh.potential_master
     assert sh.watch_due == pytest.approx(0.010 + 0.001 + 0.002)
+
+
+def test_send_in_arbitrating_window_waits_for_ref_and_the_window(cfg):
+    from rig.runtime import send_in_arbitrating_window
+
+    sched = build_schedule(cfg)
+    chan = f"arb-{os.getpid()}-{time.monotonic_ns()}"
+    tool = can.Bus(interface="virtual", channel=chan)
+    master = can.Bus(interface="virtual", channel=chan)
+    spy = can.Bus(interface="virtual", channel=chan)
+    ref = Ref(shell(cfg, "n3"))
+
+    def send_ref():
+        time.sleep(0.05)
+        m = ref.at(time.time())
+        master.send(m)
+
+    th = threading.Thread(target=send_ref)
+    try:
+        th.start()
+        cmd = can.Message(arbitration_id=0x200, data=b"\x01\x00", is_extended_id=False)
+        assert send_in_arbitrating_window(tool, sched, [cmd], timeout_s=2.0) == 1
+        th.join()
+        got = [m for m in iter(lambda: spy.recv(0.2), None)]
+    finally:
+        for b in (tool, master, spy):
+            b.shutdown()
+    r, c = got[0], got[1]
+    assert r.arbitration_id == 0x10 and c.arbitration_id == 0x200
+    start = r.timestamp  # the virtual bus stamps the send time
+    arb = sched.arbitrating[0]
+    assert arb.offset_s - 1e-3 <= c.timestamp - start <= arb.end_s + 0.02  # sanity: in or near the window
