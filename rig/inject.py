@@ -900,9 +900,11 @@ class LiveInjector:
     def _entry(self, req: FaultRequest, route: str, detail: str, *, held: _Held | None) -> dict[str, Any]:
         now = time.time()
         e = req.as_dict()
+        from rig.supervisor import supervisor_pid
+
         e.update(owner=req.fault.owner, route=route, since=now, detail=detail,
                  until=(now + req.duration_ms / 1000.0) if req.duration_ms else None,
-                 pid=os.getpid() if held is not None else None)
+                 pid=os.getpid() if held is not None else None, supervisor_pid=supervisor_pid(self.run_dir))
         if req.target.kind == "node":
             try:
                 e["node_pid"] = self.node_pid(req.target.name)
@@ -1261,8 +1263,12 @@ class LiveInjector:
         (Unix time or None), ``held_by`` (pid of the process keeping its timing, or None),
         ``stale`` (the report is older than 2 s) and ``detail``.
         """
+        from rig.supervisor import supervisor_pid
+
         out: list[dict[str, Any]] = []
-        reg = self.registry.read()
+        sup = supervisor_pid(self.run_dir)
+        # entries of an earlier run of the rig (another supervisor) say nothing about this one
+        reg = {k: e for k, e in self.registry.read().items() if e.get("supervisor_pid") in (None, sup)}
         try:
             procs = self._processes()
         except RigError:
@@ -1373,13 +1379,11 @@ class LiveInjector:
         seen = {(r["fault"], r["target"]) for r in out}
         for key, e in reg.items():
             k = (e.get("fault"), e.get("target"))
-            if k in seen:
-                continue
-            # held intermittent faults in their off phase, or a fault whose holder died
+            if k in seen or not self._holder_alive(e):
+                continue  # what no target reports is not in force (unless a live holder has it off now)
             t = tgt(e.get("target_code"))
             out.append(self._reg_row(e, str(e.get("fault")), str(e.get("target")), t, str(e.get("route") or "?"),
-                                     procs, active=False,
-                                     detail="off phase" if self._holder_alive(e) else "holder gone"))
+                                     procs, active=False, detail="off phase"))
         return out
 
     @staticmethod

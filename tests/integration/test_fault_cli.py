@@ -138,18 +138,24 @@ def test_plant_faults_are_confirmed_listed_and_cleared(up):
     assert text[-1].startswith("PLANT_STATUS: FAULT_MASK 0x00000004 (lock), ACTIVE_FAULTS 1")
 
     # a timed sensor fault with its unit: the plant keeps its time
-    lines = ok(rig("fault", "inject", "bias", "nh", "2%", "--for", "1.5"))
-    assert lines[0] == "bias on nh: value=2, for 1500 ms: sent to the plant on harness (3 TEST_CMD frames)"
+    lines = ok(rig("fault", "inject", "bias", "nh", "2%", "--for", "5"))
+    assert lines[0] == "bias on nh: value=2, for 5000 ms: sent to the plant on harness (3 TEST_CMD frames)"
     assert lines[1].startswith("confirmed: ")
     row = fault_rows(status(), "bias", "nh")
-    assert row and row[0]["value"] == pytest.approx(2.0) and row[0]["duration_ms"] == pytest.approx(1500.0)
-    wait_for(lambda: not fault_rows(status(), "bias", "nh"), 10, "bias on nh expiring")
+    assert row and row[0]["value"] == pytest.approx(2.0) and row[0]["duration_ms"] == pytest.approx(5000.0)
+    wait_for(lambda: not fault_rows(status(), "bias", "nh"), 20, "bias on nh expiring")  # the plant ends it
 
     # the intermittent-contact fault of the catalogue, and an intermittent timing of another
     ok(rig("fault", "inject", "intermittent", "p_hi", "100", "--value2", "20"))
     lines = ok(rig("fault", "inject", "noise", "tc", "1", "--intermittent", "100/200"))
     row = fault_rows(status(), "noise", "tc")
     assert row and row[0]["on_ms"] == 100 and row[0]["off_ms"] == 200
+
+    # --at: a countdown first
+    lines = ok(rig("fault", "inject", "lock", "wf", "--at", "0.5"))
+    assert lines[0] == "lock on wf: in 0.5 s (Ctrl-C cancels)"
+    assert lines[1] == "lock on wf: sent to the plant on harness (1 TEST_CMD frame)"
+    assert fault_rows(status(), "lock", "wf")
 
     # a command the catalogue allows but the plant refuses: not confirmed, exit 1
     r = rig("fault", "inject", "stuck", "a8", "0.01")
@@ -256,11 +262,19 @@ def test_bus_faults_and_stamps_in_a_recording(up, tmp_path):
         assert row and row[0]["source"] == "broker" and row[0]["detail"] == "controller on dcs bus-off"
         ok(rig("fault", "clear", "bus_off", "daq1"))
         assert not fault_rows(status(), "bus_off", "daq1")
+        # the whole harness bus bus-off for a second: every controller, then every one back
+        lines = ok(rig("fault", "inject", "bus_off", "harness", "--for", "1"))
+        assert re.match(r"bus_off on harness: for 1000 ms: broker of harness: [2-9] controllers forced bus-off", lines[0]), lines
+        assert lines[-1].startswith("bus_off on harness: cleared after")
+        from rig.bus import rigbus_control
+
+        clients = rigbus_control(os.environ["RIG_NAME"], "harness", {"op": "clients"})["clients"]
+        assert clients and not any(c["bus_off"] for c in clients)
         # error frames at a rate, for a while
         lines = ok(rig("fault", "inject", "error_frames", "harness", "100", "--for", "1"))
         assert lines[-1].startswith("error_frames on harness: cleared after")
-        stats = json.loads((run_dir() / "bus-harness.stats.json").read_text())
-        assert stats["errors"]["injected_error_frames"] >= 50
+        stats = rigbus_control(os.environ["RIG_NAME"], "harness", {"op": "stats"})["stats"]
+        assert 50 <= stats["errors"]["injected_error_frames"] <= 150  # 100/s for 1 s, by its clock
         ok(rig("fault", "clear", "lock", "a8"))
         time.sleep(1.0)  # the recorder's hold-back and flush
     finally:
@@ -280,6 +294,7 @@ def test_bus_faults_and_stamps_in_a_recording(up, tmp_path):
     assert "rig fault-clear fault=drop code=26 target=dcs bus=dcs auth=ok" in stamps
     assert "rig fault-inject fault=corrupt code=27 target=harness owner=bus value=1 bus=dcs auth=ok" in stamps
     assert "rig fault-clear fault=corrupt code=27 target=harness bus=dcs auth=ok" in stamps
+    assert "rig fault-inject fault=bus_off code=30 target=harness owner=bus duration_ms=1000 bus=dcs auth=ok" in stamps
     # the inject stamp of drop comes before its clear, one second apart
     t = {s: float(re.match(r"^# \((\d+\.\d+)\)", c).group(1)) for s, c in zip(stamps, comments)}
     dt = (t["rig fault-clear fault=drop code=26 target=dcs bus=dcs auth=ok"]
