@@ -1573,7 +1573,7 @@ class LiveInjector:
             if time.monotonic() > deadline:
                 what = (f"no PLANT_STATUS with FAULT_MASK bit {code} and no plant metrics listing it"
                         if inject else "the plant still lists it")
-                return Confirmation(False, f"{what} within {deadline - t0:g} s")
+                return Confirmation(False, f"{what} within {deadline - t0:g} s{self._not_run_hint(node)}")
             time.sleep(0.02)
 
     def _confirm_runtime(self, req: FaultRequest, t_sent: float, before: Mapping[str, Any], deadline: float,
@@ -1602,10 +1602,24 @@ class LiveInjector:
                                               f"({_fmt(req.duration_ms)} ms; metrics are written at 4 Hz)")
             if time.monotonic() > deadline:
                 if not m:
-                    return Confirmation(False, f"{node} wrote no metrics (is it running?)")
+                    return Confirmation(False, f"{node} wrote no metrics{self._not_run_hint(node) or ' (is it running?)'}")
                 what = f"{node}'s metrics do not list it" if inject else f"{node} still lists it"
-                return Confirmation(False, f"{what} within {deadline - t0:g} s")
+                return Confirmation(False, f"{what} within {deadline - t0:g} s{self._not_run_hint(node)}")
             time.sleep(0.02)
+
+    def _not_run_hint(self, node: str | None) -> str:
+        """`` (NODE is not running ...)`` when the supervisor does not run ``node`` now."""
+        if not node:
+            return ""
+        try:
+            p = self._processes().get(node)
+        except RigError:
+            return ""
+        if p is None:
+            return f"; {node} is not one of this rig's processes (rig up --only?)"
+        if not p.get("pid"):
+            return f"; {node} is not running (state {p.get('state')})"
+        return ""
 
     # ================================================================= closing
     def close(self) -> None:
