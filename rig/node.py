@@ -79,15 +79,26 @@ class Node:
         return cls(name, cfg, **args)  # type: ignore[call-arg]
 
 
-def load_node_class(impl: str) -> type[Node]:
-    """Import ``module:Class``."""
+def load_node_class(impl: str, where: str = "impl") -> type[Node]:
+    """Import ``module:Class``; a :class:`rig.errors.ConfigError` naming ``where`` when there is none."""
+    from rig.errors import ConfigError
+
     mod, _, cls = impl.partition(":")
-    return getattr(importlib.import_module(mod), cls)
+    try:
+        module = importlib.import_module(mod)
+    except (ImportError, ValueError) as exc:  # ValueError: an empty module name
+        raise ConfigError(f"{where}: expected an importable module:Class, got {impl!r} ({exc})") from None
+    klass = getattr(module, cls, None) if cls else None
+    if klass is None:
+        raise ConfigError(f"{where}: module {mod!r} has no class {cls!r} (expected module:Class of a node)")
+    if not isinstance(klass, type) or not callable(getattr(klass, "from_config", None)):
+        raise ConfigError(f"{where}: expected a node class (with from_config), got {impl!r}, a {type(klass).__name__}")
+    return klass
 
 
 def build_node(cfg: "RigConfig", name: str) -> Node:
     """Construct the node ``name`` as declared in ``cfg.nodes``."""
     nc = cfg.nodes[name]
-    node = load_node_class(nc.impl).from_config(name, cfg, **nc.args)
+    node = load_node_class(nc.impl, f"nodes.{name}.impl").from_config(name, cfg, **nc.args)
     node.name = name
     return node

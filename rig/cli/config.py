@@ -1,4 +1,9 @@
-"""``rig config check [FILE]``: load a configuration and print "ok" or the error."""
+"""``rig config check [FILE]``: load a configuration and print "ok" or the error.
+
+"ok" means the rig can start with it: every section and the schedule pass their checks, and
+every node can be built from its ``[nodes.NAME]`` table (its class imports, its ``args`` are
+valid, the core's control and observer designs exist for the configured model).
+"""
 
 from __future__ import annotations
 
@@ -14,6 +19,10 @@ def add_subparser(sub) -> None:
 
 
 def run_check(args) -> int:
-    load_config(args.file)
+    from rig.node import build_node
+
+    cfg = load_config(args.file)
+    for name in cfg.nodes:
+        build_node(cfg, name)
     print("ok")
     return 0
