@@ -456,7 +456,10 @@ class LockstepDriver(Driver):
         if self._rec_path is not None:
             from rig.recorder import Recorder
 
-            self._writer = Recorder(self._rec_path, codecs=self.codecs, clock=lambda: self.ls.t, holdback_s=0.0)
+            from rig.faults import catalogue_for_config
+
+            self._writer = Recorder(self._rec_path, codecs=self.codecs, clock=lambda: self.ls.t, holdback_s=0.0,
+                                    catalogue=catalogue_for_config(self.cfg))
             self.ls.add_recorder(lambda bus, t, msg: self._writer.record(msg, bus))
         # let the rig come up in simulated time (REF master elected, membership full, servos settled)
         self.ls.run_until(0.5)
@@ -595,7 +598,10 @@ class LiveDriver(Driver):
         if self._rec_path is not None:
             from rig.recorder import Recorder
 
-            self._writer = Recorder(self._rec_path, codecs=self.codecs, run_dir=self.run_dir)
+            from rig.faults import catalogue_for_config
+
+            self._writer = Recorder(self._rec_path, codecs=self.codecs, run_dir=self.run_dir,
+                                    catalogue=catalogue_for_config(self.cfg))
         self._notifiers = [can.Notifier(b, [_BusTap(self, name)], timeout=0.05) for name, b in self._buses.items()]
         from rig import secoc
 
@@ -685,9 +691,9 @@ class LiveDriver(Driver):
             for f in faults.encode_request(req):
                 self._send("dcs", "TEST_CMD", f)
         else:
+            # kill, stop and bus faults: the injector announces them as TEST_CMD on the dcs bus,
+            # which the recorder stamps like any other injection
             self._live_injector().inject(req)
-            if self._writer:
-                self._writer.stamp("fault-inject", req.as_dict() if hasattr(req, "as_dict") else {"fault": spec.name})
         return req.describe()
 
     def _live_injector(self):
@@ -712,8 +718,6 @@ class LiveDriver(Driver):
             self._send("dcs", "TEST_CMD", faults.encode_clear(spec, target))
         else:
             self._live_injector().clear(spec, target)
-            if self._writer:
-                self._writer.stamp("fault-clear", {"fault": spec.name, "target": target.name})
         return f"{spec.name} on {target.name} cleared"
 
     def mark(self, text: str) -> None:
@@ -733,6 +737,9 @@ class LiveDriver(Driver):
 
     def stop(self) -> None:
         try:
+            if self._injector is not None:  # ends any timed supervisor/bus fault it still holds
+                self._injector.close()
+                self._injector = None
             for n in self._notifiers:
                 n.stop(timeout=1.0)
             self._notifiers = []

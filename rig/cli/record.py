@@ -61,7 +61,10 @@ def run(args) -> int:
     run_dir = paths.run_dir(rig, cfg.rig.run_root)
     buses = []
     pump = None
-    rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval)
+    from rig.faults import catalogue_for_config
+
+    rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval,
+                   catalogue=catalogue_for_config(cfg))
     progress = monitor.Progress(sys.stderr, "recording", force=False)
     sig = _buses.Signals().__enter__()
     try:
