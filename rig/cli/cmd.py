@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import math
 import queue
 import sys
 import time
@@ -38,7 +39,7 @@ def add_subparser(sub) -> None:
         _buses.add_rig_args(q)
         q.set_defaults(func=run)
 
-    sp = s.add_parser("setpoint", help="setpoint changes from design in %: --pi-t +1.85%% --nh 0%%")
+    sp = s.add_parser("setpoint", help="setpoint changes from design in %%: --pi-t +1.85%% --nh 0%%")
     sp.add_argument("--pi-t", dest="pi_t", metavar="PCT", help="turbine pressure ratio change, e.g. +1.85%%")
     sp.add_argument("--nh", dest="nh", metavar="PCT", help="high-pressure spool speed change, e.g. 0%%")
     common(sp)
@@ -129,8 +130,8 @@ def _run(args) -> int:
     from rig import paths, secoc
     from rig.dbc import Codec
 
-    if args.timeout <= 0:
-        raise UsageError(f"rig cmd {args.what}: --timeout: expected seconds > 0, got {args.timeout:g}")
+    if not (args.timeout > 0 and math.isfinite(args.timeout) and args.timeout <= 3600):
+        raise UsageError(f"rig cmd {args.what}: --timeout: expected seconds in (0, 3600], got {args.timeout:g}")
     cfg, rig = _buses.load(args)
     if args.bus:
         target = _buses.resolve(args.bus, cfg, rig)
@@ -144,6 +145,7 @@ def _run(args) -> int:
             raise UsageError(f"rig cmd {args.what}: no configured bus has MON_CMD in its DBC")
     if target.dbc_path is None:
         raise UsageError(f"rig cmd {args.what}: no DBC for {target.shown}")
+    _buses.check_up(target, cfg.rig.run_root)
     codec = Codec(target.dbc_path, target.bus)
     mon = codec.message("MON_CMD")
     signals = build_signals(args, mon)

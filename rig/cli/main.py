@@ -25,7 +25,8 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D401 - argparse API
         prog = self.prog
-        sys.stderr.write(f"error: {prog}: {message}\n")
+        one_line = " ".join(message.split())
+        sys.stderr.write(f"error: {prog}: {one_line}\n")
         raise SystemExit(2)
 
 

@@ -329,16 +329,12 @@ CMD_BUG = ("rig/cli/cmd.py add_subparser: the 'setpoint' help string has an unes
            "so `rig cmd --help` raises ValueError in argparse's help formatter (a traceback); fix: 'in %%:'")
 
 
-@pytest.mark.xfail(strict=True, reason=CMD_BUG)
 def test_cmd_help_is_printed():
     rc, out, err = run_in_process(["cmd", "--help"])
     check_outcome(["cmd", "--help"], rc, out, err)
     assert rc == 0 and "setpoint" in out
 
 
-@pytest.mark.xfail(strict=True, reason="rig/cli/cmd.py _run: '--timeout inf' passes the '> 0' check and "
-                   "queue.get(timeout=inf) raises OverflowError (a traceback); fix: require a finite timeout "
-                   "(math.isfinite) in the --timeout check")
 def test_cmd_infinite_timeout_is_refused():
     rc, out, err = run_in_process(["cmd", "setpoint", "--pi-t", "1%", "--timeout", "inf"])
     _stop_brokers()
@@ -346,9 +342,6 @@ def test_cmd_infinite_timeout_is_refused():
     assert rc == 2
 
 
-@pytest.mark.xfail(strict=True, reason="rig/cli/cmd.py _run: '--timeout nan' passes 'args.timeout <= 0' (False "
-                   "for nan), the deadline is nan and 'left <= 0' never holds: the command waits forever; fix: "
-                   "refuse a timeout that is not finite and > 0 (not (t > 0 and math.isfinite(t)))")
 def test_cmd_nan_timeout_is_refused():
     r = None
     p = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "cmd", "setpoint", "--pi-t", "1%", "--timeout", "nan"],
@@ -365,10 +358,6 @@ def test_cmd_nan_timeout_is_refused():
     check_outcome(["cmd", "--timeout", "nan"], r, out, err)
 
 
-@pytest.mark.xfail(strict=True, reason="rig/cli/cmd.py _run: unlike dump/send/record/replay it does not call "
-                   "_buses.check_up, so with no rig it starts a broker, sends, and reports 'no answer from the core' "
-                   "after --timeout instead of 'rig ... is not up'; fix: _buses.check_up(target, cfg.rig.run_root) "
-                   "before open_target")
 def test_cmd_without_a_rig_says_it_is_not_up():
     try:
         rc, out, err = run_in_process(["cmd", "setpoint", "--pi-t", "1%", "--timeout", "0.2"])
@@ -378,9 +367,6 @@ def test_cmd_without_a_rig_says_it_is_not_up():
     assert rc == 2 and "not up" in err, err
 
 
-@pytest.mark.xfail(strict=True, reason="rig/cli/main.py OneLineParser.error writes argparse's message as it is: "
-                   "an argument that contains a line break (rig status $'a\\nb') is echoed across two lines; main() "
-                   "already joins the lines of a RigError, error() should do the same (message.replace('\\n', ' '))")
 def test_an_argument_with_a_line_break_is_still_one_line():
     rc, out, err = run_in_process(["status", "first\nsecond"])  # "unrecognized arguments: first<LF>second"
     check_outcome(["status", "first\nsecond"], rc, out, err)
