@@ -313,7 +313,7 @@ class NodeShell:
         self.last_step_t = -_INF
         self._phase_s: float | None = None
         if self.my_windows:
-            self._phase_s = self.my_windows[0].offset_s - s.step_lead_s
+            self._phase_s = s.step_phase_s(self.name)
         self.inputs: list[Rx] = []
         # ----------------------------------------------------------- buffers
         self.buffer: dict[str, Mapping[str, float]] = {}
@@ -622,6 +622,16 @@ class NodeShell:
         if self.is_master and self.ref_due is not None:
             return self.ref_due
         return self.cycle_start + self.sched.cycle_s
+
+    def busy_next(self, now: float) -> float:
+        """The next moment the runner must be free for: a Tx trigger or REF of ours, or the REF
+        expected from the master (the triggers of the next cycle hang on it)."""
+        t = self._precise_next()
+        if self.my_windows or self.potential_master:
+            exp = self.expected_ref_s()
+            if exp is not None and exp < t:
+                t = exp - 0.5e-3  # the REF may come a little early
+        return t
 
     def _precise_next(self) -> float:
         t = _INF
@@ -1202,6 +1212,14 @@ class RealTimeRunner:
         self._writer: FileWriter | None = None
         self._gc_manual = False
         self._gc_full = self._gc_mid = clock()
+        self._rt_base = 0
+        try:
+            if os.sched_getscheduler(0) == os.SCHED_FIFO:
+                self._rt_base = os.sched_getparam(0).sched_priority
+        except (OSError, AttributeError):
+            pass
+        #: priority for the stretch before a Tx trigger: above the steps of every node
+        self._rt_boost = min(98, max(self._rt_base + 6, 26))
         for b in self.buses:
             self._attach(b)
 
@@ -1377,12 +1395,15 @@ class RealTimeRunner:
         self.write_metrics(clock())
         busy = shell.loop_busy
         self._running = True
+        #: the last wait watched the scheduled bus's socket and it stayed silent: nothing to read
+        quiet = False
         while not self.stop:
             now = t_top = clock()
             if now >= end:
                 break
-            if tt is not None and tt in self.buses:
+            if tt is not None and tt in self.buses and not quiet:
                 self._drain(tt)
+            quiet = False
             if shell.step_due <= now + 1e-4 or now - self._last_metrics >= self.metrics_period:
                 for b in list(self.buses):
                     if b != tt:
@@ -1396,7 +1417,7 @@ class RealTimeRunner:
             if now - self._last_metrics >= self.metrics_period:
                 # a metrics write (percentiles, JSON, rename) only where it cannot delay a Tx
                 # trigger: before the next one by more than its own cost (measured) and a margin
-                gap = shell._precise_next() - now
+                gap = shell.busy_next(now) - now
                 if gap > 1.5 * self._metrics_cost + 0.5e-3 or now - self._last_metrics > 1.0:
                     self.write_metrics(now)
                     if self._down:
@@ -1410,7 +1431,7 @@ class RealTimeRunner:
             timeout = wake - now
             busy.add(now, now - t_top)
             if timeout > 2e-3 and self._gc_manual:
-                self._idle_gc(now, shell._precise_next() - now)
+                self._idle_gc(now, shell.busy_next(now) - now)
                 timeout = wake - clock()
             if timeout > 0:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
@@ -1420,6 +1441,7 @@ class RealTimeRunner:
                 # (it moves the triggers); other frames carry their timestamps and are read at
                 # the next wake-up anyway, so they need not cost one each
                 expect = shell.expected_ref_s()
+                fd = -1
                 if tt is not None and tt in self._fds and (expect is None or wake >= expect - 1.5e-3):
                     fd = self._fds[tt]
                     if fd < 0:
@@ -1431,7 +1453,10 @@ class RealTimeRunner:
                     r, _, _ = select.select(fds, [], [], min(timeout, 0.25))
                 except (OSError, ValueError) as exc:
                     log.debug("select: %s", exc)
-                    r = []
+                    r = [fd]
+                # the socket was watched and had nothing; the bus's own queue was emptied after the
+                # last send: the next drain would find nothing (a syscall saved per wake-up)
+                quiet = fd >= 0 and fd not in r and self._fds.get(tt, 0) < 0
                 if self._wake_r in r:
                     try:
                         while os.read(self._wake_r, 4096):
@@ -1442,6 +1467,7 @@ class RealTimeRunner:
                         pass
                 continue
             if precise:
+                boosted = self._boost(True)
                 shell.prepare(t_next)
                 t_spin = clock()
                 shell.wake_error.add(t_spin, t_spin - (t_next - spin))
@@ -1450,11 +1476,27 @@ class RealTimeRunner:
                 t_go = clock()
                 shell.spin.add(t_go, t_go - t_spin)
                 shell.run(t_go, emit=self._send_one)
+                if boosted:
+                    self._boost(False)
+                quiet = False  # a send may have moved received frames into the bus's own queue
         self._running = False
         if self._writer is not None:
             self._writer.close()
             self._writer = None
         self.write_metrics(clock())
+
+    def _boost(self, on: bool) -> bool:
+        """Under SCHED_FIFO, raise the priority for the last stretch before a Tx trigger (the other
+        nodes' steps can wait that long; a slot cannot), and lower it again afterwards."""
+        if self._rt_base <= 0:
+            return False
+        prio = self._rt_boost if on else self._rt_base
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError):
+            self._rt_base = 0
+            return False
+        return True
 
     def manual_gc(self) -> None:
         """Take the garbage collector off automatic: it runs in the loop's idle time instead

@@ -94,8 +94,8 @@ class ScheduleConfig:
     watch_us: float = num(1000.0, **POSITIVE)
     #: Extra wait per priority rank before a backup master takes over.
     takeover_step_us: float = num(2000.0, **NON_NEGATIVE)
-    #: A scheduled node's steps are phase-locked to the cycle: one starts this long before the
-    #: node's first window.
+    #: A scheduled node's steps are phase-locked to the cycle: one starts at most this long (and
+    #: at least 400 us) before the node's first window, clear of the other nodes' Tx triggers.
     step_lead_us: float = num(1000.0, **NON_NEGATIVE)
     #: Real-time runtime: sleep until this long before a Tx trigger, then spin.
     spin_us: float = num(200.0, **NON_NEGATIVE)
@@ -179,6 +179,9 @@ class Schedule:
     #: Messages of the scheduled bus without GenMsgCycleTime (sent in arbitrating windows).
     event_messages: frozenset[str] = frozenset()
     window_of: dict[str, Window] = field(default_factory=dict)
+    #: Step period of each window owner (from [nodes.*].rate_hz), for :meth:`step_phase_s`.
+    step_periods: dict[str, float] = field(default_factory=dict)
+    _phases: dict[str, float] | None = field(default=None, repr=False)
 
     # ----------------------------------------------------------------- views
     @property
@@ -224,6 +227,60 @@ class Schedule:
     def takeover_s(self, rank: int) -> float:
         """Time after the start of the last REF at which the master of ``rank`` takes over."""
         return self.cycle_s + self.watch_s + rank * self.takeover_step_s
+
+    def step_phase_s(self, node: str, period_s: float | None = None, busy_s: float = 200e-6) -> float | None:
+        """Cycle time at which the steps of ``node`` are phase-locked (None: it owns no window).
+
+        One step comes before the node's first window, between ``step_lead_us`` and 400 us ahead of
+        it, so that its data are fresh in its slot. Within that range the lead is chosen (in 50 us
+        steps, the longest lead winning ties) so that a step of ``busy_s`` keeps out of the last
+        stretch before every other node's Tx trigger (its final spin, ``spin_us``, and 100 us
+        around it) and, with half the weight, out of the steps already placed (owners in time
+        order), all folded onto the step period: on a small machine the nodes' steps then do not
+        pile up in front of someone's slot. Every node computes the same plan from the schedule.
+        """
+        if period_s is not None and self.step_periods.get(node) != period_s:
+            self.step_periods = {**self.step_periods, node: period_s}
+            self._phases = None
+        if self._phases is None:
+            self._phases = self._plan_phases(busy_s)
+        return self._phases.get(node)
+
+    def _plan_phases(self, busy_s: float) -> dict[str, float]:
+        trig = [w.offset_s for w in self.windows if w.kind in ("exclusive", "reference")]
+        owner_of = {w.offset_s: w.owner for w in self.windows if w.kind == "exclusive"}
+        placed: list[float] = []
+        out: dict[str, float] = {}
+        lo = min(400e-6, self.step_lead_s)
+        n = int(round((self.step_lead_s - lo) / 50e-6))
+
+        def overlap(a0: float, alen: float, b0: float, blen: float, p: float) -> float:
+            tot = 0.0
+            for shift in (-p, 0.0, p):
+                tot += max(0.0, min(a0 + alen, b0 + shift + blen) - max(a0, b0 + shift))
+            return tot
+
+        for node in self.owners():
+            p = self.step_periods.get(node)
+            if not p:
+                continue
+            first = self.windows_of_node(node)[0].offset_s
+            best, best_cost = self.step_lead_s, None
+            for k in range(n + 1):
+                lead = self.step_lead_s - k * 50e-6
+                ph = (first - lead) % p
+                cost = 0.0
+                for t in trig:
+                    if owner_of.get(t) == node:
+                        continue
+                    cost += overlap(ph, busy_s, (t - self.spin_s - 100e-6) % p, self.spin_s + 200e-6, p)
+                for q in placed:
+                    cost += 0.5 * overlap(ph, busy_s, q % p, busy_s, p)
+                if best_cost is None or cost < best_cost - 1e-12:
+                    best, best_cost = lead, cost
+            out[node] = first - best
+            placed.append(first - best)
+        return out
 
     # ----------------------------------------------------------------- load
     def cycle_frames_s(self, cycle: int) -> float:
@@ -508,7 +565,8 @@ def build_schedule(cfg: "RigConfig") -> Schedule | None:
         bus=sc.bus, bitrate=bitrate, dbc_name=dbc_name, config_name=cfg_name, cycle_s=cycle_s, cycles=m,
         masters=tuple(sc.time_masters), node_ids=ids, windows=tuple(ordered), ref=ref_slot,
         watch_s=sc.watch_us * 1e-6, takeover_step_s=sc.takeover_step_us * 1e-6, step_lead_s=sc.step_lead_us * 1e-6,
-        spin_s=sc.spin_us * 1e-6, event_messages=events, window_of=window_of)
+        spin_s=sc.spin_us * 1e-6, event_messages=events, window_of=window_of,
+        step_periods={w.owner: 1.0 / nodes[w.owner].rate_hz for w in ordered if w.kind == "exclusive"})
 
 
 # --------------------------------------------------------------------------- bus load of untimed buses

@@ -223,17 +223,30 @@ def test_event_messages_wait_for_the_arbitrating_window(tmp_path):
     assert len(got) == inside and all(x[2] == "ok" for x in got)
 
 
+def test_step_phases_keep_out_of_the_other_nodes_triggers(cfg):
+    sched = build_schedule(cfg)
+    p = 0.002
+    for node in sched.owners():
+        ph = sched.step_phase_s(node) % p
+        for w in sched.windows:
+            if w.kind == "exclusive" and w.owner != node:
+                t = w.offset_s % p
+                d = min((ph - t) % p, (t - ph) % p)
+                assert d >= 100e-6 - 1e-9, (node, w.name)
+
+
 def test_steps_are_phase_locked_before_the_nodes_window(cfg):
     sched = build_schedule(cfg)
     ls = Lockstep(cfg, seed=1)
     frames = record(ls)
     ls.run_until(1.0)
     starts = [x[0] for x in refs(cfg, frames)]
-    lead = sched.step_lead_s
     w = sched.windows_of_node("n3")[0]
+    phase = sched.step_phase_s("n3")
+    assert 400e-6 - 1e-9 <= w.offset_s - phase <= sched.step_lead_s + 1e-9  # fresh data in its slot
     step_times = [t for t, _, _ in ls.nodes["n3"].log if t > 0.2]
     for s in starts[30:60]:
-        want = s + w.offset_s - lead
+        want = s + phase
         assert min(abs(t - want) for t in step_times) < 1e-9
 
 
