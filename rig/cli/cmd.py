@@ -131,7 +131,7 @@ def _run(args) -> int:
     from rig.dbc import Codec
 
     if not (args.timeout > 0 and math.isfinite(args.timeout) and args.timeout <= 3600):
-        raise UsageError(f"rig cmd {args.what}: --timeout: expected seconds in (0, 3600], got {args.timeout:g}")
+        raise UsageError(f"rig cmd {args.what}: --timeout: expected seconds > 0 (at most 3600), got {args.timeout:g}")
     cfg, rig = _buses.load(args)
     if args.bus:
         target = _buses.resolve(args.bus, cfg, rig)
@@ -145,11 +145,11 @@ def _run(args) -> int:
             raise UsageError(f"rig cmd {args.what}: no configured bus has MON_CMD in its DBC")
     if target.dbc_path is None:
         raise UsageError(f"rig cmd {args.what}: no DBC for {target.shown}")
-    _buses.check_up(target, cfg.rig.run_root)
     codec = Codec(target.dbc_path, target.bus)
     mon = codec.message("MON_CMD")
     signals = build_signals(args, mon)
     codec.encoder("MON_CMD", signals)  # check the signal names now
+    _buses.check_up(target, cfg.rig.run_root)
     status_msg = codec.message("CORE_STATUS")
     result_names = {int(k): str(v) for k, v in (status_msg.get_signal_by_name("CMD_RESULT").choices or {}).items()}
     seq_mod = 1 << status_msg.get_signal_by_name("CMD_SEQ").length

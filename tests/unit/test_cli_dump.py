@@ -349,7 +349,7 @@ ERRORS = [
     (["cmd", "fhat", "A9=0.4"], "error: rig cmd fhat: unknown actuator 'a9'; expected one of wf, a8, a125"),
     (["cmd", "fhat", "a8=2"], "error: rig cmd fhat: a8: expected 0 .. 1.275, got 2"),
     (["cmd", "fhat", "obsrver"], "error: rig cmd fhat: expected ACT=VALUE (wf, a8, a125) or 'observer', got 'obsrver' (did you mean 'observer'?)"),
-    (["cmd", "law", "smc", "--timeout", "0"], "error: rig cmd law: --timeout: expected seconds > 0, got 0"),
+    (["cmd", "law", "smc", "--timeout", "0"], "error: rig cmd law: --timeout: expected seconds > 0 (at most 3600), got 0"),
     (["record", "out.txt"], "error: rig record: out.txt: unknown recording format '.txt'; expected one of .log, .asc, .blf, .mf4"),
     (["record", "x.log", "--duration", "0"], "error: rig record: --duration: expected seconds > 0, got 0"),
     (["record", "x.log", "dsc"], "error: rig record: no bus or CAN interface named 'dsc'; configured buses: dcs, harness (did you mean 'dcs'?)"),
