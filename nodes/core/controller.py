@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from typing import Any, Sequence
 
 import numpy as np
@@ -84,8 +85,20 @@ class Controller:
 
     @classmethod
     def from_params(cls, params: ControllerParams) -> "Controller":
-        """Design everything for ``params`` (DesignError names a failing condition)."""
-        return cls(params)
+        """Design everything for ``params`` (DesignError names a failing condition).
+
+        A model, weights or gains that are finite but numerically unusable (a singular or
+        overflowing matrix, e.g. an entry of 1e300 or 1e-300) are a DesignError too, not a numpy
+        exception or a stream of floating-point warnings.
+        """
+        try:
+            with np.errstate(over="raise", divide="raise", invalid="raise"), warnings.catch_warnings():
+                warnings.simplefilter("error", RuntimeWarning)
+                return cls(params)
+        except (np.linalg.LinAlgError, FloatingPointError, RuntimeWarning) as exc:
+            what = str(exc).split("\n")[0].strip() or type(exc).__name__
+            raise DesignError(f"control design: numerically unusable for [controller] (model_a, model_b, "
+                              f"weights and gains): {what}") from None
 
     # ------------------------------------------------------------------ F-hat
     def _fhat_wanted(self) -> list[float]:
