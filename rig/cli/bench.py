@@ -1,17 +1,32 @@
-"""``rig bench``: benchmarks of the rig's parts.
+"""``rig bench``: benchmarks of the whole rig and of its parts.
 
 ::
 
+    rig bench [--quick] [--json FILE] [--soak SECONDS] [--config FILE] [--cycles MS,MS,...]
     rig bench bus [--quick] [--json FILE]
+    rig bench schedule [--quick] [--json FILE] [--config FILE]
+
+The bare ``rig bench`` runs everything (:mod:`rig.bench`): the schedule check's bus-limited
+minimum basic cycle, the lockstep harness's speed, the broker's latency and throughput (the
+quick form of ``rig bench bus``), the whole rig brought up as by ``rig up`` and measured from
+outside (slot offset error per node against a bare absolute-deadline loop run in the same
+window, REF jitter, sensor-to-demand latency, plant TET and overruns, CPU per process and in
+total, bus load per bus), then the smallest basic cycle the rig holds without lost slots.
+Each goal is printed with "met" or "NOT met" beside it. ``--quick`` takes about 2 minutes,
+the full run about 5; ``--soak SECONDS`` measures the rig that long (600 s checks the 10-minute
+overrun goal). A live status line on stderr shows each phase; the table goes to stdout, and
+``--json FILE`` writes every figure.
 
 ``bus``: the embedded CAN bus (:mod:`rig.bus.bench`): ping-pong round-trip latency (p50, p99,
 max) and lossless throughput from one sender to 3 receivers, with bit-timing emulation off and
 on, against a raw Unix-socket ping-pong measured in the same run (direct, and through a relay
-process, which is the floor of any broker), with the ratios. A live status line on stderr
-shows the progress; the table goes to stdout, and ``--json FILE`` writes every figure.
+process, which is the floor of any broker), with the ratios.
 
-Each benchmark is one entry of :data:`BENCHMARKS` (``name -> (help, add_arguments, run)``), so
-more can be added beside ``bus``.
+``schedule``: the runtime alone (:mod:`rig.schedule_bench`): the scheduled nodes as bench nodes
+that only fill their slots, slot offset error against a bare sleep loop over 60 s (10 s quick).
+
+Each sub-benchmark is one entry of :data:`BENCHMARKS` (``name -> (help, add_arguments, run)``),
+so more can be added beside them.
 """
 
 from __future__ import annotations
@@ -22,6 +37,13 @@ from pathlib import Path
 from rig.errors import UsageError
 
 
+def _json_path(args, what: str) -> Path | None:
+    out = Path(args.json) if args.json else None
+    if out is not None and not out.parent.is_dir():
+        raise UsageError(f"{what}: --json {args.json}: directory {out.parent} does not exist")
+    return out
+
+
 def _bus_args(p) -> None:
     p.add_argument("--quick", action="store_true", help="fewer round trips and frames (a few seconds)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
@@ -30,9 +52,7 @@ def _bus_args(p) -> None:
 def _bus_run(args) -> int:
     from rig.bus import bench
 
-    out = Path(args.json) if args.json else None
-    if out is not None and not out.parent.is_dir():
-        raise UsageError(f"rig bench bus: --json {args.json}: directory {out.parent} does not exist")
+    out = _json_path(args, "rig bench bus")
     res = bench.run(quick=args.quick)
     print(bench.report(res))
     if out is not None:
@@ -40,15 +60,76 @@ def _bus_run(args) -> int:
     return 0
 
 
+def _schedule_args(p) -> None:
+    p.add_argument("--quick", action="store_true", help="measure 10 s instead of 60 s")
+    p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
+    p.add_argument("--config", metavar="FILE", help="configuration whose schedule is measured")
+
+
+def _schedule_run(args) -> int:
+    from rig import schedule_bench
+
+    out = _json_path(args, "rig bench schedule")
+    res = schedule_bench.run(args.quick, out, config=args.config)
+    print(schedule_bench.report(res))
+    return 0
+
+
 #: name -> (help, add_arguments(parser), run(args) -> int)
 BENCHMARKS = {
     "bus": ("the embedded CAN bus: ping-pong latency and lossless throughput to 3 receivers", _bus_args, _bus_run),
+    "schedule": ("the runtime's slot timing with bench nodes, against a bare sleep loop", _schedule_args,
+                 _schedule_run),
 }
 
 
+def _cycles(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise UsageError(f"rig bench --cycles: expected basic cycles in ms separated by commas (10,8,6), "
+                         f"got {text!r}") from None
+    if not vals or any(not v > 0 for v in vals):
+        raise UsageError(f"rig bench --cycles: expected positive basic cycles in ms (10,8,6), got {text!r}")
+    return tuple(sorted(set(vals), reverse=True))
+
+
+def _positive(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return v
+
+
+def _rig_run(args) -> int:
+    from rig import bench
+
+    _json_path(args, "rig bench")
+    plan = bench.Plan.make(args.quick, args.soak)
+    if args.cycles:
+        plan.cycles_ms = _cycles(args.cycles)
+    res = bench.run(args.quick, args.json, config=args.config, soak_s=args.soak, plan=plan)
+    print(bench.report(res))
+    return 0
+
+
 def add_subparser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (bus: the embedded CAN bus)")
-    s = p.add_subparsers(dest="bench_cmd", metavar="BENCHMARK", required=True, parser_class=type(p))
+    p = sub.add_parser("bench", help="benchmarks: the whole rig (default), bus, schedule",
+                       description="Benchmark the whole rig (without a BENCHMARK), or one part of it.")
+    p.add_argument("--quick", action="store_true", help="short phases (about 2 minutes in all)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
+    p.add_argument("--soak", metavar="SECONDS", type=_positive,
+                   help="measure the rig this long (600: the 10-minute overrun goal)")
+    p.add_argument("--config", metavar="FILE", help="configuration of the rig (default: $RIG_CONFIG or config/rig.toml)")
+    p.add_argument("--cycles", metavar="MS,MS,...",
+                   help="basic cycles tried by the minimum-cycle search (default 10,8,6,5,4)")
+    p.set_defaults(func=_rig_run)
+    s = p.add_subparsers(dest="bench_cmd", metavar="BENCHMARK", parser_class=type(p))
     for name, (help_, add_args, run) in BENCHMARKS.items():
         q = s.add_parser(name, help=help_)
         add_args(q)
