@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import threading
 from array import array
 from pathlib import Path
@@ -212,6 +213,126 @@ class FileWriter:
         self._thread.join(timeout_s)
 
 
+#: The writer process: reads framed requests on stdin, writes files atomically and log lines to
+#: stderr. Standard library only, so it starts fast.
+_WRITER = r"""
+import os, sys
+inp = sys.stdin.buffer
+err = sys.stderr.buffer
+while True:
+    head = inp.readline()
+    if not head:
+        break
+    kind, _, rest = head.rstrip(b"\n").partition(b" ")
+    n = int(inp.readline())
+    data = inp.read(n)
+    try:
+        if kind == b"L":
+            err.write(data)
+            err.flush()
+        elif kind == b"F":
+            path = os.fsdecode(rest)
+            d, name = os.path.split(path)
+            os.makedirs(d, mode=0o700, exist_ok=True)
+            stem = name.rsplit(".", 1)[0]
+            tmp = os.path.join(d, "." + stem + ".tmp")
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            err.write(("metrics writer: %s\n" % exc).encode())
+            err.flush()
+        except OSError:
+            pass
+"""
+
+
+class WriterProcess:
+    """A helper process that writes files and log lines for a real-time process.
+
+    A file write or a log line on a busy disk can block for milliseconds; so can a Python thread
+    that holds the GIL while the scheduler runs someone else. The real-time loop hands its
+    metrics text and log lines to this process through a non-blocking pipe instead, and never
+    waits: when the pipe is full the item is dropped and counted. The process ends when the pipe
+    closes (the parent exited, even by SIGKILL).
+    """
+
+    def __init__(self) -> None:
+        import subprocess
+
+        self.dropped = 0
+        self.proc = subprocess.Popen([sys.executable, "-S", "-c", _WRITER], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=None, close_fds=True,
+                                     preexec_fn=_writer_setup)
+        self._fd = self.proc.stdin.fileno()
+        os.set_blocking(self._fd, False)
+        self._partial = b""
+
+    def _put(self, blob: bytes) -> bool:
+        if self._partial:  # finish a record the pipe took only in part
+            try:
+                n = os.write(self._fd, self._partial)
+            except (BlockingIOError, BrokenPipeError, OSError):
+                self.dropped += 1
+                return False
+            self._partial = self._partial[n:]
+            if self._partial:
+                self.dropped += 1
+                return False
+        try:
+            n = os.write(self._fd, blob)
+        except (BlockingIOError, BrokenPipeError, OSError):
+            self.dropped += 1
+            return False
+        if n < len(blob):
+            self._partial = blob[n:]
+        return True
+
+    def write_file(self, path: Path, text: str) -> bool:
+        """Have ``text`` written to ``path`` atomically; False when it had to be dropped."""
+        data = text.encode()
+        return self._put(b"F " + os.fsencode(str(path)) + b"\n" + str(len(data)).encode() + b"\n" + data)
+
+    def log_line(self, line: str) -> bool:
+        data = line.encode(errors="replace")
+        return self._put(b"L\n" + str(len(data)).encode() + b"\n" + data)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Let the process write what it has and end."""
+        if self._partial:
+            os.set_blocking(self._fd, True)
+            try:
+                os.write(self._fd, self._partial)
+            except OSError:
+                pass
+            self._partial = b""
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout_s)
+        except Exception:  # noqa: BLE001 - TimeoutExpired: do not leave it behind
+            self.proc.kill()
+            self.proc.wait(1.0)
+
+
+def _writer_setup() -> None:
+    """Normal scheduling for the writer (it may block on the disk), and death with its parent."""
+    try:
+        if hasattr(os, "sched_setscheduler"):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, 15, 0, 0, 0)  # PR_SET_PDEATHSIG, SIGTERM
+    except (OSError, AttributeError):
+        pass
+
+
 def _finite(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
@@ -243,5 +364,5 @@ def read_metrics(run_dir: Path, node: str) -> dict[str, Any] | None:
         return None
 
 
-__all__ = ["BlockMax", "FileWriter", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
+__all__ = ["BlockMax", "FileWriter", "WriterProcess", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
            "write_text_atomic"]

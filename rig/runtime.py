@@ -9,7 +9,15 @@ A node (:class:`rig.node.Node`) has no clock, socket or sleep. Its runtime gives
   (:mod:`rig.lockstep`) drives the same shell in simulated time.
 - :class:`RealTimeRunner` drives a shell on the machine clock (``time.time()``, the clock of the
   embedded bus's timestamps): it sleeps on absolute deadlines, wakes on REF, spins the last
-  ``spin_us`` before a Tx trigger, sends, and writes the metrics file.
+  ``spin_us`` before a Tx trigger, sends, and writes the metrics file. What it does to keep a
+  Python process on time (measured by :mod:`rig.schedule_bench`): a timer slack of 1 ns; the
+  frames of a trigger encoded before the final spin; under SCHED_FIFO (the supervisor's
+  ``[nodes.*].rt_priority``), a raised priority from 1.5 ms before a Tx trigger until it is
+  served, so that the node does not queue behind the others that are all taking in the REF;
+  a wake-up per frame only when a REF may come (other frames carry their timestamps and are
+  read at the next wake-up); the metrics file and the log written by a helper process (a disk
+  write, or a thread holding the GIL while descheduled, can stall for milliseconds); a metrics
+  write and the garbage collector only in gaps clear of the next trigger and the expected REF.
 - :func:`main` is the process entry point, ``python -m rig.runtime --config PATH --name RIG
   --node NODE``.
 
@@ -70,7 +78,7 @@ import can
 from rig.dbc import Codec, Encoder, RxTracker
 from rig.errors import DbcError, RigError, UsageError
 from rig.faults import TestCmdDecoder, catalogue_for_config
-from rig.metrics import BlockMax, FileWriter, Rolling, dumps, write_json_atomic, write_text_atomic
+from rig.metrics import BlockMax, Rolling, WriterProcess, dumps, write_json_atomic, write_text_atomic
 from rig.node import Node, Rx, Tx
 from rig.schedule import Schedule, Window, build_schedule, frame_time_s, worst_frame_s
 from rig.secoc import SecOC
@@ -91,6 +99,8 @@ LATE_FRACTION = 0.5
 # priorities of actions due at the same instant (lower first)
 _P_REF, _P_TRIG, _P_WATCH, _P_ARB, _P_BABBLE, _P_STEP = 0, 1, 2, 3, 4, 5
 _INF = math.inf
+#: Under SCHED_FIFO, the runner sleeps at a raised priority when its next Tx trigger is this near.
+BOOST_AHEAD_S = 1.5e-3
 #: How long a send may wait while the bus holds senders back, by kind of frame.
 _SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
@@ -291,7 +301,8 @@ class NodeShell:
         self.is_master = False
         self.membership_bits = 0
         self._ref_counter: int | None = None
-        self._ref_open_own = False  # the current cycle was opened by our own REF (echo refines it)
+        #: payload of our own REF that opened the current cycle (its echo refines the cycle start)
+        self._ref_open_own: bytes | None = None
         self._own_ref_start: float | None = None
         self.ref_due: float | None = None
         self.handover_due: float | None = None
@@ -337,6 +348,7 @@ class NodeShell:
         self.loop_busy = Rolling(60.0, 16384)
         self.metrics_write = Rolling(60.0, 1024)
         self.gc_time = Rolling(60.0, 4096)
+        self.sleep_late = Rolling(60.0, 16384)
         self._summary_cache: dict[str, dict[str, Any]] = {}
         self._summary_t: dict[str, float] = {}
         self.ref_jitter = Rolling(60.0, 8192)
@@ -346,7 +358,7 @@ class NodeShell:
             "lost_slots": 0, "guardian_refusals": 0, "late_steps": 0, "overruns": 0, "empty_slots": 0,
             "silenced_slots": 0, "steps": 0, "step_errors": 0, "tx_frames": 0, "tx_errors": 0, "ref_missing": 0,
             "ref_sent": 0, "late_refs": 0, "late_handovers": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
-            "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "input_overflow": 0,
+            "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "input_overflow": 0, "metrics_dropped": 0,
             "unknown_frames": 0, "filtered_frames": 0, "cmd_refused": 0, "bus_reconnects": 0,
         }
         self.tx_by_bus = {b: 0 for b in self.buses}
@@ -404,7 +416,7 @@ class NodeShell:
                 for _ in range(i + 1):
                     st.unechoed.popleft()
                 start = msg.timestamp - frame_time_s(msg, st.bitrate, st.data_bitrate)
-                if kind == "ref" and self.is_master and self._ref_open_own:
+                if kind == "ref" and self.is_master and self._ref_open_own == payload:
                     self._refine_cycle(start)
                 elif kind == "slot" and planned is not None:
                     self.bus_offset.add(msg.timestamp, start - planned)
@@ -418,11 +430,13 @@ class NodeShell:
 
     def _refine_cycle(self, start: float) -> None:
         """Our own REF came back: its start on the bus is the cycle start (shift what is pending)."""
-        self._ref_open_own = False
+        self._ref_open_own = None
         self.timing_changed = True
         if self.cycle_start is None:
             return
         shift = start - self.cycle_start
+        if not 0.0 <= shift < self.sched.ref_window.width_s:
+            return  # not this cycle's REF on the bus (it was sent at cycle_start, and it cannot start before)
         prev = self._own_ref_start
         if prev is not None and 0.5 * self.sched.cycle_s < start - prev < 1.5 * self.sched.cycle_s:
             self.ref_jitter.add(start, abs((start - prev) - self.sched.cycle_s))
@@ -1024,7 +1038,7 @@ class NodeShell:
         outs.append(Out(self.tt_bus, msg, planned, "ref", s.ref_window))
         self._close_membership()
         self._new_cycle(now, cc, self.node_id, gap, bits, close=False)
-        self._ref_open_own = True
+        self._ref_open_own = bytes(msg.data)
 
     # =================================================================== after sending
     def record_send(self, out: Out, t_send: float, ok: bool = True) -> None:
@@ -1049,7 +1063,8 @@ class NodeShell:
     #: timing windows of the metrics, by key
     _WINDOWS = (("slot_offset_us", "slot_offset"), ("ref_jitter_us", "ref_jitter"), ("tet_us", "tet"),
                 ("bus_offset_us", "bus_offset"), ("wake_error_us", "wake_error"), ("spin_us", "spin"),
-                ("loop_busy_us", "loop_busy"), ("metrics_write_us", "metrics_write"), ("gc_us", "gc_time"))
+                ("loop_busy_us", "loop_busy"), ("metrics_write_us", "metrics_write"), ("gc_us", "gc_time"),
+                ("sleep_late_us", "sleep_late"))
 
     def summaries(self, now: float, budget: int | None = None) -> dict[str, dict[str, Any]]:
         """p50/p99/max of every timing window. With ``budget``, only that many windows (those
@@ -1114,6 +1129,7 @@ class NodeShell:
             "loop_busy_us": dict(sums["loop_busy_us"]),
             "metrics_write_us": dict(sums["metrics_write_us"]),
             "gc_us": dict(sums["gc_us"]),
+            "sleep_late_us": dict(sums["sleep_late_us"]),
             "synced": self.synced,
             "counts": dict(c),
             "tx_by_bus": dict(self.tx_by_bus),
@@ -1188,7 +1204,8 @@ class RealTimeRunner:
 
     def __init__(self, shell: NodeShell, buses: dict[str, can.BusABC], *, metrics_path: Path | None = None,
                  opener: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
-                 metrics_hz: float = 3.0, clock: Callable[[], float] = time.time):
+                 metrics_hz: float = 3.0, clock: Callable[[], float] = time.time,
+                 writer: WriterProcess | None = None):
         self.shell = shell
         self.buses = dict(buses)
         self.metrics_path = metrics_path
@@ -1209,7 +1226,8 @@ class RealTimeRunner:
         self._last_metrics = -_INF
         self._metrics_cost = 2e-3
         self._running = False
-        self._writer: FileWriter | None = None
+        #: the helper process that writes the metrics file (and the log), when set
+        self.writer: WriterProcess | None = writer
         self._gc_manual = False
         self._gc_full = self._gc_mid = clock()
         self._rt_base = 0
@@ -1220,6 +1238,7 @@ class RealTimeRunner:
             pass
         #: priority for the stretch before a Tx trigger: above the steps of every node
         self._rt_boost = min(98, max(self._rt_base + 6, 26))
+        self._boosted = False
         for b in self.buses:
             self._attach(b)
 
@@ -1363,13 +1382,9 @@ class RealTimeRunner:
         except (ValueError, TypeError) as exc:
             self.shell._limit("metrics", now, "%s: cannot write metrics: %s", self.shell.name, exc)
             return
-        if self._running:
-            if self._writer is None:
-                self._writer = FileWriter()
-            self._writer.submit(self.metrics_path, text)
-            if self._writer.errors:
-                self.shell._limit("metrics", now, "%s: cannot write metrics: %s", self.shell.name,
-                                  self._writer.last_error)
+        if self._running and self.writer is not None:
+            if not self.writer.write_file(self.metrics_path, text):
+                self.shell.counts["metrics_dropped"] += 1
         else:
             try:
                 write_text_atomic(self.metrics_path, text)
@@ -1430,6 +1445,10 @@ class RealTimeRunner:
             wake = min(wake, end)
             timeout = wake - now
             busy.add(now, now - t_top)
+            if precise and not self._boosted and t_next - now < BOOST_AHEAD_S:
+                # sleep boosted when a Tx trigger is near: the wake-up must not queue behind the
+                # other nodes, which all take in the REF at the start of the cycle
+                self._boost(True)
             if timeout > 2e-3 and self._gc_manual:
                 self._idle_gc(now, shell.busy_next(now) - now)
                 timeout = wake - clock()
@@ -1449,11 +1468,16 @@ class RealTimeRunner:
                         fd = sock.fileno() if sock is not None else -1
                     if fd >= 0:
                         fds.append(fd)
+                t_sel = clock()
+                tmo = min(timeout, 0.25)
                 try:
-                    r, _, _ = select.select(fds, [], [], min(timeout, 0.25))
+                    r, _, _ = select.select(fds, [], [], tmo)
                 except (OSError, ValueError) as exc:
                     log.debug("select: %s", exc)
                     r = [fd]
+                if not r:  # woken by the timeout: how late
+                    t_ret = clock()
+                    shell.sleep_late.add(t_ret, t_ret - t_sel - tmo)
                 # the socket was watched and had nothing; the bus's own queue was emptied after the
                 # last send: the next drain would find nothing (a syscall saved per wake-up)
                 quiet = fd >= 0 and fd not in r and self._fds.get(tt, 0) < 0
@@ -1467,7 +1491,8 @@ class RealTimeRunner:
                         pass
                 continue
             if precise:
-                boosted = self._boost(True)
+                if not self._boosted:
+                    self._boost(True)
                 shell.prepare(t_next)
                 t_spin = clock()
                 shell.wake_error.add(t_spin, t_spin - (t_next - spin))
@@ -1476,13 +1501,10 @@ class RealTimeRunner:
                 t_go = clock()
                 shell.spin.add(t_go, t_go - t_spin)
                 shell.run(t_go, emit=self._send_one)
-                if boosted:
+                if self._boosted:
                     self._boost(False)
                 quiet = False  # a send may have moved received frames into the bus's own queue
         self._running = False
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
         self.write_metrics(clock())
 
     def _boost(self, on: bool) -> bool:
@@ -1495,7 +1517,9 @@ class RealTimeRunner:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
         except (OSError, AttributeError):
             self._rt_base = 0
+            self._boosted = False
             return False
+        self._boosted = on
         return True
 
     def manual_gc(self) -> None:
@@ -1529,9 +1553,6 @@ class RealTimeRunner:
         write_json_atomic(path, out)
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
         for b in list(self._readers):
             self._detach(b)
         for fd in (self._wake_r, self._wake_w):
@@ -1582,21 +1603,23 @@ def send_in_arbitrating_window(bus: can.BusABC, sched: Schedule, msgs: Sequence[
 # ======================================================================= entry point
 
 
-def _log_in_background(level: int):
-    """Log to stderr from a thread: a write to a log file on a busy disk can block for tens of
-    milliseconds, which the loop must never wait for. Returns the listener (stop it at exit)."""
-    import logging.handlers
-    import queue
+class _PipeLogHandler(logging.Handler):
+    """Log records go to the writer process (a write to a log file on a busy disk can block for
+    milliseconds, and the loop must never wait for one)."""
 
-    q: queue.SimpleQueue = queue.SimpleQueue()
-    out = logging.StreamHandler(sys.stderr)
-    out.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
-    listener = logging.handlers.QueueListener(q, out, respect_handler_level=False)
-    root = logging.getLogger()
-    root.handlers[:] = [logging.handlers.QueueHandler(q)]
-    root.setLevel(level)
-    listener.start()
-    return listener
+    def __init__(self, writer: WriterProcess):
+        super().__init__()
+        self.writer = writer
+        self.setFormatter(logging.Formatter(LOG_FORMAT))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.writer.log_line(self.format(record) + "\n")
+        except Exception:  # noqa: BLE001 - logging must never raise into the loop
+            self.handleError(record)
+
+
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"
 
 
 def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -1613,7 +1636,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
     args = _parse(argv)
-    listener = _log_in_background(getattr(logging, str(args.log_level).upper(), logging.INFO))
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
+                        format=LOG_FORMAT)
+    writer: WriterProcess | None = None
     from rig.config import load_config
     from rig.node import build_node
     from rig.paths import rig_name, run_dir
@@ -1651,13 +1676,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         for b in nc.buses:
             buses[b] = opener(b)
-        runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener)
+        writer = WriterProcess()
+        root = logging.getLogger()
+        root.handlers[:] = [_PipeLogHandler(writer)]
+        runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
+                                writer=writer)
         # everything built so far lives as long as the process: keep it out of the collector's
         # full passes (which would otherwise stall the loop for milliseconds)
         gc.collect()
         gc.freeze()
         runner.manual_gc()
-        sys.setswitchinterval(0.0005)  # the metrics writer thread never holds the loop up long
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
@@ -1682,7 +1710,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 b.shutdown()
             except Exception:  # best effort at exit
                 pass
-        listener.stop()
+        if writer is not None:
+            logging.getLogger().handlers[:] = [logging.StreamHandler(sys.stderr)]
+            writer.close()
 
 
 __all__ = ["ActiveFault", "NodeShell", "Out", "RUNTIME_FAULTS", "RealTimeRunner", "main", "send_in_arbitrating_window",
