@@ -15,7 +15,6 @@ import json
 import math
 import os
 import sys
-import threading
 from array import array
 from pathlib import Path
 from typing import Any
@@ -164,53 +163,6 @@ def write_text_atomic(path: Path, text: str) -> None:
     with open(tmp, "w", encoding="utf-8") as f:
         f.write(text)
     os.replace(tmp, path)
-
-
-class FileWriter:
-    """Writes files atomically in a background thread, the latest content of each path winning.
-
-    The file system calls (open, write, rename) release the GIL, so a slow disk delays the thread,
-    not the caller: the real-time runner hands its metrics here and goes back to its schedule.
-    """
-
-    def __init__(self) -> None:
-        self._pending: dict[Path, str] = {}
-        self._cv = threading.Condition()
-        self._stop = False
-        self.errors = 0
-        self.last_error: str = ""
-        self.writes = 0
-        self._thread = threading.Thread(target=self._run, name="metrics-writer", daemon=True)
-        self._thread.start()
-
-    def submit(self, path: Path, text: str) -> None:
-        with self._cv:
-            self._pending[Path(path)] = text
-            self._cv.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while not self._pending and not self._stop:
-                    self._cv.wait()
-                if not self._pending and self._stop:
-                    return
-                items = list(self._pending.items())
-                self._pending.clear()
-            for path, text in items:
-                try:
-                    write_text_atomic(path, text)
-                    self.writes += 1
-                except OSError as exc:
-                    self.errors += 1
-                    self.last_error = str(exc)
-
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Write what is pending, then stop the thread."""
-        with self._cv:
-            self._stop = True
-            self._cv.notify()
-        self._thread.join(timeout_s)
 
 
 #: The writer process: reads framed requests on stdin, writes files atomically and log lines to
@@ -364,5 +316,5 @@ def read_metrics(run_dir: Path, node: str) -> dict[str, Any] | None:
         return None
 
 
-__all__ = ["BlockMax", "FileWriter", "WriterProcess", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
+__all__ = ["BlockMax", "WriterProcess", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
            "write_text_atomic"]

@@ -372,3 +372,19 @@ def test_send_in_arbitrating_window_waits_for_ref_and_the_window(cfg):
     start = r.timestamp  # the virtual bus stamps the send time
     arb = sched.arbitrating[0]
     assert arb.offset_s - 1e-3 <= c.timestamp - start <= arb.end_s + 0.02  # sanity: in or near the window
+
+
+def test_writer_process_writes_files_and_log_lines_then_ends(tmp_path, capfd):
+    from rig.metrics import WriterProcess
+
+    w = WriterProcess()
+    try:
+        assert w.write_file(tmp_path / "m" / "a.json", '{"x": 1}')
+        assert w.write_file(tmp_path / "m" / "a.json", '{"x": 2}')  # the latest wins
+        assert w.log_line("hello from the loop\n")
+    finally:
+        w.close()
+    assert w.proc.returncode == 0 and w.dropped == 0
+    assert json.loads((tmp_path / "m" / "a.json").read_text()) == {"x": 2}
+    assert not (tmp_path / "m" / ".a.tmp").exists()
+    assert "hello from the loop" in capfd.readouterr().err
