@@ -140,16 +140,16 @@ def merge_windows(exact: Any, covered: bool, windows: Sequence[dict[str, Any]]) 
         ``p50``, ``p99``, ``max``, ``n`` (raw samples used) and ``exact``. Not covered: ``max``
         is the largest of all, ``p99`` the largest p99 (for a mixture of sub-windows each with at
         most 1 % of its samples above its p99, at most 1 % of all samples lie above the largest:
-        an upper bound), ``p50`` the median of the p50s.
+        an upper bound), ``p50`` the median of the p50s; ``windows`` says how many were merged.
+        Not covered and no windows: the figures of the raw samples there are (the end of the
+        window), ``exact`` false.
     """
     ex = pct(exact)
-    if covered or not windows:
-        return {**ex, "exact": bool(covered)}
-    ws = [w for w in windows if w and w.get("p99") is not None]
+    ws = [w for w in windows if w and w.get("p99") is not None] if not covered else []
+    if not ws:
+        return {**ex, "exact": bool(covered), "windows": 0}
     if ex["n"]:
         ws = ws + [ex]
-    if not ws:
-        return {**ex, "exact": False}
     return {"p50": _r(float(np.median([w["p50"] for w in ws]))), "p99": _r(max(w["p99"] for w in ws)),
             "max": _r(max(w["max"] for w in ws)), "n": ex["n"], "exact": False, "windows": len(ws)}
 
@@ -202,6 +202,24 @@ def latencies(press_t: Any, press_k: Any, gas_t: Any, gas_seq: Any, demand_t: An
     td = dt[jd]
     return {"latency_s": (td - ts)[ok], "gas_t": gt[ok], "sample_t": ts[ok], "demand_t": td[ok],
             "matched": int(ok.sum()), "unmatched": int((~ok).sum())}
+
+
+def latency_floor_ms(sched: Any) -> float | None:
+    """The sensor-to-demand latency the schedule alone imposes, in ms: from a sample that
+    arrives just before the DAQ node's step (``step_lead_us`` before its window) to the end of
+    the demand frame in the core's window (worst-case frame times). Samples are older by up
+    to the plant's I/O period, and every delay of the real rig adds to it."""
+    try:
+        wd = sched.window_of[DAQ_MSG]
+        wc = sched.window_of[DEMAND_MSG]
+    except (KeyError, AttributeError):
+        return None
+    end = wc.offset_s
+    for sl in wc.slots:
+        end += sl.worst_s
+        if sl.name == DEMAND_MSG:
+            break
+    return _r((end - (wd.offset_s - sched.step_lead_s)) * 1e3, 2)
 
 
 # =========================================================================== processes
@@ -1110,6 +1128,7 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         res["min_cycle_ms_bus_limit"] = _r(frames_s * 1e3, 3)
         res["min_cycle_ms_layout"] = _r(laid_s * 1e3, 3)
         res["schedule_load_pct"] = _r(sched.load() * 100, 1)
+        res["latency_floor_ms"] = latency_floor_ms(sched)
         prog.done(f"bus-limited minimum basic cycle {frames_s * 1e3:.3f} ms ({laid_s * 1e3:.3f} ms with this "
                   f"layout's Tx enable intervals)")
 
@@ -1126,7 +1145,7 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         if plan.broker:
             from rig.bus import bench as bus_bench
 
-            sub = Progress(prog.stream, prog.quiet, prefix=f"[3/{n_phases}] broker (rig bench bus --quick) ")
+            sub = Progress(prog.stream, prog.quiet, prefix=f"[3/{n_phases}] broker: ")
             b = bus_bench.run(quick=True, progress=sub)
             res["broker"] = {
                 "pingpong_off_us": {k: _r(b["pingpong_off"][k + "_us"]) for k in ("p50", "p99", "max")},
@@ -1243,11 +1262,19 @@ def report(res: dict[str, Any]) -> str:
     lines.append(f"ratio slot p99 / bare loop p99: {_f(res['ratio_p99'], 2)} (p50 {_f(res.get('ratio_p50'), 2)})   "
                  f"goal <= {GOAL_RATIO_P99:g}: {_met(g['ratio_p99'])}")
     lat = res["latency_ms"]
-    lines.append(f"latency: HS_PRESS (harness) -> DAQ_GASPATH -> next CORE_DEMAND (dcs), broker timestamps; "
-                 f"{lat.get('matched')} matched, {lat.get('unmatched')} unmatched")
-    if any(not res[k].get("exact", True) for k in ("slot_offset_us", "ref_jitter_us", "plant_tet_us")):
-        lines.append("* merged over one-minute windows (the nodes keep the last 16384 samples): max exact, "
-                     "p99 the worst window's, p50 the median window's")
+    lines.append(f"latency: {SAMPLE_MSG} (harness) -> {DAQ_MSG} -> next {DEMAND_MSG} (dcs), broker timestamps; "
+                 f"{lat.get('matched')} matched, {lat.get('unmatched')} unmatched; the schedule alone: "
+                 f"{_f(res.get('latency_floor_ms'), 2)} ms for a sample just before the DAQ's step")
+    partial = [res[k] for k in ("slot_offset_us", "ref_jitter_us", "plant_tet_us") if not res[k].get("exact", True)]
+    if partial:
+        spans = [p.get("exact_s") for p in res["nodes"].values() for p in p.values()
+                 if isinstance(p, dict) and p.get("exact") is False and p.get("exact_s")]
+        note = (f"* the nodes keep their last 16384 samples of each kind: raw samples of the last "
+                f"{min(spans):.0f} s or more" if spans else "* not from raw samples")
+        if any(p.get("windows") for p in partial):
+            note += ", merged with one-minute windows of the metrics files before (max exact, p99 the worst " \
+                    "window's, an upper bound; p50 the median window's)"
+        lines.append(note)
     lines += ["", f"{'node':<10}{'slot p50':>9}{'p99':>8}{'max':>9}{'REF jit p99':>12}{'TET p99':>9}{'TET max':>9}"
                   f"{'lost':>6}{'late':>6}{'overr':>7}{'CPU %':>7}"]
     for n, p in res["nodes"].items():

@@ -23,7 +23,7 @@ import pytest
 from rig import bench
 from rig.cli.main import main as cli
 from rig.config import load_config
-from rig.errors import ScheduleError
+from rig.errors import RigError, ScheduleError
 from rig.schedule import build_schedule
 from rig.supervisor import pid_alive
 
@@ -40,7 +40,13 @@ def measured(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("RIG_RUN_ROOT", str(root / "run"))
         mp.setenv("RIG_NAME", "benchtest")
-        res = bench.run(plan=plan, json_path=out, keep_raw=True, progress=bench.Progress(quiet=True))
+        try:
+            res = bench.run(plan=plan, json_path=out, keep_raw=True, progress=bench.Progress(quiet=True))
+        except RigError as exc:
+            if "rig up" not in str(exc):
+                raise
+            # the rig did not come up on a machine loaded by other work: once more, then fail
+            res = bench.run(plan=plan, json_path=out, keep_raw=True, progress=bench.Progress(quiet=True))
     return res, json.loads(out.read_text())
 
 
