@@ -986,6 +986,8 @@ def hold_cycle(config: Path, rig: str, *, hold_s: float, settle_s: float, prog: 
         except RigError as exc:
             prog.done(f"did not come up: {exc}")
             return {**out, "held": False, "lost_slots": None, "reason": str(exc)}
+        prog.done(f"up in {sess.up_s:g} s")
+        prog.start(f"{label}: holding")
         t_set = time.monotonic()
         while time.monotonic() - t_set < settle_s:
             prog.bar(time.monotonic() - t_set, settle_s, "settling")
