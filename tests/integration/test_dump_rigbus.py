@@ -240,4 +240,7 @@ def test_dump_send_record_of_a_rig_that_is_not_up_are_one_line_exit_2(tmp_path):
 def test_cmd_without_a_rig_is_one_line_exit_2():
     r = subprocess.run(rig_cmd("cmd", "law", "smc", "--timeout", "0.5"), cwd=ROOT, capture_output=True,
                        text=True, timeout=60)
-    assert (r.returncode, r.stdout, r.stderr) == (2, "", "error: no answer from the core in 0.5 s (is the rig up?)\n")
+    # no rig, no broker: refused before anything is sent (it would start a broker for nothing)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.startswith('error: rig cmd law: rig "') and "is not up" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1
