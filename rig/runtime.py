@@ -116,6 +116,8 @@ class Out:
     #: "ref", "slot", "event", "untimed", "babble"
     kind: str
     window: Window | None = None
+    #: the first frame of its Tx trigger (the slot offset is measured on it)
+    first: bool = True
 
 
 @dataclass
@@ -872,10 +874,10 @@ class NodeShell:
         if not frames:
             self.counts["empty_slots"] += 1
             return
-        for name, msg in frames:
+        for i, (name, msg) in enumerate(frames):
             self._commit(st, name)
             self.fresh.discard(name)
-            outs.append(Out(self.tt_bus, msg, planned, "slot", w))
+            outs.append(Out(self.tt_bus, msg, planned, "slot", w, i == 0))
         if self.potential_master:
             self._heard_now.add(self.node_id)
 
@@ -1048,7 +1050,7 @@ class NodeShell:
             return
         self.counts["tx_frames"] += 1
         self.tx_by_bus[out.bus] = self.tx_by_bus.get(out.bus, 0) + 1
-        if out.kind in ("slot", "ref") and out.planned is not None:
+        if out.kind in ("slot", "ref") and out.planned is not None and out.first:
             self.slot_offset.add(t_send, t_send - out.planned)
         st = self.bus.get(out.bus)
         if st is not None and st.echo and out.kind in ("slot", "ref"):
