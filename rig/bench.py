@@ -1323,6 +1323,77 @@ def report(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def markdown(res: dict[str, Any]) -> str:
+    """The figures as a Markdown table (figure | value | goal | met), for a README."""
+    g = res.get("goals") or goals(res)
+    mc = res["machine"]
+
+    def trio(d: dict[str, Any], unit: str) -> str:
+        return f"p50 {_f(d['p50'])}, p99 {_f(d['p99'])}, max {_f(d['max'])} {unit}" + ("" if d.get("exact", True) else " *")
+
+    def met(key: str) -> str:
+        return {True: "met", False: "**not met**", None: "not checked"}[g[key]["met"]]
+
+    kind = f"soak, {res['window_s']:g} s" if res.get("soak") else ("quick" if res.get("quick") else "full")
+    rows = [
+        ("run", f"`rig bench{' --quick' if res.get('quick') else ''}"
+                f"{' --soak ' + format(res['plan']['measure_s'], 'g') if res.get('soak') else ''}` ({kind}), "
+                f"{mc['date']}, {res['elapsed_s']:g} s in all", "", ""),
+        ("machine", f"{mc['nproc']} cores, {mc['arch']}, Linux {mc['kernel']}, Python {mc['python']}", "", ""),
+        ("load average (1, 5, 15 min)", f"{' '.join(map(str, mc['loadavg'] or []))} at the start, "
+                                        f"{' '.join(map(str, mc.get('loadavg_end') or []))} at the end", "", ""),
+        ("rig", f"{len(res['nodes'])} node processes, basic cycle {res['basic_cycle_ms']:g} ms, "
+                f"{'SCHED_FIFO' if res.get('realtime') else 'normal scheduling'}, measured {res['window_s']:g} s", "", ""),
+        ("slot offset error, all nodes", trio(res["slot_offset_us"], "us"), f"p99 <= {GOAL_SLOT_P99_US:g} us",
+         met("slot_p99_us")),
+        ("bare absolute-deadline loop, wake-up error", trio(res["baseline_wake_us"], "us"), "", ""),
+        ("ratio of the p99s", _f(res["ratio_p99"], 2), f"<= {GOAL_RATIO_P99:g}", met("ratio_p99")),
+    ]
+    for n in res.get("scheduled_nodes") or []:
+        p = res["nodes"][n]
+        rows.append((f"slot offset error, {n}", trio(p["slot_offset_us"], "us") + f"; lost slots {_f(p['lost_slots'])}",
+                     "", ""))
+    rows += [
+        ("REF jitter", trio(res["ref_jitter_us"], "us"), "", ""),
+        ("sensor-to-demand latency", trio(res["latency_ms"], "ms") + f" (n {res['latency_ms']['n']}; the schedule "
+         f"alone {_f(res.get('latency_floor_ms'), 2)} ms)", f"p99 <= {GOAL_LATENCY_P99_MS:g} ms", met("latency_p99_ms")),
+        ("plant TET", trio(res["plant_tet_us"], "us"), "", ""),
+        ("plant overruns", f"{_f(res['plant_overruns'])} in {res['window_s']:g} s "
+                           f"({_f(res.get('plant_lost_steps'))} lost steps)", "0 in 10 min", met("plant_overruns_10min")),
+        ("lost slots / late steps", f"{_f(res['lost_slots'])} / {_f(res['late_steps'])}", "", ""),
+        ("CPU, whole rig", f"{_f(res['cpu_pct'].get('total'))} % of one core", f"<= {GOAL_CPU_PCT:g} %",
+         met("cpu_total_pct")),
+        ("CPU per process", ", ".join(f"{k} {_f(v)}" for k, v in res["cpu_pct"].items() if k != "total") + " %", "", ""),
+        ("bus load", ", ".join(f"{b} {_f(v, 2)} %" for b, v in res["bus_load_pct"].items()), "", ""),
+    ]
+    b = res.get("broker")
+    if b:
+        rows.append(("broker ping-pong round trip (bit timing off)",
+                     f"p50 {_f(b['pingpong_off_us']['p50'])}, p99 {_f(b['pingpong_off_us']['p99'])} us "
+                     f"(raw Unix socket p50 {_f(b['raw_socket_us']['p50'])} us)", "", ""))
+        rows.append(("broker throughput to 3 receivers, lossless",
+                     f"{_f(b['throughput_off_fps'], 0)} frames/s (bit timing on: {_f(b['throughput_on_fps'], 0)})", "", ""))
+    rows += [
+        ("lockstep speed", f"{_f(res['lockstep_x_realtime'], 2)}x real time ({res['lockstep']['x_cpu']}x per CPU s)",
+         f">= {GOAL_LOCKSTEP_X:g}x", met("lockstep_x_realtime")),
+        ("minimum basic cycle, bus limit", f"{_f(res['min_cycle_ms_bus_limit'], 3)} ms (with the layout's Tx enable "
+                                           f"{_f(res.get('min_cycle_ms_layout'), 3)} ms)", "", ""),
+        ("smallest cycle held without lost slots",
+         (f"{_f(res['min_cycle_ms_held'], 3)} ms" if res["min_cycle_ms_held"] is not None else "none") + "; "
+         + "; ".join(f"{c['cycle_ms']:g} ms {'held' if c['held'] else 'not held'}"
+                     + (f" ({c['lost_slots']} lost)" if c.get("lost_slots") else "") for c in res.get("cycles") or []),
+         "", ""),
+    ]
+    out = ["| figure | value | goal | |", "|---|---|---|---|"]
+    out += [f"| {a} | {b_} | {c} | {d} |" for a, b_, c, d in rows]
+    if any(not res[k].get("exact", True) for k in ("slot_offset_us", "ref_jitter_us", "plant_tet_us")):
+        out.append("")
+        out.append("\\* not all raw samples: the nodes keep their last 16384 samples of each kind; over the rest of "
+                   "the window the figures merge one-minute windows of the metrics files (max exact, p99 the worst "
+                   "window's, an upper bound)")
+    return "\n".join(out)
+
+
 # =========================================================================== entry
 def main(argv: list[str] | None = None) -> int:
     """``python -m rig.bench --monitor CONFIG RIG OUT`` (the monitor process), or the benchmark

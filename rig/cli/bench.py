@@ -2,7 +2,7 @@
 
 ::
 
-    rig bench [--quick] [--json FILE] [--soak SECONDS] [--config FILE] [--cycles MS,MS,...]
+    rig bench [--quick] [--json FILE] [--soak SECONDS] [--config FILE] [--cycles MS,MS,...] [--markdown FILE]
     rig bench bus [--quick] [--json FILE]
     rig bench schedule [--quick] [--json FILE] [--config FILE]
 
@@ -15,7 +15,7 @@ total, bus load per bus), then the smallest basic cycle the rig holds without lo
 Each goal is printed with "met" or "NOT met" beside it. ``--quick`` takes about 2 minutes,
 the full run about 5; ``--soak SECONDS`` measures the rig that long (600 s checks the 10-minute
 overrun goal). A live status line on stderr shows each phase; the table goes to stdout, and
-``--json FILE`` writes every figure.
+``--json FILE`` writes every figure (``--markdown FILE`` the table for a README).
 
 ``bus``: the embedded CAN bus (:mod:`rig.bus.bench`): ping-pong round-trip latency (p50, p99,
 max) and lossless throughput from one sender to 3 receivers, with bit-timing emulation off and
@@ -110,11 +110,16 @@ def _rig_run(args) -> int:
     from rig import bench
 
     _json_path(args, "rig bench")
+    md = Path(args.markdown) if args.markdown else None
+    if md is not None and not md.parent.is_dir():
+        raise UsageError(f"rig bench: --markdown {args.markdown}: directory {md.parent} does not exist")
     plan = bench.Plan.make(args.quick, args.soak)
     if args.cycles:
         plan.cycles_ms = _cycles(args.cycles)
     res = bench.run(args.quick, args.json, config=args.config, soak_s=args.soak, plan=plan)
     print(bench.report(res))
+    if md is not None:
+        md.write_text(bench.markdown(res) + "\n")
     return 0
 
 
@@ -128,6 +133,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--config", metavar="FILE", help="configuration of the rig (default: $RIG_CONFIG or config/rig.toml)")
     p.add_argument("--cycles", metavar="MS,MS,...",
                    help="basic cycles tried by the minimum-cycle search (default 10,8,6,5,4)")
+    p.add_argument("--markdown", metavar="FILE", help="also write the figures as a Markdown table (for a README)")
     p.set_defaults(func=_rig_run)
     s = p.add_subparsers(dest="bench_cmd", metavar="BENCHMARK", parser_class=type(p))
     for name, (help_, add_args, run) in BENCHMARKS.items():

@@ -223,6 +223,13 @@ def test_report_shows_every_goal_as_in_the_json(measured):
             assert "NOT met" not in line
     for n in res["nodes"]:
         assert any(ln.startswith(n + " ") for ln in text.splitlines()), n
+    md = bench.markdown(res)
+    mdword = {True: "| met |", False: "| **not met** |", None: "| not checked |"}
+    for key, start in (("slot_p99_us", "| slot offset error, all nodes |"), ("latency_p99_ms", "| sensor-to-demand"),
+                       ("cpu_total_pct", "| CPU, whole rig |"), ("lockstep_x_realtime", "| lockstep speed |"),
+                       ("plant_overruns_10min", "| plant overruns |"), ("ratio_p99", "| ratio of the p99s |")):
+        line = next(ln for ln in md.splitlines() if ln.startswith(start))
+        assert line.endswith(mdword[g[key]["met"]]), (key, line)
 
 
 @pytest.mark.parametrize("cycle_ms", [8, 6, 5, 4])
@@ -259,6 +266,7 @@ def test_scaled_config_below_the_bus_limit_is_refused(tmp_path):
     (["bench", "--soak", "ten"], "--soak"),
     (["bench", "--json", "/nonexistent-dir/x.json"], "does not exist"),
     (["bench", "--cycles", "10,x"], "--cycles"),
+    (["bench", "--markdown", "/nonexistent-dir/x.md"], "does not exist"),
     (["bench", "--quick", "--config", "/nonexistent.toml"], "nonexistent"),
 ])
 def test_cli_errors_are_one_line(capsys, argv, text):
