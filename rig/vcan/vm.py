@@ -50,6 +50,9 @@ DEFAULT_MEM_MB = 512
 DEFAULT_CPUS = 2
 
 #: Variables passed from the caller's environment into the guest when they are set.
+#: PYTHONDONTWRITEBYTECODE is left out on purpose: in the guest, byte code goes to the RAM
+#: overlay (never to the host), and compiling a module once per VM instead of once per process
+#: saves seconds per Python start under TCG.
 PASSED_ENV = (
     "PATH",
     "HOME",
@@ -61,7 +64,6 @@ PASSED_ENV = (
     "VIRTUAL_ENV",
     "PYTHONPATH",
     "PYTHONHASHSEED",
-    "PYTHONDONTWRITEBYTECODE",
     "PYTHONUNBUFFERED",
     "PYTEST_ADDOPTS",
     "CI",
@@ -72,7 +74,9 @@ PASSED_PREFIXES = ("RIG_", "LC_")
 #: Always set in the guest: the serial console is no terminal, and pytest's summary stays plain.
 FORCED_ENV = {"TERM": "dumb", "RIG_IN_VM": "1"}
 
-KERNEL_CMDLINE = "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init"
+#: ``mitigations=off``: the guest runs only our own tests, and speculative-execution workarounds
+#: cost syscall time under TCG.
+KERNEL_CMDLINE = "console=ttyS0 quiet loglevel=3 panic=-1 mitigations=off rdinit=/init"
 
 
 @dataclass

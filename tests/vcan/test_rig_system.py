@@ -1,19 +1,22 @@
 """A short whole-rig run on real SocketCAN: DCS on vcan0, harness on vcan1.
 
-``rig up --bus socketcan`` with a slower configuration that suits the VM (where Python is about
-15x slower) must reach full membership; a ``rig cmd setpoint --pi-t +1.85%`` step must then move
-the measured pressure ratio (DAQ_GASPATH.PI_T on vcan0) towards the new setpoint, while harness
-frames flow on vcan1. The bounds are loose on purpose: this checks that the loop closes over real
+``rig up --bus socketcan`` with the rig's whole time base slowed down for the VM (where Python is
+about 15x slower): basic cycle, windows, DBC cycle times, step rates and the rig's own timeouts
+all :data:`TIME_SCALE` times longer. It must reach full membership; a
+``rig cmd setpoint --pi-t +1.85%`` step must then move the measured pressure ratio
+(DAQ_GASPATH.PI_T on vcan0) towards the new setpoint, while harness frames flow on vcan1. The bounds are loose on purpose: this checks that the loop closes over real
 SocketCAN, not how well (the system tests on the embedded bus do that).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import statistics
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import cantools
@@ -23,9 +26,14 @@ from vcanutil import open_vcan
 
 VCAN1 = Path("/sys/class/net/vcan1")
 STEP_FRACTION = 0.0185
-#: Node step rates in the VM (the shipped config runs nodes at 500 Hz, the plant at 1 kHz).
-NODE_RATE_HZ = 100.0
-PLANT_RATE_HZ = 200.0
+#: The whole time base runs this much slower in the VM (``$RIG_VCAN_TIME_SCALE``): Python there
+#: is about 15x slower, and eight processes share two emulated CPUs.
+TIME_SCALE = float(os.environ.get("RIG_VCAN_TIME_SCALE", "20"))
+
+#: Keys that are sampling times of the rig (scaled by TIME_SCALE), and step rates (divided).
+#: Physical constants of the plant (``*_tau_ms``, rate limits) are left alone.
+_TIME_KEY = re.compile(r"(^|_)(period|timeout|stale|cycle|offset|width|tx_enable|watch|takeover_step|step_lead)_(ms|us|s)$")
+_RATE_KEY = re.compile(r"(^|_)rate_hz$")
 
 
 def missing_subcommands(names: list[str]) -> list[str]:
@@ -36,16 +44,81 @@ def missing_subcommands(names: list[str]) -> list[str]:
     return [n for n in names if n not in sub.choices]
 
 
-def slow_config(project_root: Path, tmp_path: Path) -> Path:
-    """config/rig.toml with slower node rates, a longer `rig up` wait and absolute DBC paths."""
-    text = (project_root / "config" / "rig.toml").read_text()
-    text = re.sub(r'(?m)^(dbc\s*=\s*)"\.\./dbc/', lambda m: f'{m.group(1)}"{project_root}/dbc/', text)
-    text = re.sub(r"(?m)^rate_hz\s*=\s*1000\.0\s*$", f"rate_hz = {PLANT_RATE_HZ}", text)
-    text = re.sub(r"(?m)^rate_hz\s*=\s*500\.0\s*$", f"rate_hz = {NODE_RATE_HZ}", text)
-    text = re.sub(r"(?m)^up_timeout_s\s*=.*$", "up_timeout_s = 240.0", text)
-    text = re.sub(r"(?m)^watchdog_s\s*=.*$", "watchdog_s = 20.0", text)
+def _scale(node, factor: float, top: str = ""):
+    if isinstance(node, dict):
+        out = {}
+        for k, v in node.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and top != "plant.engine":
+                if _TIME_KEY.search(k) and not k.endswith("tau_ms"):
+                    v = type(v)(v * factor) if isinstance(v, float) else int(round(v * factor))
+                elif _RATE_KEY.search(k) and "limit" not in k:
+                    v = float(v) / factor
+            out[k] = _scale(v, factor, f"{top}.{k}" if top else k)
+        return out
+    if isinstance(node, list):
+        return [_scale(v, factor, top) for v in node]
+    return node
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _toml(data: dict, prefix: str = "") -> str:
+    """A TOML document for ``data`` (tables and arrays of tables as sections)."""
+    lines, subs = [], []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            subs.append((k, v, False))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v) and prefix:
+            subs.append((k, v, True))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    text = "\n".join(lines) + ("\n" if lines else "")
+    for k, v, is_array in subs:
+        name = f"{prefix}.{k}" if prefix else k
+        if is_array:
+            for item in v:
+                text += f"\n[[{name}]]\n" + _toml(item, name)
+        else:
+            text += f"\n[{name}]\n" + _toml(v, name)
+    return text
+
+
+def scaled_dbc(src: Path, dst: Path, factor: float) -> Path:
+    """A copy of ``src`` with every GenMsgCycleTime multiplied by ``factor``."""
+    text = src.read_text()
+    text = re.sub(r'(BA_ "GenMsgCycleTime" BO_ \d+ )(\d+);', lambda m: f"{m.group(1)}{int(round(int(m.group(2)) * factor))};", text)
+    dst.write_text(text)
+    return dst
+
+
+def slow_config(project_root: Path, tmp_path: Path, factor: float = TIME_SCALE) -> Path:
+    """config/rig.toml and its DBCs with the rig's whole time base ``factor`` times slower."""
+    src = project_root / "config" / "rig.toml"
+    data = tomllib.loads(src.read_text())
+    data = _scale(data, factor)
+    for name, bus in data.get("bus", {}).items():
+        dbc = (src.parent / bus["dbc"]).resolve()
+        bus["dbc"] = str(scaled_dbc(dbc, tmp_path / f"{name}.dbc", factor))
+    sup = data.setdefault("supervisor", {})
+    sup["up_timeout_s"] = 300.0
+    sup["watchdog_s"] = max(float(sup.get("watchdog_s", 2.0)) * factor, 20.0)
+    # SCHED_FIFO (we are root in the VM) would let the first nodes up starve the others' start
+    # on two emulated CPUs
+    sup["realtime"] = False
     out = tmp_path / "rig-vm.toml"
-    out.write_text(text)
+    out.write_text(_toml(data))
     return out
 
 
@@ -66,6 +139,7 @@ def pi_t_samples(bus, msg, duration_s: float) -> list[float]:
     return vals
 
 
+@pytest.mark.timeout(900)
 @pytest.mark.skipif(not VCAN1.exists(), reason="no vcan1 (the harness bus)")
 def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
     missing = missing_subcommands(["up", "status", "down", "cmd"])
@@ -73,7 +147,7 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
         pytest.skip(f"rig {', '.join(missing)} (issues 6 and 7) not there yet")
     cfg = slow_config(project_root, tmp_path)
     r = run(rig_cmd("config", "check", str(cfg)))
-    assert r.returncode == 0, f"the slowed configuration does not load: {r.stderr.strip()}"
+    assert r.returncode == 0, f"the configuration slowed {TIME_SCALE:g}x does not load: {r.stderr.strip()}"
     db = cantools.database.load_file(str(project_root / "dbc" / "dcs.dbc"))
     harness = cantools.database.load_file(str(project_root / "dbc" / "harness.dbc"))
     gaspath = db.get_message_by_name("DAQ_GASPATH")
@@ -83,11 +157,15 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
     try:
         up = run(rig_cmd("up", "--config", str(cfg), "--bus", "socketcan"), timeout_s=300.0)
         assert up.returncode == 0, f"rig up failed: {up.stderr.strip()[-800:]}"
-        st = run(rig_cmd("status", "--json"), timeout_s=120.0)
-        assert st.returncode == 0, st.stderr
-        status = json.loads(st.stdout)
-        membership = status["membership"]
-        assert membership and all(membership.values()), f"membership not full: {membership}"
+        status, deadline = {}, time.monotonic() + 90.0
+        while time.monotonic() < deadline:
+            st = run(rig_cmd("status", "--json"), timeout_s=120.0)
+            assert st.returncode == 0, st.stderr
+            status = json.loads(st.stdout)
+            if status.get("membership_full"):
+                break
+            time.sleep(1.0)
+        assert status.get("membership_full"), f"membership not full within 90 s of rig up: {status.get('membership')}"
         hs_ids = {m.frame_id for m in harness.messages}
         seen_hs = set()
         deadline = time.monotonic() + 30.0
@@ -96,20 +174,20 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
             if m is not None and m.arbitration_id in hs_ids:
                 seen_hs.add(m.arbitration_id)
         assert len(seen_hs) >= 2, f"harness traffic on vcan1: saw only {sorted(seen_hs)}"
-        before = pi_t_samples(dcs, gaspath, 5.0)
-        assert len(before) >= 10, f"DAQ_GASPATH on vcan0: {len(before)} frames in 5 s"
+        before = pi_t_samples(dcs, gaspath, 8.0)
+        assert len(before) >= 10, f"DAQ_GASPATH on vcan0: {len(before)} frames in 8 s"
         base = statistics.mean(before[len(before) // 2 :])
-        cmd = run(rig_cmd("cmd", "setpoint", "--pi-t", "+1.85%"), timeout_s=120.0)
+        cmd = run(rig_cmd("cmd", "setpoint", "--pi-t", "+1.85%", "--timeout", "30"), timeout_s=120.0)
         assert cmd.returncode == 0, f"rig cmd setpoint refused or failed: {cmd.stdout.strip()} {cmd.stderr.strip()}"
         target = base * (1 + STEP_FRACTION)
         reached = None
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + 90.0
         while time.monotonic() < deadline:
-            window = pi_t_samples(dcs, gaspath, 2.0)
+            window = pi_t_samples(dcs, gaspath, 3.0)
             if window and statistics.mean(window) >= base + 0.5 * (target - base):
                 reached = statistics.mean(window)
                 break
-        assert reached is not None, f"PI_T did not rise towards {target:.4f} from {base:.4f} within 60 s"
+        assert reached is not None, f"PI_T did not rise towards {target:.4f} from {base:.4f} within 90 s"
         assert reached <= base + 2.0 * (target - base), f"PI_T overshot: {reached:.4f} for a step from {base:.4f} to {target:.4f}"
         print(f"whole rig on vcan0/vcan1: PI_T {base:.4f} -> {reached:.4f} (target {target:.4f})")
     finally:
