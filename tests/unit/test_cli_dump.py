@@ -106,11 +106,18 @@ def test_dump_recording_schedule(capsys, recording, project_root):
     rc, out, _ = run_cli(capsys, "dump", "-r", str(recording), "dcs", "--schedule", "-n", "4", "--config", str(cfg))
     lines = out.splitlines()
     assert lines[0].endswith(" :: cycle=0 window=REF")
-    # DAQ_SPOOL is planned at 500 us with a 400 us Tx enable, and received 900 us after REF; the
-    # offset is start of frame to start of frame (each receive time minus its frame's length)
+    # DAQ_SPOOL's window (offset and Tx enable from the shipped schedule); the frame is received
+    # 900 us after REF, and the offset is start of frame to start of frame (each receive time
+    # minus its frame's length)
+    from rig.config import load_config
+    from rig.schedule import build_schedule
+
+    w = next(w for w in build_schedule(load_config(cfg)).windows if w.name == "DAQ_SPOOL")
+    planned, enable = w.offset_s * 1e6, w.tx_enable_s * 1e6
     ref, daq = [m for m in frames_of(recording) if m.channel == "dcs"][:2]
     off = 900 - (monitor.frame_time_s(daq, 500_000) - monitor.frame_time_s(ref, 500_000)) * 1e6
-    assert lines[1].endswith(f" :: cycle=0 window=DAQ_SPOOL offset_us={off:.0f} err_us={off - 500:+.0f} late")
+    late = " late" if off - planned > enable else ""
+    assert lines[1].endswith(f" :: cycle=0 window=DAQ_SPOOL offset_us={off:.0f} err_us={off - planned:+.0f}{late}")
     assert lines[2].endswith(" :: cycle=1 window=REF")
 
 
