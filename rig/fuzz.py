@@ -187,6 +187,11 @@ class FrameFuzzer:
             if len(self._seen_mac) > 64:
                 del self._seen_mac[0], self._seen_mac_lay[0]
 
+    def learnable(self) -> list[tuple[int, bool]]:
+        """(id, extended) of the messages :meth:`observe` learns from (counter, CRC or MAC)."""
+        return sorted((lay.frame_id, lay.extended) for lay in self._all
+                      if lay.counter is not None or lay.crc_byte >= 0 or lay.mac)
+
     # ------------------------------------------------------------------ generating
     def take(self, n: int) -> list[FuzzFrame]:
         """The next ``n`` frames."""
@@ -204,7 +209,7 @@ class FrameFuzzer:
         return f
 
     def _bytes(self, n: int) -> bytes:
-        return bytes(self.rng.getrandbits(8) for _ in range(n))
+        return self.rng.randbytes(n)
 
     def _frame(self, kind: str, name: str, fid: int, ext: bool, data: bytes, *, remote: bool = False,
                dlc: int | None = None) -> FuzzFrame:
@@ -336,14 +341,20 @@ class BlastStats:
 
 
 def blast(buses: Sequence[tuple[str, can.BusABC]], fuzzers: Mapping[str, FrameFuzzer], *, rate_hz: float,
-          duration_s: float, observe: bool = True, should_stop: Callable[[], bool] | None = None,
-          clock: Callable[[], float] = time.monotonic, max_burst: int = 50) -> BlastStats:
+          duration_s: float, observe: bool = True, rotate_s: float = 0.05,
+          should_stop: Callable[[], bool] | None = None, clock: Callable[[], float] = time.monotonic,
+          max_burst: int = 50) -> BlastStats:
     """Send fuzzed frames onto each bus at ``rate_hz`` for ``duration_s`` seconds.
 
     Frames go out on absolute deadlines (``due += period``); a sender that falls behind sends at
     most ``max_burst`` frames at once and then drops the backlog (the rate is a target, not a
-    debt). Between sends every bus is drained and, with ``observe``, what it received is shown to
-    its fuzzer. A failed send (the bus held back, the broker away) is counted, never raised.
+    debt). Sending comes first: with ``observe``, the time left until the next deadline goes to
+    draining the buses and showing what they received to their fuzzers (best effort: on a busy
+    bus the fuzzer learns from the frames it has time to read). With ``rotate_s`` > 0 a bus
+    receives one message of its DBC at a time (acceptance filters, moved on every ``rotate_s``
+    seconds), so that learning costs a fraction of the bus's traffic: each message's last
+    payload and counter are then at most a rotation round old. A failed send (the bus held back,
+    the broker away) is counted, never raised.
 
     Parameters
     ----------
@@ -366,29 +377,34 @@ def blast(buses: Sequence[tuple[str, can.BusABC]], fuzzers: Mapping[str, FrameFu
     t0 = clock()
     end = t0 + duration_s
     due = {n: t0 for n, _ in buses}
+    rotation = {n: fuzzers[n].learnable() for n, _ in buses} if observe and rotate_s > 0 else {}
+    turn = {n: -1 for n in rotation}
+    next_turn = t0
     while True:
         now = clock()
         if now >= end or (should_stop is not None and should_stop()):
             break
+        if rotation and now >= next_turn:
+            next_turn = now + rotate_s
+            for name, bus in buses:
+                ids = rotation[name]
+                if not ids:
+                    continue
+                turn[name] = (turn[name] + 1) % len(ids)
+                fid, ext = ids[turn[name]]
+                try:
+                    bus.set_filters([{"can_id": fid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}])
+                except (can.CanError, OSError, ValueError, NotImplementedError):
+                    rotation[name] = []
         for name, bus in buses:
-            if observe:
-                fz = fuzzers[name]
-                for _ in range(10_000):
-                    try:
-                        m = bus.recv(0.0)
-                    except can.CanError:
-                        break
-                    if m is None:
-                        break
-                    fz.observe(m)
-                    stats.observed[name] += 1
             n = 0
+            k = stats.sent[name]
+            fz = fuzzers[name]
             while due[name] <= now and n < max_burst:
-                f = fuzzers[name].next()
+                f = fz.next()
                 f.msg.timestamp = time.time()
                 try:
                     bus.send(f.msg, timeout=0.05)
-                    k = stats.sent[name]
                     k[f.kind] = k.get(f.kind, 0) + 1
                 except (can.CanError, OSError, ValueError):
                     stats.errors[name] += 1
@@ -398,6 +414,20 @@ def blast(buses: Sequence[tuple[str, can.BusABC]], fuzzers: Mapping[str, FrameFu
                 stats.late_s_max = max(stats.late_s_max, now - due[name])
                 due[name] = now + period
         nxt = min(min(due.values()), end)
+        if observe:
+            for name, bus in buses:
+                fz = fuzzers[name]
+                for i in range(100_000):
+                    if i >= 8 and clock() >= nxt:  # sending first: read on in the next gap
+                        break
+                    try:
+                        m = bus.recv(0.0)
+                    except can.CanError:
+                        break
+                    if m is None:
+                        break
+                    fz.observe(m)
+                    stats.observed[name] += 1
         wait = nxt - clock()
         if wait > 0:
             time.sleep(min(wait, 0.002))

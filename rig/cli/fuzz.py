@@ -7,8 +7,9 @@
 
 Seeded random frames (:mod:`rig.fuzz`): random ids, DLCs and payloads, and valid ids with a bad
 CRC, a bad alive counter or a bad length, forged MACs and replayed authenticated frames.
-Counters and payloads are taken from the frames seen on the bus (``--no-observe``: random
-ones). Every node must count and refuse them (``rig status``, the metrics files) and keep
+Counters and payloads are taken from the frames seen on the bus, one message of the DBC at a
+time (acceptance filters moved on every 50 ms, so that listening costs little); with
+``--no-observe`` they are random. Every node must count and refuse them (``rig status``, the metrics files) and keep
 running. The summary (frames per bus and kind) goes to stderr, or as JSON to stdout with
 ``--json``. Ctrl-C or SIGTERM ends the run early and still prints it.
 """

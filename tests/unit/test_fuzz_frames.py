@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -226,7 +227,7 @@ def test_blast_keeps_its_rate_and_learns_from_the_bus():
         real = enc.encode({"NH_VALID": 1, "NH_PCT": 100.0})
         pair.rx.send(real)  # a "real" frame the fuzzer's bus sees
         fz = FrameFuzzer(DCS, seed=7, weights={"bad_counter": 1})
-        stats = blast([("dcs", pair.tx)], {"dcs": fz}, rate_hz=500.0, duration_s=1.0)
+        stats = blast([("dcs", pair.tx)], {"dcs": fz}, rate_hz=500.0, duration_s=1.0, rotate_s=0.0)
         got = []
         while (m := pair.rx.recv(0.0)) is not None:
             got.append(m)
@@ -244,3 +245,36 @@ def test_blast_keeps_its_rate_and_learns_from_the_bus():
 def test_blast_refuses_a_bad_rate():
     with pytest.raises(UsageError, match="rate"):
         blast([], {}, rate_hz=0.0, duration_s=1.0)
+
+
+def test_blast_learns_one_message_at_a_time_when_it_rotates():
+    pair = _Pair(f"fuzz-rot-{time.monotonic_ns()}")
+    try:
+        fz = FrameFuzzer(DCS, seed=8, weights={"unknown_id": 1})
+        ids = fz.learnable()
+        assert (DCS.message("REF").frame_id, False) in ids and (DCS.message("MON_CMD").frame_id, False) in ids
+        assert (DCS.message("CORE_SMC").frame_id, False) not in ids  # nothing to learn: no counter, CRC, MAC
+        stop = threading.Event()
+        on_bus = [0]
+
+        def traffic():  # four of the learnable messages, again and again
+            encs = {n: DCS.encoder(n) for n in ("REF", "DAQ_SPOOL", "DAQ_GASPATH", "CORE_DEMAND")}
+            while not stop.is_set():
+                for n, e in encs.items():
+                    pair.rx.send(e.encode({}))
+                    on_bus[0] += 1
+                time.sleep(0.001)
+
+        t = threading.Thread(target=traffic, daemon=True)
+        t.start()
+        try:
+            stats = blast([("dcs", pair.tx)], {"dcs": fz}, rate_hz=200.0, duration_s=1.5, rotate_s=0.02)
+        finally:
+            stop.set()
+            t.join(2)
+    finally:
+        pair.close()
+    learnt = {lay.name for lay in fz.layouts.values() if lay.last is not None}
+    assert {"REF", "DAQ_SPOOL", "DAQ_GASPATH", "CORE_DEMAND"} <= learnt
+    # one message of the DBC at a time: far fewer frames read than were on the bus
+    assert 0 < stats.observed["dcs"] < 0.6 * on_bus[0], (stats.observed, on_bus)
