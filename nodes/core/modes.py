@@ -64,7 +64,8 @@ class CoreParams:
     #: the core leaves degraded_hold, ms.
     recover_ms: float = num(100.0, check=lambda v: v >= 0, expect="a number >= 0")
     #: An ACT_*_STATUS not received intact for this long is missing, ms. The core needs all three
-    #: for its bumpless start; after the start a missing one is reported, not held on.
+    #: for its bumpless start; after the start a missing one (a dead or stopped actuator node)
+    #: puts the core in degraded_hold until it is back.
     act_timeout_ms: float = num(50.0, **POSITIVE)
     #: Actuator health codes (DBC VAL_ names of ACT_*_STATUS.HEALTH) under which the core also
     #: holds its demand (empty: actuator faults are left to the fault-tolerant law).
@@ -72,6 +73,14 @@ class CoreParams:
     #: Control law period, ms: the law runs every this many ms of node time (the node's step
     #: period is the finest); CORE_DEMAND carries the latest result.
     control_period_ms: float = num(2.0, **POSITIVE)
+    #: Bumpless-transfer bound: the largest change of any demand, % of its design value, from one
+    #: CORE_DEMAND to the next across a start (a restart after a crash included) or a return from
+    #: degraded_hold. The core counts every control update within restart_watch_s of such a
+    #: transition (until the next setpoint command) that moves a demand by more than this
+    #: (status "bumps", "transfer_step_pct").
+    max_restart_step_pct: float = num(0.5, **POSITIVE)
+    #: How long after a start or a return from degraded_hold the demand steps are watched, s.
+    restart_watch_s: float = num(2.0, **POSITIVE)
 
     def _check(self, where) -> None:
         known = ("tracking_error", "lock_in_place", "hard_over", "lvdt_fault", "demand_lost_hold", "safe_position")

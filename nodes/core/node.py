@@ -14,14 +14,26 @@ Per step (500 Hz in config/rig.toml) the node
        bumplessly: the first demand is the actuators' current positions, and the controller's
        integrators are initialised for it (:meth:`nodes.core.controller.Controller.reset`).
        Meanwhile CORE_DEMAND carries MODE init (the actuator nodes do not follow it).
+       A *warm start* is a start while an actuator reports ``demand_lost_hold`` or
+       ``safe_position``: it is holding the demand of a core that died (the supervisor restarted
+       this one). The setpoints then start from the measured n_h and pi_t (within the command
+       envelope) instead of the design point, so that the restarted core keeps the engine where
+       its predecessor held it rather than stepping back to design; the operator's next MON_CMD
+       setpoint takes over as usual (counted ``warm_starts``).
    ``normal``
        every ``[core].control_period_ms`` the controller updates from the normalised
        measurement y = [dn_h, dpi_t] and setpoint r; its command u becomes the demand.
    ``degraded_hold``
        entered when a needed value is invalid (VALID bit 0) or missing for
-       ``sensor_timeout_ms`` (or an actuator reports a health in ``hold_on_health``): the demand
-       is held and the controller frozen. After ``recover_ms`` of good data the controller
-       restarts bumplessly from the held demand, and the mode is ``normal`` again.
+       ``sensor_timeout_ms``, when an ACT_*_STATUS is missing for ``act_timeout_ms`` (a dead or
+       stopped actuator node), or when an actuator reports a health in ``hold_on_health``: the
+       demand is held and the controller frozen. After ``recover_ms`` of good data the
+       controller restarts bumplessly from the held demand, and the mode is ``normal`` again.
+
+   For ``restart_watch_s`` after a start or a return from degraded_hold (until the next
+   setpoint command: the operator's own step is no transfer), every control update that moves
+   a demand by more than ``max_restart_step_pct`` % of its design value counts as a bump
+   (status ``bumps``; the largest move of the last transition is ``transfer_step_pct``).
 
 4. publishes CORE_DEMAND (MODE and the three demands in engineering units, clamped to the
    actuators' stops), CORE_STATUS (MODE, LAW, F-hat and its source, FHAT_HELD, INSIDE_EQ27, the
@@ -129,8 +141,12 @@ class CoreNode(Node):
         self.degraded_since: float | None = None
         self.degraded_reason = ""
         self.start_t: float | None = None
-        self.counts = {"steps": 0, "updates": 0, "starts": 0, "degraded": 0, "recoveries": 0, "rx_bad": 0,
-                       "law_switches": 0, "fhat_changes": 0, "setpoint_changes": 0}
+        self.counts = {"steps": 0, "updates": 0, "starts": 0, "warm_starts": 0, "degraded": 0, "recoveries": 0,
+                       "rx_bad": 0, "law_switches": 0, "fhat_changes": 0, "setpoint_changes": 0, "bumps": 0}
+        self._design = {a: cal.norm.design[a] for a in ACTUATORS}
+        self._watch_until = -math.inf
+        self._watch_demand: dict[str, float] = {}
+        self.transfer_step_pct = 0.0
         self._sensor_s = self.p.sensor_timeout_ms * 1e-3
         self._act_s = self.p.act_timeout_ms * 1e-3
         self._recover_s = self.p.recover_ms * 1e-3
@@ -219,6 +235,7 @@ class CoreNode(Node):
         if cmd.kind == "setpoint":
             self.sp = (cmd.sp_nh_dpct, cmd.sp_pi_t_dpct)
             self.counts["setpoint_changes"] += 1
+            self._watch_until = -math.inf  # the operator's own step is not a transfer
         elif cmd.kind == "law":
             if cmd.law != self.ctrl.law.name:
                 self.ctrl.set_law(cmd.law)
@@ -253,6 +270,8 @@ class CoreNode(Node):
                 self.u = self.ctrl.update(dt, self.y_norm(), self.r_norm())
                 self._set_demand_from_u(self.u)
                 self.counts["updates"] += 1
+                if t <= self._watch_until:
+                    self._watch_step()
                 self._refresh_law_status()
         elif self.mode == "degraded_hold":
             if not sensors_ok:
@@ -271,6 +290,10 @@ class CoreNode(Node):
                 return False, f"{label} missing"
             if not v.valid:
                 return False, f"{label} invalid"
+        if self.mode != "init":
+            for a in ACTUATORS:
+                if not self.act[a].fresh(t, self._act_s):
+                    return False, f"{a} missing"
         if self._hold_on:
             for a in ACTUATORS:
                 if self.health[a] in self._hold_on and self.act[a].fresh(t, self._act_s):
@@ -278,7 +301,13 @@ class CoreNode(Node):
         return True, ""
 
     def _start(self, t: float) -> None:
-        """Bumpless start: the first demand is where the actuators are."""
+        """Bumpless start: the first demand is where the actuators are (a warm start also keeps
+        the engine where it is: setpoints from the measurement)."""
+        if any(self.health[a] in ("demand_lost_hold", "safe_position") for a in ACTUATORS):
+            y = self.y_norm()
+            (lo, hi), (lo2, hi2) = self.p.sp_nh_dpct_range, self.p.sp_pi_t_dpct_range
+            self.sp = (min(max(y[0] * self.unit_pct, lo), hi), min(max(y[1] * self.unit_pct, lo2), hi2))
+            self.counts["warm_starts"] += 1
         u0 = self._positions_norm()
         self.ctrl.reset(self.y_norm(), self.r_norm(), u0)
         self.u = list(u0)
@@ -288,6 +317,7 @@ class CoreNode(Node):
         self.start_t = t
         self.t_ctrl = t
         self.counts["starts"] += 1
+        self._watch(t)
         self._refresh_law_status()
 
     def _resume(self, t: float) -> None:
@@ -298,7 +328,26 @@ class CoreNode(Node):
         self.good_since = None
         self.degraded_reason = ""
         self.counts["recoveries"] += 1
+        self._watch(t)
         self._refresh_law_status()
+
+    def _watch(self, t: float) -> None:
+        """Watch the demand steps of the transition that starts at ``t`` (from the demand now)."""
+        self._watch_until = t + self.p.restart_watch_s
+        self._watch_demand = dict(self.demand)
+        self.transfer_step_pct = 0.0
+
+    def _watch_step(self) -> None:
+        worst = 0.0
+        for a in ACTUATORS:
+            d = self.demand[a]
+            step = abs(d - self._watch_demand.get(a, d)) / abs(self._design[a]) * 100.0
+            worst = step if step > worst else worst
+            self._watch_demand[a] = d
+        if worst > self.transfer_step_pct:
+            self.transfer_step_pct = worst
+        if worst > self.p.max_restart_step_pct:
+            self.counts["bumps"] += 1
 
     # ------------------------------------------------------------------ outputs
     def _refresh_law_status(self) -> None:
@@ -355,5 +404,6 @@ class CoreNode(Node):
             "actuators": {a: {"position": _finite(self.act[a].value), "health": self.health[a]} for a in ACTUATORS},
             "membership": self.membership,
             "master_id": self.master_id,
+            "transfer_step_pct": self.transfer_step_pct,
             **self.counts,
         }

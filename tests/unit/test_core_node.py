@@ -360,6 +360,78 @@ def test_actuator_health_rule_can_hold_the_demand():
     assert mode(f.out) == "normal"
 
 
+def test_missing_actuator_status_holds_then_recovers():
+    # a dead actuator node: its ACT_*_STATUS stops; the core holds (it cannot close the loop
+    # through an actuator it no longer hears) and comes back bumplessly when the node is back
+    f = Feed()
+    f.run(0.1)
+    f.setpoint(0.0, 1.85)
+    f.run(0.3)
+    t_gone = f.t
+    f.acts = False
+    while mode(f.step()) == "normal":
+        assert f.t - t_gone <= PC.act_timeout_ms * 1e-3 + 0.012
+    assert f.node.status()["degraded_reason"] == "wf missing"
+    held = f.demand()
+    f.run(0.3)
+    assert f.demand() == held
+    f.acts = True
+    f.run(PC.recover_ms * 1e-3 + 0.03)
+    assert mode(f.out) == "normal"
+    st = f.node.status()
+    assert st["degraded"] == 1 and st["recoveries"] == 1 and st["bumps"] == 0
+    assert 0.0 < st["transfer_step_pct"] < PC.max_restart_step_pct
+
+
+def test_warm_start_keeps_the_engine_where_the_held_actuators_are():
+    # a restarted core finds its actuators holding a dead core's demand, the engine 1.85 % up
+    # in pi_t: it takes the measured point as its setpoints instead of stepping back to design
+    import numpy as np
+
+    A, B = np.array(CFG.controller.model_a), np.array(CFG.controller.model_b)
+    x = np.array([0.02, 1.85]) / CFG.controller.norm_unit_pct  # the held point, normalised
+    u = B.T @ np.linalg.solve(B @ B.T, -A @ x)  # an equilibrium there: A x + B u = 0
+    pos = {a: DESIGN[a] * (1.0 + UNIT * u[i]) for i, a in enumerate(("wf", "a8", "a125"))}
+    f = Feed(positions=pos, pi_t=E.pi_t_design * 1.0185, nh_pct=100.02)
+    f.health = {a: 5 for a in DESIGN}  # demand_lost_hold
+    f.run(0.05)
+    st = f.node.status()
+    assert st["mode"] == "normal" and st["warm_starts"] == 1
+    assert st["setpoints"]["pi_t_dpct"] == pytest.approx(1.85, abs=1e-6)
+    assert st["setpoints"]["nh_dpct"] == pytest.approx(0.02, abs=1e-6)
+    f.health = {a: 0 for a in DESIGN}
+
+    def effect(d):  # what the demands do to the engine (B u, normalised): the law's v
+        return B @ np.array([f.node.norm.to_norm(a, d[a]) for a in ("wf", "a8", "a125")])
+
+    v0 = effect(pos)
+    f.run(1.0)  # the engine "stays" at the measured point: the law asks for no change of it
+    # (the three demands may move in the allocation's null space as the start offset decays)
+    assert np.abs(effect(f.demand()) - v0).max() < 0.002
+    assert f.node.status()["bumps"] == 0
+    # a cold start (actuators in init) keeps the design-point setpoints
+    g = Feed(pi_t=E.pi_t_design * 1.0185)
+    g.health = {a: 7 for a in DESIGN}
+    g.run(0.05)
+    assert g.node.status()["setpoints"] == {"nh_dpct": 0.0, "pi_t_dpct": 0.0}
+    assert g.node.status()["warm_starts"] == 0
+
+
+def test_a_bump_after_a_start_is_counted():
+    import tomllib
+
+    raw = tomllib.loads((ROOT / "config" / "rig.toml").read_text())
+    raw["core"]["max_restart_step_pct"] = 0.001
+    cfg = load_config(ROOT / "config" / "rig.toml", data=raw)
+    f = Feed()
+    f.node = CoreNode("core", cfg)
+    f.run(0.05)
+    f.pi_t = E.pi_t_design * 1.02  # the engine moves: the law answers with demand steps
+    f.run(0.2)
+    st = f.node.status()
+    assert st["bumps"] > 0 and st["transfer_step_pct"] > 0.001
+
+
 def test_membership_from_ref_and_status_keys():
     f = Feed()
     out = f.run(0.05)
