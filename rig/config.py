@@ -289,6 +289,26 @@ class BusConfig:
     name: str = field(default="", metadata={"derived": True})
     dbc_path: Path = field(default=Path(), metadata={"derived": True})
 
+    def _check(self, where: Where) -> None:
+        """udp_multicast: refuse at load time what :func:`rig.bus.open_bus` would refuse at open
+        (a group outside ff11::/16, IPv4, a hop limit other than 0: packets that leave the host)."""
+        if self.backend != "udp_multicast":
+            return
+        import ipaddress
+
+        from rig.bus import UDP_GROUP_NET
+
+        expect = "an IPv6 multicast group in ff11::/16 (interface-local: anything else can leave this host)"
+        try:
+            addr = ipaddress.ip_address(self.group)
+        except ValueError:
+            raise where.child("group").error(expect, self.group) from None
+        if addr.version != 6 or addr not in UDP_GROUP_NET:
+            raise where.child("group").error(expect, self.group)
+        if self.hop_limit != 0:
+            raise where.child("hop_limit").error("0 for udp_multicast (the packets must not leave this host)",
+                                                 self.hop_limit)
+
 
 @dataclass(frozen=True)
 class NodeConfig:
