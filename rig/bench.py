@@ -250,6 +250,35 @@ def cpu_pct(before: dict[str, tuple[float, int] | None], after: dict[str, tuple[
     return out
 
 
+def machine_busy_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores: user, nice, system, irq, softirq,
+    steal), from /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()
+        user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in parts[1:9])
+        return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
+    """Pids of SCHED_FIFO / SCHED_RR user processes on the machine (other work that preempts
+    ours; kernel threads are left out)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) in exclude:
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                parts = f.read().rsplit(b")", 1)[1].split()
+            if int(parts[38]) in (1, 2) and int(d) != 2 and int(parts[1]) != 2:  # not kernel threads
+                out.append(int(d))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
 def _fifo(prio: int) -> Callable[[], None] | None:
     if prio <= 0:
         return None
@@ -833,7 +862,10 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
         bench_pids = {"monitor": mon.proc.pid, "bare_loop": bare.pid}
         m0 = sess.metrics(nodes)
         b0 = sess.broker_stats()
+        ours = set(pids.values()) | set(bench_pids.values()) | {os.getpid()}
+        foreign_rt = len(realtime_processes(ours))
         c0 = {k: proc_cpu_s(p) for k, p in {**pids, **bench_pids}.items()}
+        busy0 = machine_busy_s()
         t0 = time.time()
         snapshots: list[tuple[float, dict[str, Any]]] = []
         next_snap = t0 + 60.0
@@ -856,7 +888,9 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
             prog.bar(now - t0, measure_s, f"lost slots {lost}  plant overruns {ov}  slot p99 {so} us  "
                                          f"latency p99 {lat} ms")
         t1 = time.time()
+        busy1 = machine_busy_s()
         c1 = {k: proc_cpu_s(p) for k, p in {**pids, **bench_pids}.items()}
+        foreign_rt = max(foreign_rt, len(realtime_processes(ours)))
         m1 = sess.metrics(nodes)
         b1 = sess.broker_stats()
         st1 = sess.status()
@@ -946,6 +980,8 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
             "late_steps": _sum(per[n]["late_steps"] for n in nodes),
             "cpu_pct": {**rig_cpu, "total": round(sum(known), 1) if known else None},
             "cpu_pct_bench": {k: cpu[k] for k in bench_pids},
+            "cpu_pct_machine": _r(100.0 * (busy1 - busy0) / (t1 - t0)) if busy0 is not None and busy1 else None,
+            "foreign_realtime_processes": foreign_rt,
             "cpu_complete": len(known) == len(rig_cpu),
             "bus_load_pct": loads,
             "restarts": {n: r for n, r in restarts.items() if r},
@@ -953,6 +989,11 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
             "realtime": realtime,
             "basic_cycle_ms": round(cycle_s * 1e3, 3),
         })
+        if res["cpu_pct_machine"] is not None and res["cpu_pct"]["total"] is not None:
+            mine = res["cpu_pct"]["total"] + sum(v for v in res["cpu_pct_bench"].values() if v is not None)
+            res["cpu_pct_others"] = _r(max(0.0, res["cpu_pct_machine"] - mine))
+        else:
+            res["cpu_pct_others"] = None
         if keep_raw:
             res["raw"] = {"monitor": rec, "dumps": dumps, "bare_wake_us": bare_err, "pids": {**pids, **bench_pids}}
         ok = True
@@ -1291,6 +1332,9 @@ def report(res: dict[str, Any]) -> str:
     lines += ["", f"CPU (% of one core): total {_f(cpu.get('total'))}   goal <= {GOAL_CPU_PCT:g}: "
                   f"{_met(g['cpu_total_pct'])}   ({others}; bench's own monitor "
                   f"{_f(res['cpu_pct_bench'].get('monitor'))}, bare loop {_f(res['cpu_pct_bench'].get('bare_loop'))})"]
+    lines.append(f"machine during the window: {_f(res.get('cpu_pct_machine'))} % of one core busy in all, "
+                 f"{_f(res.get('cpu_pct_others'))} % by other work ({_f(res.get('foreign_realtime_processes'))} "
+                 f"other SCHED_FIFO/RR processes)")
     lines.append("bus load: " + ", ".join(f"{b} {_f(v, 2)} %" for b, v in res["bus_load_pct"].items())
                  + f" (schedule: {_f(res.get('schedule_load_pct'))} % worst case on the scheduled bus)")
     ov = g["plant_overruns_10min"]
@@ -1363,6 +1407,10 @@ def markdown(res: dict[str, Any]) -> str:
         ("lost slots / late steps", f"{_f(res['lost_slots'])} / {_f(res['late_steps'])}", "", ""),
         ("CPU, whole rig", f"{_f(res['cpu_pct'].get('total'))} % of one core", f"<= {GOAL_CPU_PCT:g} %",
          met("cpu_total_pct")),
+        ("machine busy during the window", f"{_f(res.get('cpu_pct_machine'))} % of one core in all, "
+                                           f"{_f(res.get('cpu_pct_others'))} % by other work "
+                                           f"({_f(res.get('foreign_realtime_processes'))} other real-time processes)",
+         "", ""),
         ("CPU per process", ", ".join(f"{k} {_f(v)}" for k, v in res["cpu_pct"].items() if k != "total") + " %", "", ""),
         ("bus load", ", ".join(f"{b} {_f(v, 2)} %" for b, v in res["bus_load_pct"].items()), "", ""),
     ]

@@ -186,6 +186,8 @@ def test_cpu_total_and_bench_processes(measured):
     assert cpu["total"] == pytest.approx(sum(v for k, v in cpu.items() if k != "total"), abs=0.05 * len(cpu))
     assert all(v >= 0 for v in cpu.values())
     assert set(res["cpu_pct_bench"]) == {"monitor", "bare_loop"}
+    # the whole machine was at least as busy as the rig (clock-tick rounding aside)
+    assert res["cpu_pct_machine"] + 5.0 >= cpu["total"] and res["cpu_pct_others"] >= 0
 
 
 def test_proc_cpu_reads_what_the_process_used():
