@@ -16,7 +16,9 @@ run that found a problem can be repeated frame for frame. Each frame has a *kind
     a message with an alive ``COUNTER``: a good CRC, and a counter that repeats the last one seen
     or skips ahead (never the next one). With an observed frame the rest of the payload is the
     real one, so only the counter is wrong; without, the signals are random values in their
-    ranges and the counter is random (it may then be right by chance).
+    ranges and the counter is random (it may then be right by chance, and the frame a valid one
+    with made-up values); with ``observed_only`` the fuzzer makes bad counters only for messages
+    it has seen (a ``bad_length`` frame until it has seen one).
 ``bad_length``
     a DBC id with any DLC but the message's length.
 ``forged_mac``
@@ -114,6 +116,8 @@ class FrameFuzzer:
         Relative weights; missing kinds get 0 when given. Default :data:`DEFAULT_WEIGHTS`.
     clock : callable
         Wall-clock seconds (the freshness of forged frames: ``time.time``).
+    observed_only : bool
+        ``bad_counter`` frames only from observed payloads (see the module docstring).
 
     Raises
     ------
@@ -122,8 +126,9 @@ class FrameFuzzer:
     """
 
     def __init__(self, codec: Codec, *, seed: int = 0, weights: Mapping[str, float] | None = None,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, observed_only: bool = False):
         self.codec = codec
+        self.observed_only = bool(observed_only)
         self.rng = random.Random(seed)
         self.clock = clock
         # the attacker's key: valid layout, wrong MAC
@@ -273,7 +278,13 @@ class FrameFuzzer:
         return self._frame("bad_crc", lay.name, lay.frame_id, lay.extended, bytes(data))
 
     def _bad_counter(self) -> FuzzFrame:
-        lay = self.rng.choice(self._counter)
+        if self.observed_only:
+            seen = [x for x in self._counter if x.last is not None]
+            if not seen:
+                return self._bad_length()
+            lay = self.rng.choice(seen)
+        else:
+            lay = self.rng.choice(self._counter)
         start, length = lay.counter
         mod = 1 << length
         data = self._base(lay)

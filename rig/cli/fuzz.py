@@ -8,8 +8,9 @@
 Seeded random frames (:mod:`rig.fuzz`): random ids, DLCs and payloads, and valid ids with a bad
 CRC, a bad alive counter or a bad length, forged MACs and replayed authenticated frames.
 Counters and payloads are taken from the frames seen on the bus, one message of the DBC at a
-time (acceptance filters moved on every 50 ms, so that listening costs little); with
-``--no-observe`` they are random. Every node must count and refuse them (``rig status``, the metrics files) and keep
+time (acceptance filters moved on every 50 ms, so that listening costs little), and a bad
+counter is sent only for a message seen (only its counter is wrong); with ``--no-observe`` they
+are random (a bad-counter frame then carries made-up values with a good CRC). Every node must count and refuse them (``rig status``, the metrics files) and keep
 running. The summary (frames per bus and kind) goes to stderr, or as JSON to stdout with
 ``--json``. Ctrl-C or SIGTERM ends the run early and still prints it.
 """
@@ -103,7 +104,8 @@ def run(args) -> int:
         if t.dbc_path is None:
             raise UsageError(f"no DBC for {t.shown}: the fuzzer needs the message plan")
         _buses.check_up(t, cfg.rig.run_root)
-    fuzzers = {t.shown: FrameFuzzer(Codec(t.dbc_path, t.bus), seed=args.seed + i, weights=weights)
+    fuzzers = {t.shown: FrameFuzzer(Codec(t.dbc_path, t.bus), seed=args.seed + i, weights=weights,
+                                    observed_only=args.observe)
                for i, t in enumerate(targets)}
     stop = threading.Event()
     saved = {}

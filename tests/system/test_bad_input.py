@@ -132,11 +132,15 @@ def fuzz_the_running_rig(tmp_path: Path, seconds: float) -> dict:
     watch = None
     try:
         design = tomllib.loads(CONFIG.read_text())["plant"]["engine"]["pi_t_design"]
-        # the rig settles on its design point before the fuzzing starts
+        # the rig settles on its design point before the fuzzing starts (the core in normal mode:
+        # on a machine loaded by other work it may hold for a while first)
         time.sleep(3.0)
+        deadline = time.monotonic() + 90
+        while metrics("core")["status"]["mode"] != "normal":
+            assert time.monotonic() < deadline, f"the core never reached normal mode: {metrics('core')['status']}"
+            time.sleep(0.5)
         before_st = status()
         before = {n: metrics(n) for n in NODES}
-        assert before["core"]["status"]["mode"] == "normal", before["core"]["status"]
         watch = PiTWatch()
         t0 = time.time()
         for i, bus in enumerate(("dcs", "harness")):

@@ -278,3 +278,15 @@ def test_blast_learns_one_message_at_a_time_when_it_rotates():
     assert {"REF", "DAQ_SPOOL", "DAQ_GASPATH", "CORE_DEMAND"} <= learnt
     # one message of the DBC at a time: far fewer frames read than were on the bus
     assert 0 < stats.observed["dcs"] < 0.6 * on_bus[0], (stats.observed, on_bus)
+
+
+def test_observed_only_bad_counters_carry_a_real_payload_only():
+    fz = FrameFuzzer(DCS, seed=12, weights={"bad_counter": 1}, observed_only=True)
+    assert {f.kind for f in fz.take(20)} == {"bad_length"}  # nothing seen yet
+    real = DCS.encoder("DAQ_GASPATH").encode({"PI_T_VALID": 1, "PI_T": 4.0, "P_IN_KPA": 1000.0, "T_GAS_K": 1050.0})
+    fz.observe(real)
+    frames = fz.take(50)
+    assert {f.kind for f in frames} == {"bad_counter"} and {f.name for f in frames} == {"DAQ_GASPATH"}
+    for f in frames:
+        d = DCS.decode(f.msg)
+        assert d.status == "ok" and d.signals["PI_T"] == pytest.approx(4.0)
