@@ -87,6 +87,110 @@ def _did_you_mean(name: str, choices: Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+# --------------------------------------------------------------------------- fast codec
+#
+# cantools packs and unpacks through bitstruct formats and conversion objects, several µs per
+# frame. For the layouts the rig's DBCs use (little-endian integer signals, scale/offset,
+# multiplexing) a message is compiled once into tuples that pack and unpack with plain int bit
+# operations on int.from_bytes / to_bytes. The arithmetic is cantools' own: the same rounding on
+# encode (round((value - offset) / scale), or the conversion's own method where it differs) and
+# the same ``raw * scale + offset`` on decode, so bytes and floats are identical. Anything else
+# (big-endian or float signals, a container, a value that is not a plain number, a raw value
+# outside the signal's bits, a missing signal, an undefined multiplexer value on encode) falls
+# back to cantools, which stays the reference.
+
+_IDENT, _LINEAR, _CALL = 0, 1, 2
+
+
+def _conv_kind(conv) -> tuple[int, object, object, object]:
+    """(kind, scale, offset, conversion) of a signal's numeric conversion, choices stripped."""
+    from cantools.database import conversion as cv
+
+    inner = getattr(conv, "_conversion", conv) if isinstance(conv, cv.NamedSignalConversion) else conv
+    if type(inner) is cv.IdentityConversion and not inner.is_float:
+        return _IDENT, 1, 0, inner
+    if type(inner) is cv.LinearConversion and not inner.is_float:
+        return _LINEAR, inner.scale, inner.offset, inner
+    return _CALL, inner.scale, inner.offset, inner
+
+
+def _compile_node(node) -> tuple:
+    """One cantools codec node as (signals, multiplexers) tuples (see :func:`_compile`)."""
+    sigs = []
+    for sig in node["signals"]:
+        kind, scale, offset, conv = _conv_kind(sig.conversion)
+        n = sig.length
+        if sig.is_signed:
+            lo, hi, signbit = -(1 << (n - 1)), (1 << (n - 1)) - 1, 1 << (n - 1)
+        else:
+            lo, hi, signbit = 0, (1 << n) - 1, 0
+        sigs.append((sig.name, sig.start, (1 << n) - 1, lo, hi, signbit, 1 << n, kind, scale, offset, conv))
+    muxes = tuple((name, {mux_id: _compile_node(sub) for mux_id, sub in branches.items()})
+                  for name, branches in node["multiplexers"].items())
+    return tuple(sigs), muxes
+
+
+def _compile(msg: DbcMessage) -> tuple | None:
+    """The fast layout of ``msg``, or None when cantools must do the work."""
+    if msg.is_container or msg._codecs is None or msg.length > 64:
+        return None
+    for sig in msg.signals:
+        if sig.byte_order != "little_endian" or sig.conversion.is_float or sig.length < 1:
+            return None
+    return _compile_node(msg._codecs)
+
+
+def _fast_pack(node: tuple, data: Mapping) -> int | None:
+    """Raw payload integer (little endian) of ``data``, or None to leave it to cantools."""
+    v = 0
+    for name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv in node[0]:
+        x = data[name]
+        tx = type(x)
+        if tx is not int and tx is not float:
+            return None
+        if kind == _IDENT:
+            raw = round(x)
+        elif kind == _LINEAR:
+            raw = round((x - offset) / scale)
+        else:
+            raw = conv.numeric_scaled_to_raw(x)
+        if type(raw) is not int or raw < lo or raw > hi:
+            return None
+        v |= (raw & mask) << start
+    for name, branches in node[1]:
+        m = data[name]
+        tm = type(m)
+        if tm is not int and tm is not float:
+            return None
+        sub = branches.get(int(m))
+        if sub is None:
+            return None
+        r = _fast_pack(sub, data)
+        if r is None:
+            return None
+        v |= r
+    return v
+
+
+def _fast_unpack(node: tuple, x: int, out: dict) -> bool:
+    """Decode the raw payload integer ``x`` into ``out``; False on an undefined multiplexer value."""
+    for name, start, mask, _lo, _hi, signbit, full, kind, scale, offset, conv in node[0]:
+        raw = (x >> start) & mask
+        if raw & signbit:
+            raw -= full
+        if kind == _IDENT:
+            out[name] = raw
+        elif kind == _LINEAR:
+            out[name] = raw * scale + offset
+        else:
+            out[name] = conv.raw_to_scaled(raw, False)
+    for name, branches in node[1]:
+        sub = branches.get(int(out[name]))
+        if sub is None or not _fast_unpack(sub, x, out):
+            return False
+    return True
+
+
 @dataclass
 class Decoded:
     """A decoded frame: message name, physical signal values and check status."""
@@ -138,6 +242,8 @@ class Encoder:
         self._limits = {s.name: (s.minimum, s.maximum) for s in self.msg.signals}
         self._ints = {s.name for s in self.msg.signals if s.scale == 1 and s.offset == 0 and not s.is_float}
         self._all_defaults = {s.name: 0 for s in self.msg.signals if s.multiplexer_ids is None}
+        self._layout = _compile(self.msg)
+        self._length = self.msg.length
 
     def _prepare(self, signals: Mapping[str, float]) -> dict:
         data = dict(self._all_defaults) if not self.msg.is_multiplexed() else {}
@@ -156,6 +262,21 @@ class Encoder:
                 v = int(round(v))
             data[k] = v
         return data
+
+    def _payload(self, data: dict, signals: Mapping[str, float]) -> bytearray:
+        """The payload of the prepared values ``data``: fast layout, else cantools."""
+        layout = self._layout
+        if layout is not None:
+            try:
+                v = _fast_pack(layout, data)
+            except Exception:  # anything unusual: cantools decides (and raises what it raises)
+                v = None
+            if v is not None:
+                return bytearray(v.to_bytes(self._length, "little"))
+        try:
+            return bytearray(self.msg.encode(data, scaling=True, padding=False, strict=False))
+        except (KeyError, ValueError, cantools.database.errors.EncodeError) as exc:
+            raise DbcError(f"{self.name}: cannot encode {dict(signals)}: {exc}") from None
 
     def encode(self, signals: Mapping[str, float], *, counter: int | None = None, freshness: int | None = None,
                secoc: SecOC | None = None, timestamp: float = 0.0) -> can.Message:
@@ -176,10 +297,7 @@ class Encoder:
                 raise DbcError(f"{self.name}: an authenticated message needs a key and a freshness value")
             data["FRESHNESS"] = freshness % secoc.mod
             data["MAC"] = 0
-        try:
-            payload = bytearray(self.msg.encode(data, scaling=True, padding=False, strict=False))
-        except (KeyError, ValueError, cantools.database.errors.EncodeError) as exc:
-            raise DbcError(f"{self.name}: cannot encode {dict(signals)}: {exc}") from None
+        payload = self._payload(data, signals)
         if self.has_mac:
             tag = secoc.mac(self.msg.frame_id, bytes(payload), freshness)
             payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
@@ -212,6 +330,17 @@ class Codec:
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
         self._encoders: dict[str, Encoder] = {}
+        # per message: fast layout (None: cantools decodes), CRC byte, MAC byte and length
+        self._layouts: dict[str, tuple | None] = {m.name: _compile(m) for m in self.db.messages}
+        self._checks: dict[str, tuple[int, int, int]] = {}
+        for m in self.db.messages:
+            names = {sig.name for sig in m.signals}
+            crc_b = m.get_signal_by_name("CRC").start // 8 if "CRC" in names else -1
+            mb = ml = 0
+            if "MAC" in names:
+                mac = m.get_signal_by_name("MAC")
+                mb, ml = mac.start // 8, mac.length // 8
+            self._checks[m.name] = (crc_b, mb, ml)
 
     def message(self, name: str) -> DbcMessage:
         try:
@@ -256,22 +385,32 @@ class Codec:
         data = bytes(frame.data)
         if len(data) != m.length:
             return Decoded(m.name, {}, "length", m.frame_id)
-        try:
-            signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
-        except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
-            return Decoded(m.name, {}, "length", m.frame_id)
+        signals = None
+        layout = self._layouts[m.name]
+        if layout is not None:
+            fast: dict = {}
+            try:
+                ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
+            except Exception:  # anything unusual: cantools decides
+                ok = None
+            if ok is False:  # an undefined multiplexer value, as cantools' DecodeError
+                return Decoded(m.name, {}, "length", m.frame_id)
+            if ok:
+                signals = fast
+        if signals is None:
+            try:
+                signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
+            except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
+                return Decoded(m.name, {}, "length", m.frame_id)
         status = "ok"
+        crc_b, mb, ml = self._checks[m.name]
         if "CRC" in signals and "COUNTER" in signals:
-            crc_sig = m.get_signal_by_name("CRC")
-            b = crc_sig.start // 8
-            if data[b] != e2e_crc(m.frame_id, data, b):
+            if data[crc_b] != e2e_crc(m.frame_id, data, crc_b):
                 status = "crc"
         if status == "ok" and "MAC" in signals and "FRESHNESS" in signals:
             if secoc is None or now_ms is None:
                 status = "auth"
             else:
-                mac_sig = m.get_signal_by_name("MAC")
-                mb, ml = mac_sig.start // 8, mac_sig.length // 8
                 tag = int.from_bytes(data[mb:mb + ml], "little")
                 body = bytearray(data)
                 body[mb:mb + ml] = bytes(ml)
