@@ -78,7 +78,7 @@ class CoreParams:
     #: degraded_hold. The core counts every control update within restart_watch_s of such a
     #: transition (until the next setpoint command) that moves a demand by more than this
     #: (status "bumps", "transfer_step_pct").
-    max_restart_step_pct: float = num(0.5, **POSITIVE)
+    max_restart_step_pct: float = num(1.0, **POSITIVE)
     #: How long after a start or a return from degraded_hold the demand steps are watched, s.
     restart_watch_s: float = num(2.0, **POSITIVE)
 

@@ -1,0 +1,384 @@
+"""Fault survival on the whole rig (issue 9, item 1): the rig keeps going through the faults it
+exists to inject, and the engine stays within bounds.
+
+Each test brings the shipped rig up on the embedded bus (``rig up --bus rigbus``: the plant, the
+DAQ, actuator and core nodes as real processes under the supervisor, SCHED_FIFO as configured),
+records the dcs bus raw from the test process (:class:`_rig.Capture`: the broker's timestamps),
+injects one fault the way an operator does (the supervisor's control socket, ``rig fault
+inject``, a SIGKILL to a broker), and measures from the recorded frames:
+
+- **SIGKILL the core** (the time master) while it holds pi_t 1.85 % above design: the backup
+  master (daq1) sends REF within 2 basic cycles of the core's last REF; the actuators hold
+  (HEALTH ok or demand_lost_hold, positions within HOLD_BOUND_PCT of where they were); the
+  supervisor restarts the core (new pid) and its first CORE_DEMAND comes within 2 s of the kill;
+  it resumes bumplessly (no demand step above ``[core].max_restart_step_pct`` from its
+  predecessor's last demand through its watch window, no bump counted by the core itself); pi_t
+  stays within ±1 % of its setpoint throughout.
+- **SIGKILL an actuator node / a DAQ node**: the core goes to degraded_hold and holds its demand
+  unchanged, then comes back to normal bumplessly after the supervisor's restart.
+- **SIGSTOP a node for 500 ms** (``rig fault inject stop act_wf --for 0.5``): its slots are lost
+  (no frame of it on the bus, its bit cleared in REF.MEMBERSHIP), the supervisor does not take
+  it for dead (same pid, no restart), and its bit is back within 1 s of the SIGCONT.
+- **SIGKILL the dcs broker**: every client reconnects, REF frames and the full membership are
+  back within 1 s of the broker's return, no node process restarts, and a ``rig record`` running
+  through it marks the gap in its .log.
+- **A babbling idiot** (act_a125 flooding the bus at the catalogue's full rate with the lowest
+  identifier above the scheduled ones, so it outranks every event message of the arbitrating
+  window): the other nodes' exclusive frames still start and end inside their windows, and
+  their slot offset error p99 stays within a sanity bound (the benchmark's goal is 300 us).
+
+The machine these run on may be loaded by other work: the bounds the issue states (2 cycles,
+2 s, 1 s, ±1 %) are asserted as stated; the rest are generous sanity bounds, and the measured
+figures are printed (``pytest -s``) for the report.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from _rig import (
+    Rig,
+    bus_seen,
+    demand_steps_pct,
+    design_values,
+    mode_code,
+    pct,
+    rig_cli,
+    slot_offsets,
+)
+
+pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
+
+#: An actuator that holds stays this close to its last demand once its servo has settled on
+#: it (HOLD_SETTLE_S after the last demand), % of its design value.
+HOLD_BOUND_PCT = 0.3
+HOLD_SETTLE_S = 0.3
+#: pi_t stays within this of its setpoint, % (issue 9).
+PI_T_BAND_PCT = 1.0
+#: The core is restarted and sends CORE_DEMAND again within this, s (issue 9).
+CORE_RESTART_S = 2.0
+#: After a broker's return, REF and the full membership are back within this, s (issue 9).
+BROKER_RESUME_S = 1.0
+#: A stopped node's membership bit is set again within this after SIGCONT, s.
+STOP_RECOVER_S = 1.0
+#: Sanity bounds where the machine's load decides (generous; the figures are reported).
+DEGRADE_WITHIN_S = 0.5
+NODE_BACK_WITHIN_S = 15.0
+BABBLE_P99_SANITY_US = 600.0
+
+
+def report(what: str, **figures) -> None:
+    print(f"\n[fault-survival] {what}: " + ", ".join(f"{k}={v}" for k, v in figures.items()))
+
+
+def _core_normal_after(rig: Rig, cap, t: float) -> bool:
+    """A CORE_DEMAND in normal mode after ``t`` (MODE: bits 12..15, the high nibble of byte 1)."""
+    normal = mode_code(rig.cfg, "CORE_DEMAND", "normal")
+    return bus_seen(cap, rig.frame_id("CORE_DEMAND"), t, lambda d: (d[1] >> 4) == normal)
+
+
+def _core_status(rig: Rig) -> dict:
+    m = rig.metrics("core") or {}
+    return m.get("status") or {}
+
+
+# --------------------------------------------------------------------------- the core
+@pytest.mark.slow
+def test_core_sigkill_backup_master_hold_restart_bumpless(tmp_path):
+    with Rig(tmp_path) as rig:
+        cfg = rig.cfg
+        design = design_values(cfg)
+        cap = rig.capture("dcs")
+        r = rig_cli("cmd", "setpoint", "--pi-t", "+1.85%", "--nh", "0%", "--name", rig.name, "--timeout", "3")
+        assert r.returncode == 0, r.stdout + r.stderr
+        t_cmd = time.time()
+        time.sleep(7.0)  # settled within 4 s (Fig. 13); hold it a while
+        before = rig.processes()["core"]
+        t_kill = time.time()
+        rig.control.signal("core", "KILL")
+        rig.wait_for(lambda: (p := rig.processes()["core"])["restarts"] == before["restarts"] + 1
+                     and p["state"] == "running", 30, "core restarted")
+        rig.wait_for(lambda: _core_normal_after(rig, cap, t_kill + 0.05), 30, "CORE_DEMAND in normal mode again")
+        time.sleep(cfg.core.restart_watch_s + 1.0)
+        after = rig.processes()["core"]
+        st = _core_status(rig)
+    fr = rig.frames(cap)
+    sched = rig.sched
+    core_id, backup_id = rig.node_id("core"), rig.node_id(sched.masters[1])
+
+    # the backup master takes over within 2 basic cycles of the core's last REF
+    refs = fr.of("REF", t_cmd)
+    first_backup = next(x for x in refs if x.t > t_kill and x.signals["MASTER_ID"] == backup_id)
+    last_core = [x for x in refs if x.t < first_backup.t and x.signals["MASTER_ID"] == core_id][-1]
+    takeover_s = first_backup.t - last_core.t
+    assert takeover_s <= 2 * sched.cycle_s, f"backup REF {takeover_s * 1e3:.1f} ms after the core's last REF"
+    assert first_backup.signals["GAP"] == 1
+    back_master = next((x for x in refs if x.t > first_backup.t and x.signals["MASTER_ID"] == core_id), None)
+    assert back_master is not None, "the restarted core never took the time master role back"
+
+    # the supervisor restarted it: new pid, CORE_DEMAND again within 2 s of the kill
+    assert after["pid"] != before["pid"] and after["last_exit"]["signal"] == "SIGKILL", after
+    init = mode_code(cfg, "CORE_DEMAND", "init")
+    dem = fr.of("CORE_DEMAND", t_cmd)
+    old = [d for d in dem if d.t <= last_core.t + sched.cycle_s]
+    new = [d for d in dem if d.t > first_backup.t]
+    assert old and new
+    restart_s = new[0].t - t_kill
+    new_followed = [d for d in new if d.signals["MODE"] != init]
+    assert restart_s <= CORE_RESTART_S, f"first CORE_DEMAND {restart_s:.2f} s after the kill"
+    assert new_followed, "the restarted core never left init"
+    resume_s = new_followed[0].t - t_kill
+
+    # the actuators held while no demand came: demand_lost_hold, never the safe position, and
+    # the positions stayed where they were (a momentary lvdt_fault is a loaded machine's late
+    # LVDT samples: the node then drives its learned null current, the piston stays put)
+    safe = mode_code(cfg, "ACT_WF_STATUS", "safe_position")
+    lost_hold = mode_code(cfg, "ACT_WF_STATUS", "demand_lost_hold")
+    names = {v: k for k, v in ((n, mode_code(cfg, "ACT_WF_STATUS", n)) for n in
+                               ("ok", "tracking_error", "lock_in_place", "hard_over", "lvdt_fault", "demand_lost_hold",
+                                "safe_position", "init"))}
+    drift, seen = {}, {}
+    for a in ("wf", "a8", "a125"):
+        msgs = fr.of(f"ACT_{a.upper()}_STATUS", t_cmd)
+        pos0 = [s for s in msgs if s.t <= old[-1].t][-1].signals["POSITION"]
+        gap = [s for s in msgs if old[-1].t < s.t <= new_followed[0].t]
+        assert gap, a
+        seen[a] = sorted({names.get(s.signals["HEALTH"], "?") for s in gap})
+        assert not any(s.signals["HEALTH"] == safe for s in gap), f"{a} went to its safe position"
+        assert any(s.signals["HEALTH"] == lost_hold for s in gap), f"{a}: never reported demand_lost_hold"
+        # the servo keeps following the last demand it had, and nothing else: the piston goes
+        # from where it was (the loop's tracking error) to that demand and stays on it
+        held = {s.signals["DEMAND"] for s in gap}
+        assert len(held) == 1, f"{a}: the demand it follows changed while no CORE_DEMAND came: {sorted(held)}"
+        target = held.pop()
+        b = HOLD_BOUND_PCT / 100.0 * design[a]
+        lo, hi = min(pos0, target) - b, max(pos0, target) + b
+        assert all(lo <= s.signals["POSITION"] <= hi for s in gap), f"{a} left [{lo:g}, {hi:g}] while holding"
+        settled = [s for s in gap if s.t > old[-1].t + HOLD_SETTLE_S]
+        drift[a] = max((abs(s.signals["POSITION"] - target) / design[a] * 100.0 for s in settled), default=0.0)
+        assert drift[a] <= HOLD_BOUND_PCT, f"{a} {drift[a]:.3f} % of design off its held demand"
+
+    # bumpless: from the dead core's last demand through the new one's watch window
+    span = [old[-1]] + [d for d in new_followed if d.t <= new_followed[0].t + cfg.core.restart_watch_s]
+    steps = demand_steps_pct(span, design)
+    normal_steps = demand_steps_pct([d for d in old if d.t > old[-1].t - 2.0], design)
+    bound = cfg.core.max_restart_step_pct
+    assert max(steps) <= bound, f"demand step {max(steps):.3f} % > [core].max_restart_step_pct = {bound:g} %"
+    assert st.get("warm_starts") == 1 and st.get("bumps") == 0, {k: st.get(k) for k in ("warm_starts", "bumps", "starts")}
+
+    # pi_t within ±1 % of its setpoint from a second before the kill to the end
+    target = design["pi_t"] * 1.0185
+    pis = [x.signals["PI_T"] for x in fr.of("DAQ_GASPATH", t_kill - 1.0) if x.signals["PI_T_VALID"]]
+    dev = max(abs(p / target - 1.0) * 100.0 for p in pis)
+    assert len(pis) > 300 and dev <= PI_T_BAND_PCT, f"pi_t {dev:.3f} % off its setpoint"
+    report("core SIGKILL", takeover_ms=round(takeover_s * 1e3, 2), first_demand_s=round(restart_s, 3),
+           first_normal_demand_s=round(resume_s, 3), master_back_s=round(back_master.t - t_kill, 3),
+           max_restart_step_pct=round(max(steps), 4), normal_step_p99_pct=round(pct(normal_steps, 99), 4),
+           hold_drift_pct={a: round(v, 4) for a, v in drift.items()}, hold_health=seen, pi_t_max_dev_pct=round(dev, 3),
+           max_ref_gap_while_down_ms=round(1e3 * max(b.t - a.t for a, b in zip(refs, refs[1:])
+                                                     if last_core.t <= a.t and b.t <= back_master.t), 1),
+           core_setpoint_after=st.get("setpoints"), rig_up_s=round(rig.up_s, 1))
+
+
+# --------------------------------------------------------------------------- actuator / DAQ
+@pytest.mark.slow
+@pytest.mark.parametrize("node", ["act_a8", "daq2"])
+def test_node_sigkill_core_degrades_holds_and_recovers(tmp_path, node):
+    with Rig(tmp_path) as rig:
+        cfg = rig.cfg
+        design = design_values(cfg)
+        cap = rig.capture("dcs")
+        time.sleep(2.0)
+        before = rig.processes()[node]
+        rec0 = _core_status(rig).get("recoveries", 0)
+        t_kill = time.time()
+        rig.control.signal(node, "KILL")
+        rig.wait_for(lambda: (p := rig.processes()[node])["restarts"] == before["restarts"] + 1
+                     and p["state"] == "running", 30, f"{node} restarted")
+        rig.wait_for(lambda: _core_status(rig).get("recoveries", 0) > rec0 and _core_status(rig).get("mode") == "normal",
+                     30, "core back in normal mode")
+        time.sleep(1.0)
+        after = rig.processes()[node]
+        st = _core_status(rig)
+    fr = rig.frames(cap)
+    assert after["pid"] != before["pid"] and after["last_exit"]["signal"] == "SIGKILL", after
+    normal, hold = mode_code(cfg, "CORE_STATUS", "normal"), mode_code(cfg, "CORE_STATUS", "degraded_hold")
+    cs = fr.of("CORE_STATUS", t_kill)
+    t_deg = next(x.t for x in cs if x.signals["MODE"] == hold)
+    t_norm = next(x.t for x in cs if x.t > t_deg and x.signals["MODE"] == normal)
+    degrade_s, recover_s = t_deg - t_kill, t_norm - t_kill
+    assert degrade_s <= DEGRADE_WITHIN_S, f"degraded_hold {degrade_s:.3f} s after the kill"
+    assert recover_s <= NODE_BACK_WITHIN_S, f"normal again {recover_s:.2f} s after the kill"
+    # held: every CORE_DEMAND of the degraded period carries the same demands
+    dem = fr.of("CORE_DEMAND", t_kill)
+    held = [d for d in dem if t_deg <= d.t < t_norm and d.signals["MODE"] == mode_code(cfg, "CORE_DEMAND", "degraded_hold")]
+    assert len(held) >= 5
+    values = {tuple(d.signals[f"{a.upper()}_DEMAND"] for a in ("wf", "a8", "a125")) for d in held}
+    assert len(values) == 1, f"the demand moved while held: {sorted(values)[:4]}"
+    # and the return is bumpless from the held demand
+    span = [held[-1]] + [d for d in dem if t_norm <= d.t <= t_norm + cfg.core.restart_watch_s]
+    steps = demand_steps_pct(span, design)
+    assert max(steps) <= cfg.core.max_restart_step_pct, f"demand step {max(steps):.3f} % at the return"
+    assert st.get("bumps") == 0, st.get("bumps")
+    # pi_t while the core held (reported: with a dead actuator the engine is open loop)
+    target = design["pi_t"]
+    pis = [x.signals["PI_T"] for x in fr.of("DAQ_GASPATH", t_kill) if x.signals["PI_T_VALID"]]
+    report(f"{node} SIGKILL", degraded_after_s=round(degrade_s, 3), normal_after_s=round(recover_s, 3),
+           held_frames=len(held), max_return_step_pct=round(max(steps), 4),
+           pi_t_max_dev_pct=round(max(abs(p / target - 1) * 100 for p in pis), 3) if pis else None,
+           rig_up_s=round(rig.up_s, 1))
+
+
+# --------------------------------------------------------------------------- SIGSTOP
+def test_sigstop_500ms_slots_lost_membership_shows_it_and_recovers(tmp_path):
+    node = "act_wf"
+    with Rig(tmp_path) as rig:
+        cfg = rig.cfg
+        bit = 1 << rig.node_id(node)
+        cap = rig.capture("dcs")
+        time.sleep(2.0)
+        before = rig.processes()[node]
+        m0 = rig.metrics(node) or {}
+        t0 = time.time()
+        r = rig_cli("fault", "inject", "stop", node, "--for", "0.5", "--name", rig.name)
+        t1 = time.time()
+        assert r.returncode == 0, r.stdout + r.stderr
+        time.sleep(2.5)
+        after = rig.processes()[node]
+        m1 = rig.metrics(node) or {}
+    fr = rig.frames(cap)
+    # not a crash: same process, no restart
+    assert after["pid"] == before["pid"] and after["restarts"] == before["restarts"], (before, after)
+    refs = fr.of("REF", t0 - 0.5)
+    cleared = [x for x in refs if t0 <= x.t <= t1 + 1.0 and not x.signals["MEMBERSHIP"] & bit]
+    assert cleared, "the stopped node's membership bit was never cleared"
+    c0, c1 = cleared[0].t, cleared[-1].t
+    # one stretch of about the stop's length (plus a cycle each side), then set again
+    assert 0.3 <= c1 - c0 <= 1.5, f"membership bit cleared for {c1 - c0:.3f} s"
+    inside = [x for x in refs if c0 <= x.t <= c1]
+    assert sum(1 for x in inside if not x.signals["MEMBERSHIP"] & bit) >= 0.9 * len(inside)
+    w = rig.sched.windows_of_node(node)[0]
+    own = [x for x in fr.of(f"ACT_{node.split('_')[1].upper()}_STATUS", c0 + rig.sched.cycle_s, c1 - rig.sched.cycle_s)]
+    assert own == [], f"{len(own)} frames of the stopped node in its slots"
+    # the end of the stop: the injector's announcement of the clearance (a TEST_CMD CLEAR)
+    clears = [x for x in fr.of("TEST_CMD", t0) if x.signals.get("OP") == 3]
+    t_cont = clears[0].t if clears else t1
+    back = next((x for x in refs if x.t > c1 and x.signals["MEMBERSHIP"] & bit), None)
+    assert back is not None, "membership bit not set again"
+    recover_s = back.t - t_cont
+    assert recover_s <= STOP_RECOVER_S, f"membership back {recover_s:.3f} s after SIGCONT"
+    # every later REF has it (nearly: a lost slot on a loaded machine)
+    later = [x for x in refs if x.t > back.t]
+    assert sum(1 for x in later if x.signals["MEMBERSHIP"] & bit) >= 0.9 * len(later)
+    lost = (m1.get("lost_slots") or 0) - (m0.get("lost_slots") or 0)
+    report(f"{node} SIGSTOP 0.5 s", cleared_s=round(c1 - c0, 3), cleared_refs=len(cleared),
+           back_after_cont_s=round(recover_s, 3), lost_slots_delta=lost, window=w.name,
+           announced_clear=bool(clears), rig_up_s=round(rig.up_s, 1))
+
+
+# --------------------------------------------------------------------------- broker
+def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_path):
+    with Rig(tmp_path) as rig:
+        cap = rig.capture("dcs")
+        log_path = tmp_path / "through-broker-kill.log"
+        rec = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "record", str(log_path), "dcs",
+                                "--name", rig.name, "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(2.5)
+            before = rig.processes()
+            bpid = before["bus-dcs"]["pid"]
+            t_kill = time.time()
+            os.kill(bpid, signal.SIGKILL)
+            rig.wait_for(lambda: cap.gaps, 15, "the capture's reconnection")
+            time.sleep(3.0)
+            after = rig.processes()
+            metrics = {n: rig.metrics(n) or {} for n in rig.cfg.nodes if "dcs" in rig.cfg.nodes[n].buses}
+        finally:
+            rec.send_signal(signal.SIGINT)
+            try:
+                out, err = rec.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                rec.kill()
+                out, err = rec.communicate()
+    assert rec.returncode == 0, err
+    fr = rig.frames(cap)
+    t_lost, t_back = cap.gaps[0]
+    refs = fr.of("REF", t_back)
+    assert refs, "no REF after the broker's return"
+    first_ref_s = refs[0].t - t_back
+    full = rig.full_membership()
+    first_full = next((x for x in refs if x.signals["MEMBERSHIP"] & full == full), None)
+    assert first_full is not None, "never full membership again"
+    full_s = first_full.t - t_back
+    assert first_ref_s <= BROKER_RESUME_S, f"first REF {first_ref_s:.3f} s after the broker's return"
+    assert full_s <= BROKER_RESUME_S, f"full membership {full_s:.3f} s after the broker's return"
+    # no process crash: no node restarted; the broker was replaced
+    for n in rig.cfg.nodes:
+        assert (after[n]["pid"], after[n]["restarts"]) == (before[n]["pid"], before[n]["restarts"]), (n, after[n])
+    assert after["bus-dcs"]["state"] == "running" and after["bus-dcs"]["pid"] != bpid, after["bus-dcs"]
+    # every client of the bus reconnected
+    for n, m in metrics.items():
+        assert (m.get("bus_reconnects") or 0) >= 1, (n, m.get("bus_reconnects"))
+    # the recording marks the gap
+    gaps = [ln for ln in log_path.read_text().splitlines() if ln.startswith("#") and " rig gap " in ln]
+    assert gaps, "no gap stamped in the recording"
+    assert "bus=dcs" in gaps[0]
+    report("dcs broker SIGKILL", broker_back_s=round(t_back - t_kill, 3), first_ref_after_back_s=round(first_ref_s, 3),
+           full_membership_after_back_s=round(full_s, 3), kill_to_first_ref_s=round(refs[0].t - t_kill, 3),
+           broker=f"{bpid}->{after['bus-dcs']['pid']} (restarts {after['bus-dcs']['restarts']})",
+           gap_line=gaps[0][:120], rig_up_s=round(rig.up_s, 1))
+
+
+# --------------------------------------------------------------------------- babbling idiot
+def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path):
+    node = "act_a125"
+    base_s, babble_s = 3.0, 4.0
+    with Rig(tmp_path) as rig:
+        cfg, sched = rig.cfg, rig.sched
+        from rig.faults import catalogue_for_config
+
+        spec = catalogue_for_config(cfg).fault("babble")
+        rate = max(p.hi for p in spec.params if p.name == "value")  # the catalogue's full rate
+        scheduled_ids = [s.frame_id for w in sched.windows for s in w.slots]
+        babble_id = max(scheduled_ids) + 1  # outranks every event message, not the schedule
+        cap = rig.capture("dcs")
+        time.sleep(base_s)
+        t_b = time.time()
+        r = rig_cli("fault", "inject", "babble", node, f"{rate:g}", "--value2", str(babble_id), "--for", f"{babble_s:g}",
+                    "--name", rig.name)
+        assert r.returncode == 0, r.stdout + r.stderr
+        time.sleep(babble_s + 1.0)
+        m = {n: rig.metrics(n) or {} for n in sched.owners()}
+    fr = rig.frames(cap)
+    n_babble = fr.other.get(babble_id, 0)
+    assert n_babble > 0, "no babble frame on the bus"
+    b0, b1 = fr.first_other[babble_id], fr.last_other[babble_id]
+    # the flood: the babbler's frames alone keep the bus busy most of the time
+    util = fr.other_busy_s[babble_id] / max(b1 - b0, 1e-9)
+    assert util >= 0.5, f"babble occupies only {util:.0%} of the bus"
+    base = slot_offsets(fr, sched, t_b - base_s + 0.5, t_b, exclude=(node,))
+    during = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05, exclude=(node,))
+    own = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05)
+    expected = (b1 - b0 - 0.1) / sched.cycle_s * sum(1 for w in sched.exclusive if w.owner != node)
+    assert during.frames >= 0.5 * expected, f"only {during.frames} of ~{expected:.0f} exclusive frames during the babble"
+    assert during.outside == [], f"{len(during.outside)} frames outside their windows: {during.outside[:5]}"
+    errs, errs0 = during.all_errors(), base.all_errors()
+    p99, p99_0 = pct(errs, 99), pct(errs0, 99)
+    assert p99 <= BABBLE_P99_SANITY_US, f"slot offset error p99 {p99:.0f} us during the babble"
+    babbler = [e for e in own.offset_err_us.get(node, [])]
+    report("babbling idiot", node=node, rate_hz=rate, can_id=hex(babble_id), babble_frames=n_babble,
+           babble_bus_share=f"{util:.0%}", frames_checked=during.frames, outside=len(during.outside),
+           offset_err_p50_us=round(pct(errs, 50), 1), offset_err_p99_us=round(p99, 1),
+           offset_err_max_us=round(max(errs), 1), baseline_p99_us=round(p99_0, 1),
+           per_owner_p99_us={o: round(pct(v, 99), 1) for o, v in during.offset_err_us.items()},
+           babbler_own_frames=len(babbler), runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99")
+                                                                  for n in m},
+           babbler_counts=(m[node].get("counts") or {}).get("babble_frames"), rig_up_s=round(rig.up_s, 1))
