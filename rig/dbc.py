@@ -61,6 +61,23 @@ def crc8_j1850(data: bytes | bytearray | Iterable[int], crc: int = 0xFF) -> int:
     return crc ^ 0xFF
 
 
+def _e2e_seed(frame_id: int) -> int:
+    """CRC register after the data id (2 bytes, little endian): where the payload's CRC starts."""
+    return _CRC_TABLE[_CRC_TABLE[0xFF ^ (frame_id & 0xFF)] ^ ((frame_id >> 8) & 0xFF)]
+
+
+def _e2e_crc_seeded(seed: int, payload: bytes | bytearray, crc_byte: int) -> int:
+    """:func:`e2e_crc` from a precomputed :func:`_e2e_seed` (the same value, fewer steps)."""
+    t = _CRC_TABLE
+    crc = seed
+    if crc_byte:
+        for b in payload[:crc_byte]:
+            crc = t[crc ^ b]
+    for b in payload[crc_byte + 1:]:
+        crc = t[crc ^ b]
+    return crc ^ 0xFF
+
+
 def e2e_crc(frame_id: int, payload: bytes | bytearray, crc_byte: int) -> int:
     """The E2E CRC of a payload: data id (2 bytes, little endian) then the payload without its CRC byte."""
     body = bytes((frame_id & 0xFF, (frame_id >> 8) & 0xFF)) + bytes(payload[:crc_byte]) + bytes(payload[crc_byte + 1:])
@@ -244,21 +261,29 @@ class Encoder:
         self._all_defaults = {s.name: 0 for s in self.msg.signals if s.multiplexer_ids is None}
         self._layout = _compile(self.msg)
         self._length = self.msg.length
+        self._muxed = self.msg.is_multiplexed()
+        self._lims = {s.name: (s.minimum, s.maximum, s.name in self._ints) for s in self.msg.signals}
+        self._seed = _e2e_seed(self.msg.frame_id)
 
     def _prepare(self, signals: Mapping[str, float]) -> dict:
-        data = dict(self._all_defaults) if not self.msg.is_multiplexed() else {}
+        data = dict(self._all_defaults) if not self._muxed else {}
+        lims = self._lims
         for k, v in signals.items():
-            lo, hi = self._limits.get(k, (None, None))
             if isinstance(v, float) and not math.isfinite(v):
                 v = 0.0
                 self.clamped += 1
+            lim = lims.get(k)
+            if lim is None:  # not a signal of this message: passed on as given
+                data[k] = v
+                continue
+            lo, hi, is_int = lim
             if lo is not None and v < lo:
                 v = lo
                 self.clamped += 1
             elif hi is not None and v > hi:
                 v = hi
                 self.clamped += 1
-            if k in self._ints:
+            if is_int:
                 v = int(round(v))
             data[k] = v
         return data
@@ -302,7 +327,7 @@ class Encoder:
             tag = secoc.mac(self.msg.frame_id, bytes(payload), freshness)
             payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
         if self.has_crc:
-            payload[self.crc_byte] = e2e_crc(self.msg.frame_id, payload, self.crc_byte)
+            payload[self.crc_byte] = _e2e_crc_seeded(self._seed, payload, self.crc_byte)
         return can.Message(
             arbitration_id=self.msg.frame_id,
             is_extended_id=self.msg.is_extended_frame,
@@ -330,9 +355,9 @@ class Codec:
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
         self._encoders: dict[str, Encoder] = {}
-        # per message: fast layout (None: cantools decodes), CRC byte, MAC byte and length
+        # per message: fast layout (None: cantools decodes); CRC byte, MAC byte, MAC length, CRC seed
         self._layouts: dict[str, tuple | None] = {m.name: _compile(m) for m in self.db.messages}
-        self._checks: dict[str, tuple[int, int, int]] = {}
+        self._checks: dict[str, tuple[int, int, int, int]] = {}
         for m in self.db.messages:
             names = {sig.name for sig in m.signals}
             crc_b = m.get_signal_by_name("CRC").start // 8 if "CRC" in names else -1
@@ -340,7 +365,7 @@ class Codec:
             if "MAC" in names:
                 mac = m.get_signal_by_name("MAC")
                 mb, ml = mac.start // 8, mac.length // 8
-            self._checks[m.name] = (crc_b, mb, ml)
+            self._checks[m.name] = (crc_b, mb, ml, _e2e_seed(m.frame_id))
 
     def message(self, name: str) -> DbcMessage:
         try:
@@ -403,9 +428,9 @@ class Codec:
             except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
                 return Decoded(m.name, {}, "length", m.frame_id)
         status = "ok"
-        crc_b, mb, ml = self._checks[m.name]
+        crc_b, mb, ml, seed = self._checks[m.name]
         if "CRC" in signals and "COUNTER" in signals:
-            if data[crc_b] != e2e_crc(m.frame_id, data, crc_b):
+            if data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
                 status = "crc"
         if status == "ok" and "MAC" in signals and "FRESHNESS" in signals:
             if secoc is None or now_ms is None:

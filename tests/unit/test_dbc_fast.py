@@ -202,3 +202,24 @@ def test_fallback_for_layouts_the_fast_path_does_not_cover():
         'SIG_VALTYPE_ 2 F : 1;\n', database_format="dbc")
     assert _compile(db.get_message_by_name("BE")) is None
     assert _compile(db.get_message_by_name("FL")) is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(frame_id=st.integers(0, (1 << 29) - 1), payload=st.binary(min_size=1, max_size=64), data=st.data())
+def test_seeded_e2e_crc_equals_e2e_crc(frame_id, payload, data):
+    from rig.dbc import _e2e_crc_seeded, _e2e_seed, e2e_crc
+
+    b = data.draw(st.integers(0, len(payload) - 1))
+    assert _e2e_crc_seeded(_e2e_seed(frame_id), payload, b) == e2e_crc(frame_id, payload, b)
+    assert _e2e_crc_seeded(_e2e_seed(frame_id), bytearray(payload), b) == e2e_crc(frame_id, payload, b)
+
+
+def test_prepare_keeps_unknown_keys_and_counts_non_finite():
+    c = Codec(PATHS["dcs"])
+    fast, ref = Encoder(c, "CORE_DEMAND"), Encoder(_reference_codec(PATHS["dcs"]), "CORE_DEMAND")
+    ref._layout = None
+    vals = {"MODE": 1.6, "WF_DEMAND": math.nan, "A8_DEMAND": 9.0, "A125_DEMAND": -1.0, "NOT_A_SIGNAL": math.inf}
+    assert fast.encode(vals).data == ref.encode(vals).data
+    assert fast.clamped == ref.clamped == 4
+    with pytest.raises(TypeError):  # a string where a number is expected fails as before
+        fast.encode({"MODE": "normal"})
