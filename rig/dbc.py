@@ -208,6 +208,36 @@ def _fast_unpack(node: tuple, x: int, out: dict) -> bool:
     return True
 
 
+def _compile_decoder(node: tuple):
+    """A generated function ``raw payload int -> signal dict`` for a node without multiplexers.
+
+    The same operations as :func:`_fast_unpack`, unrolled: mask, sign extension
+    (``(r ^ sign) - sign`` equals ``r - 2**n`` when the sign bit is set), then ``raw`` /
+    ``raw * scale + offset`` with the conversion's own scale and offset objects.
+    """
+    sigs, muxes = node
+    if muxes:
+        return None
+    env: dict = {}
+    items = []
+    for i, (name, start, mask, _lo, _hi, signbit, _full, kind, scale, offset, conv) in enumerate(sigs):
+        r = f"((x >> {start}) & {mask})" if start else f"(x & {mask})"
+        if signbit:
+            r = f"(({r} ^ {signbit}) - {signbit})"
+        if kind == _IDENT:
+            expr = r
+        elif kind == _LINEAR:
+            env[f"s{i}"], env[f"o{i}"] = scale, offset
+            expr = f"{r} * s{i} + o{i}"
+        else:
+            env[f"c{i}"] = conv.raw_to_scaled
+            expr = f"c{i}({r}, False)"
+        items.append(f"{name!r}: {expr}")
+    src = "def _decode(x):\n    return {" + ", ".join(items) + "}\n"
+    exec(compile(src, "<rig.dbc decoder>", "exec"), env)
+    return env["_decode"]
+
+
 @dataclass
 class Decoded:
     """A decoded frame: message name, physical signal values and check status."""
@@ -264,6 +294,7 @@ class Encoder:
         self._muxed = self.msg.is_multiplexed()
         self._lims = {s.name: (s.minimum, s.maximum, s.name in self._ints) for s in self.msg.signals}
         self._seed = _e2e_seed(self.msg.frame_id)
+        self._frame_id, self._extended, self._fd = self.msg.frame_id, self.msg.is_extended_frame, self.msg.is_fd
 
     def _prepare(self, signals: Mapping[str, float]) -> dict:
         data = dict(self._all_defaults) if not self._muxed else {}
@@ -329,9 +360,9 @@ class Encoder:
         if self.has_crc:
             payload[self.crc_byte] = _e2e_crc_seeded(self._seed, payload, self.crc_byte)
         return can.Message(
-            arbitration_id=self.msg.frame_id,
-            is_extended_id=self.msg.is_extended_frame,
-            is_fd=self.msg.is_fd,
+            arbitration_id=self._frame_id,
+            is_extended_id=self._extended,
+            is_fd=self._fd,
             data=bytes(payload),
             timestamp=timestamp,
         )
@@ -355,17 +386,19 @@ class Codec:
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
         self._encoders: dict[str, Encoder] = {}
-        # per message: fast layout (None: cantools decodes); CRC byte, MAC byte, MAC length, CRC seed
+        # per message: fast layout (None: cantools decodes)
         self._layouts: dict[str, tuple | None] = {m.name: _compile(m) for m in self.db.messages}
-        self._checks: dict[str, tuple[int, int, int, int]] = {}
-        for m in self.db.messages:
+        self._decoders = {n: _compile_decoder(lay) for n, lay in self._layouts.items() if lay is not None}
+        # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed
+        self._rx: dict[tuple[int, bool], tuple] = {}
+        for key, m in self._by_id.items():
             names = {sig.name for sig in m.signals}
             crc_b = m.get_signal_by_name("CRC").start // 8 if "CRC" in names else -1
             mb = ml = 0
             if "MAC" in names:
                 mac = m.get_signal_by_name("MAC")
                 mb, ml = mac.start // 8, mac.length // 8
-            self._checks[m.name] = (crc_b, mb, ml, _e2e_seed(m.frame_id))
+            self._rx[key] = (m, m.name, m.frame_id, m.length, crc_b, mb, ml, _e2e_seed(m.frame_id))
 
     def message(self, name: str) -> DbcMessage:
         try:
@@ -404,31 +437,36 @@ class Codec:
 
         Never raises: an unknown id gives status "unknown", a short frame "length".
         """
-        m = self._by_id.get((frame.arbitration_id, bool(frame.is_extended_id)))
-        if m is None or frame.is_remote_frame or frame.is_error_frame:
+        info = self._rx.get((frame.arbitration_id, bool(frame.is_extended_id)))
+        if info is None or frame.is_remote_frame or frame.is_error_frame:
             return Decoded("", {}, "unknown", frame.arbitration_id)
+        m, name, frame_id, length, crc_b, mb, ml, seed = info
         data = bytes(frame.data)
-        if len(data) != m.length:
-            return Decoded(m.name, {}, "length", m.frame_id)
+        if len(data) != length:
+            return Decoded(name, {}, "length", frame_id)
         signals = None
-        layout = self._layouts[m.name]
+        layout = self._layouts[name]
         if layout is not None:
+            fn = self._decoders.get(name)
             fast: dict = {}
             try:
-                ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
+                if fn is not None:
+                    fast = fn(int.from_bytes(data, "little"))
+                    ok = True
+                else:
+                    ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
             except Exception:  # anything unusual: cantools decides
                 ok = None
             if ok is False:  # an undefined multiplexer value, as cantools' DecodeError
-                return Decoded(m.name, {}, "length", m.frame_id)
+                return Decoded(name, {}, "length", frame_id)
             if ok:
                 signals = fast
         if signals is None:
             try:
                 signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
             except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
-                return Decoded(m.name, {}, "length", m.frame_id)
+                return Decoded(name, {}, "length", frame_id)
         status = "ok"
-        crc_b, mb, ml, seed = self._checks[m.name]
         if "CRC" in signals and "COUNTER" in signals:
             if data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
                 status = "crc"
@@ -439,8 +477,8 @@ class Codec:
                 tag = int.from_bytes(data[mb:mb + ml], "little")
                 body = bytearray(data)
                 body[mb:mb + ml] = bytes(ml)
-                status = secoc.verify(m.frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms)
-        return Decoded(m.name, signals, status, m.frame_id)
+                status = secoc.verify(frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms)
+        return Decoded(name, signals, status, frame_id)
 
 
 # --------------------------------------------------------------------------- receive side

@@ -223,3 +223,17 @@ def test_prepare_keeps_unknown_keys_and_counts_non_finite():
     assert fast.clamped == ref.clamped == 4
     with pytest.raises(TypeError):  # a string where a number is expected fails as before
         fast.encode({"MODE": "normal"})
+
+
+@pytest.mark.parametrize("bus", list(PATHS))
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_generated_decoders_equal_the_layout_interpreter(bus, data):
+    from rig.dbc import _fast_unpack
+
+    c = Codec(PATHS[bus])
+    name = data.draw(st.sampled_from(sorted(c._decoders)))
+    x = data.draw(st.integers(0, (1 << (8 * c.message(name).length)) - 1))
+    want: dict = {}
+    assert _fast_unpack(c._layouts[name], x, want)
+    assert _same(c._decoders[name](x), want)
