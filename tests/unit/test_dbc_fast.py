@@ -232,7 +232,7 @@ def test_generated_decoders_equal_the_layout_interpreter(bus, data):
     from rig.dbc import _fast_unpack
 
     c = Codec(PATHS[bus])
-    name = data.draw(st.sampled_from(sorted(c._decoders)))
+    name = data.draw(st.sampled_from(sorted(n for n, fn in c._decoders.items() if fn is not None)))
     x = data.draw(st.integers(0, (1 << (8 * c.message(name).length)) - 1))
     want: dict = {}
     assert _fast_unpack(c._layouts[name], x, want)
