@@ -208,6 +208,34 @@ def _fast_unpack(node: tuple, x: int, out: dict) -> bool:
     return True
 
 
+def _compile_packer(node: tuple):
+    """A generated function ``prepared values -> raw payload int or None``, node without multiplexers.
+
+    The same steps as :func:`_fast_pack`, unrolled (None: leave the message to cantools).
+    """
+    sigs, muxes = node
+    if muxes:
+        return None
+    env: dict = {"_int": int, "_float": float, "_round": round}
+    lines = ["def _pack(d):", "    v = 0"]
+    for i, (name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv) in enumerate(sigs):
+        lines += [f"    x = d[{name!r}]", "    t = type(x)", "    if t is not _int and t is not _float:",
+                  "        return None"]
+        if kind == _IDENT:
+            lines.append("    r = _round(x)")
+        elif kind == _LINEAR:
+            env[f"s{i}"], env[f"o{i}"] = scale, offset
+            lines.append(f"    r = _round((x - o{i}) / s{i})")
+        else:
+            env[f"c{i}"] = conv.numeric_scaled_to_raw
+            lines.append(f"    r = c{i}(x)")
+        lines += [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
+                  f"    v |= (r & {mask}) << {start}"]
+    lines.append("    return v")
+    exec(compile("\n".join(lines) + "\n", "<rig.dbc packer>", "exec"), env)
+    return env["_pack"]
+
+
 def _compile_decoder(node: tuple):
     """A generated function ``raw payload int -> signal dict`` for a node without multiplexers.
 
@@ -290,6 +318,7 @@ class Encoder:
         self._ints = {s.name for s in self.msg.signals if s.scale == 1 and s.offset == 0 and not s.is_float}
         self._all_defaults = {s.name: 0 for s in self.msg.signals if s.multiplexer_ids is None}
         self._layout = _compile(self.msg)
+        self._packer = _compile_packer(self._layout) if self._layout is not None else None
         self._length = self.msg.length
         self._muxed = self.msg.is_multiplexed()
         self._lims = {s.name: (s.minimum, s.maximum, s.name in self._ints) for s in self.msg.signals}
@@ -323,8 +352,9 @@ class Encoder:
         """The payload of the prepared values ``data``: fast layout, else cantools."""
         layout = self._layout
         if layout is not None:
+            packer = self._packer
             try:
-                v = _fast_pack(layout, data)
+                v = packer(data) if packer is not None else _fast_pack(layout, data)
             except Exception:  # anything unusual: cantools decides (and raises what it raises)
                 v = None
             if v is not None:

@@ -237,3 +237,23 @@ def test_generated_decoders_equal_the_layout_interpreter(bus, data):
     want: dict = {}
     assert _fast_unpack(c._layouts[name], x, want)
     assert _same(c._decoders[name](x), want)
+
+
+@pytest.mark.parametrize("bus", list(PATHS))
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_generated_packers_equal_the_layout_interpreter(bus, data):
+    from rig.dbc import _fast_pack
+
+    c = Codec(PATHS[bus])
+    name = data.draw(st.sampled_from(sorted(m.name for m in c.db.messages if not m.is_multiplexed())))
+    enc = Encoder(c, name)
+    assert enc._packer is not None
+    values = {s.name: _value(data.draw, s) for s in c.message(name).signals}
+    try:
+        want = _fast_pack(enc._layout, values)
+    except (ValueError, OverflowError):  # round() of nan / inf: both fail, cantools decides
+        with pytest.raises((ValueError, OverflowError)):
+            enc._packer(values)
+        return
+    assert enc._packer(values) == want
