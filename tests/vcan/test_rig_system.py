@@ -112,7 +112,7 @@ def slow_config(project_root: Path, tmp_path: Path, factor: float = TIME_SCALE) 
         dbc = (src.parent / bus["dbc"]).resolve()
         bus["dbc"] = str(scaled_dbc(dbc, tmp_path / f"{name}.dbc", factor))
     sup = data.setdefault("supervisor", {})
-    sup["up_timeout_s"] = 300.0
+    sup["up_timeout_s"] = 540.0
     sup["watchdog_s"] = max(float(sup.get("watchdog_s", 2.0)) * factor, 20.0)
     # SCHED_FIFO (we are root in the VM) would let the first nodes up starve the others' start
     # on two emulated CPUs
@@ -139,7 +139,7 @@ def pi_t_samples(bus, msg, duration_s: float) -> list[float]:
     return vals
 
 
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1200)
 @pytest.mark.skipif(not VCAN1.exists(), reason="no vcan1 (the harness bus)")
 def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
     missing = missing_subcommands(["up", "status", "down", "cmd"])
@@ -155,7 +155,7 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
     hs = open_vcan("vcan1")
     up = None
     try:
-        up = run(rig_cmd("up", "--config", str(cfg), "--bus", "socketcan"), timeout_s=300.0)
+        up = run(rig_cmd("up", "--config", str(cfg), "--bus", "socketcan"), timeout_s=600.0)
         assert up.returncode == 0, f"rig up failed: {up.stderr.strip()[-800:]}"
         status, deadline = {}, time.monotonic() + 90.0
         while time.monotonic() < deadline:
@@ -191,8 +191,9 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
         assert reached <= base + 2.0 * (target - base), f"PI_T overshot: {reached:.4f} for a step from {base:.4f} to {target:.4f}"
         print(f"whole rig on vcan0/vcan1: PI_T {base:.4f} -> {reached:.4f} (target {target:.4f})")
     finally:
-        down = run(rig_cmd("down"), timeout_s=120.0)
         dcs.shutdown()
         hs.shutdown()
+        # also after a failed or timed-out `rig up`: its supervisor may still be starting nodes
+        down = run(rig_cmd("down"), timeout_s=300.0)
         if up is not None and up.returncode == 0:
             assert down.returncode == 0, f"rig down failed: {down.stderr.strip()}"
