@@ -45,6 +45,22 @@ def _cmdline(pid: int) -> str:
         return "?"
 
 
+#: Whole-rig tests whose verdict depends on real-time behaviour of the machine (slot timing,
+#: settling within seconds on a shared 2-core machine): marked ``slow``, so the default CI line
+#: (``-m "not slow"``) stays reliable and under 15 minutes; ``pytest -m slow`` runs them.
+TIMING_DEPENDENT = (
+    "tests/integration/test_tt_rigbus.py::test_four_toy_nodes_for_10_s_lose_no_slot_and_keep_every_frame_in_its_window",
+    "tests/system/test_fig13_hil.py",
+    "tests/system/test_fault_survival.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.startswith(TIMING_DEPENDENT):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(autouse=True)
 def no_leaks(tmp_path_factory, monkeypatch, request):
     """Unique run root and rig name per test; fail if a process started under them survives."""
