@@ -174,6 +174,8 @@ class RigBus(can.BusABC):
         self._connected = threading.Event()
         self._closing = False
         self._sock: socket.socket | None = None
+        #: sockets of lost connections, closed at the reconnection (or at shutdown)
+        self._dead: list[socket.socket] = []
         self._gen = 0
         self._rxbuf = bytearray()
         self._rxoff = 0
@@ -277,6 +279,11 @@ class RigBus(can.BusABC):
                     sock.shutdown(socket.SHUT_RDWR)  # wakes the monitor and any blocked recv
                 except OSError:
                     pass
+                # A dead socket is readable (end of file) for ever: whoever waits on the bus's
+                # socket (the node runtime selects on it) would spin. Until the reconnection
+                # there is no socket; the old one is closed when the new one is in place.
+                self._dead.append(sock)
+                self._sock = None
         if not self._closing:
             log.warning("%s: lost the broker (%s); reconnecting", self.channel_info, why)
 
@@ -290,6 +297,8 @@ class RigBus(can.BusABC):
         while not self._closing:
             if self._connected.is_set():
                 sock, gen = self._sock, self._gen
+                if sock is None:  # lost just now
+                    continue
                 try:
                     poller = select.poll()
                     poller.register(sock, mask)
@@ -323,12 +332,13 @@ class RigBus(can.BusABC):
                 if self._closing:
                     sock.close()
                     return
-                old = self._sock
-                if old is not None:
-                    try:
-                        old.close()
-                    except OSError:
-                        pass
+                for old in [*self._dead, self._sock]:
+                    if old is not None:
+                        try:
+                            old.close()
+                        except OSError:
+                            pass
+                self._dead.clear()
                 t_back = time.time()
                 self.gaps.append((self._lost_at, t_back))
                 self.reconnects += 1
@@ -617,11 +627,13 @@ class RigBus(can.BusABC):
             except OSError:
                 pass
         with self._tx_lock, self._rx_lock:
-            if sock is not None:
-                try:
-                    sock.close()
-                except OSError:
-                    pass
+            for old in [*self._dead, sock]:
+                if old is not None:
+                    try:
+                        old.close()
+                    except OSError:
+                        pass
+            self._dead.clear()
             self._sock = None
         t = getattr(self, "_monitor_thread", None)
         if t is not None and t is not threading.current_thread():

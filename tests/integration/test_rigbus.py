@@ -277,6 +277,43 @@ def test_pending_frames_arbitrate_by_identifier():
     assert low_order == list(range(200)), "one node's frames must leave in FIFO order"
 
 
+def test_while_the_broker_is_down_the_bus_offers_no_dead_socket():
+    # A node's runtime waits on the bus's socket with select(); a socket whose broker died is
+    # readable (end of file) for ever, so offering it would make the runtime spin at its
+    # real-time priority for as long as the broker is away (measured: 90 % of a core, which
+    # starved the other nodes and their reconnections). Hold the bus lock so that no client
+    # can start a new broker: the bus stays down until the test lets go.
+    import fcntl
+    import select
+
+    with rb() as b:
+        p = control.bus_paths(rig(), "dcs")
+        pid1 = int(p.pid.read_text())
+        lk = open(p.lock, "a+")
+        try:
+            fcntl.flock(lk, fcntl.LOCK_EX)
+            os.kill(pid1, signal.SIGKILL)
+            deadline = time.monotonic() + 5
+            while b.connected and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert not b.connected
+            time.sleep(0.2)
+            assert b._sock is None, "a lost connection's socket is still the bus's socket"
+            assert b.recv(0.05) is None  # and receiving waits instead of failing or spinning
+            t0 = time.monotonic()
+            r, _, _ = select.select([s for s in (b._sock,) if s is not None] or [], [], [], 0.1)
+            assert r == [] and time.monotonic() - t0 >= 0.09
+        finally:
+            fcntl.flock(lk, fcntl.LOCK_UN)
+            lk.close()
+        deadline = time.monotonic() + 10
+        while not b.connected and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert b.connected and b._sock is not None and b.reconnects == 1
+        b.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01"))
+    wait_broker_gone()
+
+
 def test_broker_restart_clients_reconnect_and_send_while_down_raises():
     flt = [{"can_id": 0x321, "can_mask": 0x7FF, "extended": False}]
     with rb(can_filters=flt) as r, rb(receive_own_messages=True) as s:
