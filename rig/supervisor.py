@@ -596,6 +596,16 @@ class Supervisor:
         p.state = "running"
         p.ever_ran = True
         p.reason = f"serving through broker pid {other}, which a client had started"
+        # A client's broker runs with its starter's scheduling (a node's thread, a recorder at
+        # normal priority): give it the brokers' own, above the nodes, or the nodes' real-time
+        # load starves the bus they all wait on. The broker is one thread: its pid is enough.
+        prio = p.spec.rt_priority
+        if prio:
+            try:
+                os.sched_setscheduler(other, os.SCHED_FIFO, os.sched_param(prio))
+                p.reason += f"; set to SCHED_FIFO {prio}"
+            except (OSError, AttributeError) as exc:
+                p.reason += f"; SCHED_FIFO {prio} refused ({exc})"
         log.info("%s: %s", p.spec.name, p.reason)
         return True
 
