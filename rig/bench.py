@@ -46,7 +46,7 @@ the p50 the median of the windows'; ``exact`` says which applies.
 
 from __future__ import annotations
 
-import argparse
+import bisect
 import contextlib
 import io
 import json
@@ -63,7 +63,7 @@ import tempfile
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -591,11 +591,15 @@ def monitor(config: str, rig: str, out: str) -> int:
             if time.monotonic() >= next_line:
                 next_line += 1.0
                 n = {k: len(v) for k, v in data.items()}
-                k0 = max(0, n["gas_t"] - 500)
-                kp = max(0, n["press_t"] - 3000)
+                # the last 5 s by time on every list (DAQ frames whose samples may lie before
+                # the cut are left out), so that no pairing reaches outside the slices
+                cut = time.time() - 5.0
+                kp = bisect.bisect_left(data["press_t"], cut, 0, n["press_t"])
+                k0 = bisect.bisect_left(data["gas_t"], cut + MAX_SAMPLE_AGE_S, 0, n["gas_t"])
+                kd = bisect.bisect_left(data["demand_t"], cut, 0, n["demand_t"])
                 lat = latencies(data["press_t"][kp:n["press_t"]], data["press_k"][kp:n["press_t"]],
                                 data["gas_t"][k0:n["gas_t"]], data["gas_seq"][k0:n["gas_t"]],
-                                data["demand_t"][-600:])
+                                data["demand_t"][kd:n["demand_t"]])
                 print(json.dumps({"t": time.time(), **{k: n[k] for k in n}, "bad": bad["frames"],
                                   "latency_ms": pct(lat["latency_s"], 1e3)}), flush=True)
         stop.set()
@@ -896,6 +900,9 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
         st1 = sess.status()
         prog.done(f"{t1 - t0:.1f} s")
         prog.start(f"{label}: stopping")
+        # down first: the nodes write their raw samples at exit, and their rings hold only the
+        # last 16384 of each kind, so every second after t1 pushes samples of the window out
+        sess.down()
         rec = mon.stop()
         mon = None
         try:
@@ -903,7 +910,6 @@ def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, pr
         except subprocess.TimeoutExpired:
             bare.kill()
             bare.wait(5)
-        sess.down()
         prog.done("down")
 
         # ------------------------------------------------------------ figures

@@ -14,7 +14,6 @@ import math
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import cantools
 import numpy as np
@@ -173,6 +172,8 @@ def test_node_figures_are_the_window_of_their_samples(measured):
         fig = res["nodes"][n]["slot_offset_us"]
         assert fig["exact"] and fig["n"] == int(sel.sum()) > 0
         assert fig["max"] == pytest.approx(v[sel].max(), abs=0.051)
+    # the plant's step times too: raw samples of the window (the rig went down right after it)
+    assert res["plant_tet_us"]["n"] > 0
     all_n = sum(res["nodes"][n]["slot_offset_us"]["n"] for n in res["scheduled_nodes"])
     assert res["slot_offset_us"]["n"] == all_n
     assert res["ratio_p99"] == pytest.approx(res["slot_offset_us"]["p99"] / res["baseline_wake_us"]["p99"], abs=0.006)
