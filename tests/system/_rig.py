@@ -84,10 +84,6 @@ class Capture:
         self._thread.start()
 
     def _run(self) -> None:
-        try:  # this thread only: the test's main thread keeps its normal scheduling
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(CAPTURE_RT_PRIORITY))
-        except (OSError, AttributeError):
-            pass
         add = self.frames.append
         recv = self.bus.recv
         while not self._stop.is_set():
@@ -178,6 +174,7 @@ class Rig:
         self.sched: Schedule | None = None
         self.captures: list[Capture] = []
         self.up_s: float | None = None
+        self._sched: tuple | None = None
 
     # ------------------------------------------------------------------ up / down
     def __enter__(self) -> "Rig":
@@ -201,7 +198,15 @@ class Rig:
             with open(self.directory / f"capture{i}-{c.bus_name}.pickle", "wb") as f:
                 pickle.dump({"bus": c.bus_name, "frames": c.frames, "gaps": c.gaps}, f)
         self.captures = []
-        self.down()
+        try:
+            self.down()
+        finally:
+            if self._sched is not None:
+                try:
+                    os.sched_setscheduler(0, self._sched[0], self._sched[1])
+                except OSError:
+                    pass
+                self._sched = None
 
     def down(self) -> subprocess.CompletedProcess:
         """``rig down``; if the CLI fails, SIGTERM to the supervisor, so nothing is left running."""
@@ -237,6 +242,17 @@ class Rig:
             return None
 
     def capture(self, bus: str = "dcs") -> Capture:
+        """Record ``bus`` from this process. The process (every thread it starts from now on: the
+        reader, the bus's reconnect monitor, and the commands it runs) goes to SCHED_FIFO
+        CAPTURE_RT_PRIORITY until the rig is down, as the scenario runner's recorder does: a
+        receiver that falls behind holds the embedded bus back (no loss, by backpressure), and
+        a normal-priority thread holding the interpreter lock would stall the reader."""
+        if self._sched is None and self.cfg.supervisor.realtime:
+            try:
+                self._sched = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(CAPTURE_RT_PRIORITY))
+            except (OSError, AttributeError):
+                self._sched = None
         c = Capture(self.cfg, bus, self.name)
         self.captures.append(c)
         return c
@@ -294,32 +310,48 @@ class SlotCheck:
     """Window check of the exclusive frames of the cycles opened by REFs in [t0, t1]."""
 
     frames: int = 0
+    cycles: int = 0  #: cycles checked (opened by an on-time REF)
+    disturbed: int = 0  #: cycles left out: their REF itself came late (the machine stalled)
     outside: list[tuple[str, float, float]] = field(default_factory=list)  #: (message, offset_us, length_us)
-    offset_err_us: dict[str, list[float]] = field(default_factory=dict)  #: by owner
+    #: by owner: start of the first frame of its window in each cycle minus the window's offset
+    offset_err_us: dict[str, list[float]] = field(default_factory=dict)
 
     def all_errors(self, exclude: Sequence[str] = ()) -> list[float]:
         return [e for o, v in self.offset_err_us.items() if o not in exclude for e in v]
 
 
-def slot_offsets(fr: Frames, sched: Schedule, t0: float, t1: float, exclude: Sequence[str] = ()) -> SlotCheck:
+def slot_offsets(fr: Frames, sched: Schedule, t0: float, t1: float, exclude: Sequence[str] = (),
+                 on_time_s: float = 500e-6) -> SlotCheck:
     """Each exclusive frame's start against the REF that opened its cycle.
 
     A frame belongs to the cycle of the last REF that started before it (a REF's start is its
     broker timestamp minus its length). Its offset is ``frame start - REF start``; it must lie
-    in its window (:meth:`rig.schedule.Window.contains`), and its offset error is ``offset -
-    window offset`` (how late after its Tx trigger it started on the bus).
+    in its window (:meth:`rig.schedule.Window.contains`). The offset error of a window in a
+    cycle is its first frame's offset minus the window's offset: how long after its Tx trigger
+    the slot started on the bus.
+
+    Only cycles whose REF came on time are checked: REF within ``on_time_s`` of one basic cycle
+    after the previous REF, from the same master, GAP 0. REF has the lowest identifier, so a
+    frame of another node delays it by one frame at most; a REF much later than that means the
+    time master itself (or the bus's broker) did not run, and nobody's slot timing says anything
+    about the bus in that cycle.
     """
     import bisect
 
     refs = fr.of("REF", t0, t1)
     starts = [r.start for r in refs]
-    out = SlotCheck()
-    for name, w in sched.window_of.items():
-        if w.kind != "exclusive" or w.owner in exclude:
+    ok = [k > 0 and abs(refs[k].start - refs[k - 1].start - sched.cycle_s) <= on_time_s and not refs[k].signals["GAP"]
+          and refs[k].signals["MASTER_ID"] == refs[k - 1].signals["MASTER_ID"] for k in range(len(refs))]
+    out = SlotCheck(cycles=sum(ok), disturbed=len(refs) - sum(ok))
+    for w in sched.exclusive:
+        if w.owner in exclude:
             continue
-        for d in fr.of(name, t0, t1 + sched.cycle_s):
+        first: dict[int, float] = {}
+        frames = sorted((d for s in w.slots for d in fr.of(s.name, t0, t1 + sched.cycle_s)), key=lambda d: d.t)
+        for d in frames:
+            name = d.name
             k = bisect.bisect_right(starts, d.start) - 1
-            if k < 0:
+            if k < 0 or not ok[k]:
                 continue
             off = d.start - starts[k]
             if off > sched.cycle_s:  # no REF for a whole cycle: not in a cycle of this window
@@ -327,7 +359,8 @@ def slot_offsets(fr: Frames, sched: Schedule, t0: float, t1: float, exclude: Seq
             out.frames += 1
             if not w.contains(off, d.t - d.start, tol_s=2e-6):
                 out.outside.append((name, round(off * 1e6, 1), round((d.t - d.start) * 1e6, 1)))
-            out.offset_err_us.setdefault(w.owner, []).append((off - w.offset_s) * 1e6)
+            first[k] = min(first.get(k, math.inf), off)
+        out.offset_err_us.setdefault(w.owner, []).extend((v - w.offset_s) * 1e6 for v in first.values())
     return out
 
 

@@ -8,24 +8,31 @@ injects one fault the way an operator does (the supervisor's control socket, ``r
 inject``, a SIGKILL to a broker), and measures from the recorded frames:
 
 - **SIGKILL the core** (the time master) while it holds pi_t 1.85 % above design: the backup
-  master (daq1) sends REF within 2 basic cycles of the core's last REF; the actuators hold
-  (HEALTH ok or demand_lost_hold, positions within HOLD_BOUND_PCT of where they were); the
-  supervisor restarts the core (new pid) and its first CORE_DEMAND comes within 2 s of the kill;
-  it resumes bumplessly (no demand step above ``[core].max_restart_step_pct`` from its
-  predecessor's last demand through its watch window, no bump counted by the core itself); pi_t
-  stays within ±1 % of its setpoint throughout.
+  master (daq1) sends REF, with GAP set, within 2 basic cycles of the core's last REF; the
+  actuators hold (demand_lost_hold, never the safe position; the demand their servos follow
+  does not change, and the pistons settle on it within HOLD_BOUND_PCT); the supervisor restarts
+  the core (new pid), whose first CORE_DEMAND comes within 2 s of the kill and which takes the
+  time master role back; it resumes bumplessly (a warm start from the held actuators, no demand
+  step above ``[core].max_restart_step_pct`` from its predecessor's last demand through its
+  watch window, no bump counted by the core itself); pi_t stays within ±1 % of its setpoint
+  from a second before the kill to the end.
 - **SIGKILL an actuator node / a DAQ node**: the core goes to degraded_hold and holds its demand
   unchanged, then comes back to normal bumplessly after the supervisor's restart.
-- **SIGSTOP a node for 500 ms** (``rig fault inject stop act_wf --for 0.5``): its slots are lost
-  (no frame of it on the bus, its bit cleared in REF.MEMBERSHIP), the supervisor does not take
-  it for dead (same pid, no restart), and its bit is back within 1 s of the SIGCONT.
-- **SIGKILL the dcs broker**: every client reconnects, REF frames and the full membership are
-  back within 1 s of the broker's return, no node process restarts, and a ``rig record`` running
-  through it marks the gap in its .log.
-- **A babbling idiot** (act_a125 flooding the bus at the catalogue's full rate with the lowest
-  identifier above the scheduled ones, so it outranks every event message of the arbitrating
-  window): the other nodes' exclusive frames still start and end inside their windows, and
-  their slot offset error p99 stays within a sanity bound (the benchmark's goal is 300 us).
+- **SIGSTOP a node for 500 ms**, then SIGCONT, through the supervisor's control (which knows a
+  suspended node from a dead one): its slots are lost (no frame of it on the bus, its bit
+  cleared in every REF.MEMBERSHIP, its runtime's lost_slots counter up), it is not restarted
+  (same pid), and its bit is back within 1 s of the SIGCONT.
+- **SIGKILL the dcs broker**: every client reconnects (each node's bus_reconnects), REF frames
+  and the full membership are back within 1 s of the broker's return, no node process restarts,
+  the new broker runs at the brokers' real-time priority, and a ``rig record`` running through
+  it marks the gap in its .log.
+- **A babbling idiot** (``rig fault inject babble act_a125`` at the catalogue's full rate with
+  the lowest identifier above the scheduled ones, so it outranks every event message of the
+  arbitrating window): the other nodes' exclusive frames still start and end inside their
+  windows (:func:`_rig.slot_offsets`, against the REF that opened their cycle), and their slot
+  offset error on the bus stays within the benchmark's goal (300 us) plus the one babble frame
+  a scheduled frame may have to wait for. Its precondition: without the babbler every frame is
+  inside its window (else the machine, not the rig, is what fails).
 
 The machine these run on may be loaded by other work: the bounds the issue states (2 cycles,
 2 s, 1 s, ±1 %) are asserted as stated; the rest are generous sanity bounds, and the measured
@@ -34,8 +41,6 @@ figures are printed (``pytest -s``) for the report.
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import signal
 import subprocess
@@ -43,6 +48,8 @@ import sys
 import time
 
 import pytest
+
+from rig.schedule import worst_frame_s
 
 from _rig import (
     Rig,
@@ -55,7 +62,7 @@ from _rig import (
     slot_offsets,
 )
 
-pytestmark = [pytest.mark.system, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.system, pytest.mark.slow, pytest.mark.timeout(600)]
 
 #: An actuator that holds stays this close to its last demand once its servo has settled on
 #: it (HOLD_SETTLE_S after the last demand), % of its design value.
@@ -72,7 +79,6 @@ STOP_RECOVER_S = 1.0
 #: Sanity bounds where the machine's load decides (generous; the figures are reported).
 DEGRADE_WITHIN_S = 0.5
 NODE_BACK_WITHIN_S = 15.0
-BABBLE_P99_SANITY_US = 600.0
 
 
 def report(what: str, **figures) -> None:
@@ -91,7 +97,6 @@ def _core_status(rig: Rig) -> dict:
 
 
 # --------------------------------------------------------------------------- the core
-@pytest.mark.slow
 def test_core_sigkill_backup_master_hold_restart_bumpless(tmp_path):
     with Rig(tmp_path) as rig:
         cfg = rig.cfg
@@ -189,99 +194,107 @@ def test_core_sigkill_backup_master_hold_restart_bumpless(tmp_path):
 
 
 # --------------------------------------------------------------------------- actuator / DAQ
-@pytest.mark.slow
 @pytest.mark.parametrize("node", ["act_a8", "daq2"])
 def test_node_sigkill_core_degrades_holds_and_recovers(tmp_path, node):
     with Rig(tmp_path) as rig:
         cfg = rig.cfg
         design = design_values(cfg)
+        own = rig.sched.windows_of_node(node)[0].slots[0]  # the node's message on the dcs bus
         cap = rig.capture("dcs")
         time.sleep(2.0)
         before = rig.processes()[node]
-        rec0 = _core_status(rig).get("recoveries", 0)
         t_kill = time.time()
         rig.control.signal(node, "KILL")
         rig.wait_for(lambda: (p := rig.processes()[node])["restarts"] == before["restarts"] + 1
                      and p["state"] == "running", 30, f"{node} restarted")
-        rig.wait_for(lambda: _core_status(rig).get("recoveries", 0) > rec0 and _core_status(rig).get("mode") == "normal",
-                     30, "core back in normal mode")
-        time.sleep(1.0)
+        t_run = time.time()
+        rig.wait_for(lambda: bus_seen(cap, own.frame_id, t_run), 30, f"{own.name} on the bus again")
+        rig.wait_for(lambda: _core_normal_after(rig, cap, t_run), 30, "core back in normal mode")
+        time.sleep(cfg.core.restart_watch_s + 0.5)
         after = rig.processes()[node]
         st = _core_status(rig)
     fr = rig.frames(cap)
     assert after["pid"] != before["pid"] and after["last_exit"]["signal"] == "SIGKILL", after
-    normal, hold = mode_code(cfg, "CORE_STATUS", "normal"), mode_code(cfg, "CORE_STATUS", "degraded_hold")
-    cs = fr.of("CORE_STATUS", t_kill)
+    # the node's outage on the bus: its last frame before the kill and its first after the restart
+    msgs = fr.of(own.name, t_kill - 1.0)
+    t_last, t_back = next((a.t, b.t) for a, b in zip(msgs, msgs[1:]) if b.t > t_kill and b.t - a.t > 0.3)
+    hold, normal = mode_code(cfg, "CORE_STATUS", "degraded_hold"), mode_code(cfg, "CORE_STATUS", "normal")
+    cs = fr.of("CORE_STATUS", t_last)
     t_deg = next(x.t for x in cs if x.signals["MODE"] == hold)
-    t_norm = next(x.t for x in cs if x.t > t_deg and x.signals["MODE"] == normal)
-    degrade_s, recover_s = t_deg - t_kill, t_norm - t_kill
-    assert degrade_s <= DEGRADE_WITHIN_S, f"degraded_hold {degrade_s:.3f} s after the kill"
-    assert recover_s <= NODE_BACK_WITHIN_S, f"normal again {recover_s:.2f} s after the kill"
-    # held: every CORE_DEMAND of the degraded period carries the same demands
-    dem = fr.of("CORE_DEMAND", t_kill)
-    held = [d for d in dem if t_deg <= d.t < t_norm and d.signals["MODE"] == mode_code(cfg, "CORE_DEMAND", "degraded_hold")]
+    degrade_s = t_deg - t_last
+    assert degrade_s <= DEGRADE_WITHIN_S, f"degraded_hold {degrade_s:.3f} s after the node fell silent"
+    # degraded_hold all the time the node was away, the demand held unchanged
+    away = [x for x in cs if t_deg <= x.t <= t_back]
+    assert away and all(x.signals["MODE"] == hold for x in away), sorted({x.signals["MODE"] for x in away})
+    dem = fr.of("CORE_DEMAND", t_last)
+    held = [d for d in dem if t_deg <= d.t <= t_back]
     assert len(held) >= 5
     values = {tuple(d.signals[f"{a.upper()}_DEMAND"] for a in ("wf", "a8", "a125")) for d in held}
     assert len(values) == 1, f"the demand moved while held: {sorted(values)[:4]}"
-    # and the return is bumpless from the held demand
+    # normal again after the restart, bumplessly from the held demand
+    t_norm = next((x.t for x in cs if x.t > t_back and x.signals["MODE"] == normal), None)
+    assert t_norm is not None, "the core never left degraded_hold"
+    recover_s = t_norm - t_kill
+    assert recover_s <= NODE_BACK_WITHIN_S, f"normal again {recover_s:.2f} s after the kill"
     span = [held[-1]] + [d for d in dem if t_norm <= d.t <= t_norm + cfg.core.restart_watch_s]
     steps = demand_steps_pct(span, design)
     assert max(steps) <= cfg.core.max_restart_step_pct, f"demand step {max(steps):.3f} % at the return"
     assert st.get("bumps") == 0, st.get("bumps")
     # pi_t while the core held (reported: with a dead actuator the engine is open loop)
-    target = design["pi_t"]
     pis = [x.signals["PI_T"] for x in fr.of("DAQ_GASPATH", t_kill) if x.signals["PI_T_VALID"]]
-    report(f"{node} SIGKILL", degraded_after_s=round(degrade_s, 3), normal_after_s=round(recover_s, 3),
+    report(f"{node} SIGKILL", degraded_after_silent_s=round(degrade_s, 3), node_back_s=round(t_back - t_kill, 3),
+           normal_after_kill_s=round(recover_s, 3), normal_after_node_back_s=round(t_norm - t_back, 3),
            held_frames=len(held), max_return_step_pct=round(max(steps), 4),
-           pi_t_max_dev_pct=round(max(abs(p / target - 1) * 100 for p in pis), 3) if pis else None,
+           pi_t_max_dev_pct=round(max(abs(p / design["pi_t"] - 1) * 100 for p in pis), 3) if pis else None,
            rig_up_s=round(rig.up_s, 1))
 
 
 # --------------------------------------------------------------------------- SIGSTOP
 def test_sigstop_500ms_slots_lost_membership_shows_it_and_recovers(tmp_path):
-    node = "act_wf"
+    node, stop_s = "act_wf", 0.5
     with Rig(tmp_path) as rig:
-        cfg = rig.cfg
+        cycle = rig.sched.cycle_s
         bit = 1 << rig.node_id(node)
+        own = rig.sched.windows_of_node(node)[0].slots[0]
         cap = rig.capture("dcs")
         time.sleep(2.0)
         before = rig.processes()[node]
         m0 = rig.metrics(node) or {}
-        t0 = time.time()
-        r = rig_cli("fault", "inject", "stop", node, "--for", "0.5", "--name", rig.name)
-        t1 = time.time()
-        assert r.returncode == 0, r.stdout + r.stderr
+        # through the supervisor's control, which knows a stopped node from a dead one
+        ctl = rig.control
+        ctl.signal(node, "STOP")
+        t_stopped = time.time()  # the SIGSTOP has been sent
+        time.sleep(stop_s)
+        t_cont = time.time()  # SIGCONT goes out after this
+        ctl.signal(node, "CONT")
         time.sleep(2.5)
         after = rig.processes()[node]
         m1 = rig.metrics(node) or {}
     fr = rig.frames(cap)
     # not a crash: same process, no restart
     assert after["pid"] == before["pid"] and after["restarts"] == before["restarts"], (before, after)
-    refs = fr.of("REF", t0 - 0.5)
-    cleared = [x for x in refs if t0 <= x.t <= t1 + 1.0 and not x.signals["MEMBERSHIP"] & bit]
-    assert cleared, "the stopped node's membership bit was never cleared"
-    c0, c1 = cleared[0].t, cleared[-1].t
-    # one stretch of about the stop's length (plus a cycle each side), then set again
-    assert 0.3 <= c1 - c0 <= 1.5, f"membership bit cleared for {c1 - c0:.3f} s"
-    inside = [x for x in refs if c0 <= x.t <= c1]
-    assert sum(1 for x in inside if not x.signals["MEMBERSHIP"] & bit) >= 0.9 * len(inside)
-    w = rig.sched.windows_of_node(node)[0]
-    own = [x for x in fr.of(f"ACT_{node.split('_')[1].upper()}_STATUS", c0 + rig.sched.cycle_s, c1 - rig.sched.cycle_s)]
-    assert own == [], f"{len(own)} frames of the stopped node in its slots"
-    # the end of the stop: the injector's announcement of the clearance (a TEST_CMD CLEAR)
-    clears = [x for x in fr.of("TEST_CMD", t0) if x.signals.get("OP") == 3]
-    t_cont = clears[0].t if clears else t1
-    back = next((x for x in refs if x.t > c1 and x.signals["MEMBERSHIP"] & bit), None)
-    assert back is not None, "membership bit not set again"
+    assert after["state"] == "running" and not after["suspended"], after
+    # its slots are lost: not one frame of it while it was stopped, and the master's REF says so
+    # (the bit is for the previous cycle: from the second cycle of the stop on)
+    stopped = [x for x in fr.of("REF", t_stopped + 2 * cycle, t_cont)]
+    assert len(stopped) >= 0.5 * (t_cont - t_stopped) / cycle, f"only {len(stopped)} REFs during the stop"
+    assert all(not x.signals["MEMBERSHIP"] & bit for x in stopped), "membership bit set while the node was stopped"
+    sent = fr.of(own.name, t_stopped + cycle, t_cont)
+    assert sent == [], f"{len(sent)} {own.name} frames while the node was stopped"
+    # and it recovers: its bit is set again within a second of the SIGCONT, and stays
+    later = fr.of("REF", t_cont)
+    back = next((x for x in later if x.signals["MEMBERSHIP"] & bit), None)
+    assert back is not None, "membership bit never set again"
     recover_s = back.t - t_cont
     assert recover_s <= STOP_RECOVER_S, f"membership back {recover_s:.3f} s after SIGCONT"
-    # every later REF has it (nearly: a lost slot on a loaded machine)
-    later = [x for x in refs if x.t > back.t]
-    assert sum(1 for x in later if x.signals["MEMBERSHIP"] & bit) >= 0.9 * len(later)
+    rest = [x for x in later if x.t > back.t]
+    assert sum(1 for x in rest if x.signals["MEMBERSHIP"] & bit) >= 0.9 * len(rest)
     lost = (m1.get("lost_slots") or 0) - (m0.get("lost_slots") or 0)
-    report(f"{node} SIGSTOP 0.5 s", cleared_s=round(c1 - c0, 3), cleared_refs=len(cleared),
-           back_after_cont_s=round(recover_s, 3), lost_slots_delta=lost, window=w.name,
-           announced_clear=bool(clears), rig_up_s=round(rig.up_s, 1))
+    # the node's runtime counts the triggers it slept through as lost, not sent late
+    assert lost >= 0.8 * stop_s / cycle, f"lost_slots rose by {lost} over a {stop_s:g} s stop"
+    cleared = sum(1 for x in fr.of("REF", t_stopped, back.t) if not x.signals["MEMBERSHIP"] & bit)
+    report(f"{node} SIGSTOP {stop_s:g} s", refs_cleared=cleared, back_after_cont_s=round(recover_s, 3),
+           lost_slots_delta=lost, rig_up_s=round(rig.up_s, 1))
 
 
 # --------------------------------------------------------------------------- broker
@@ -300,6 +313,9 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
             rig.wait_for(lambda: cap.gaps, 15, "the capture's reconnection")
             time.sleep(3.0)
             after = rig.processes()
+            new = after["bus-dcs"]["pid"]
+            sched = (os.sched_getscheduler(new), os.sched_getparam(new).sched_priority)
+            prio = rig.cfg.supervisor.broker_rt_priority if rig.cfg.supervisor.realtime else 0
             metrics = {n: rig.metrics(n) or {} for n in rig.cfg.nodes if "dcs" in rig.cfg.nodes[n].buses}
         finally:
             rec.send_signal(signal.SIGINT)
@@ -308,7 +324,7 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
             except subprocess.TimeoutExpired:
                 rec.kill()
                 out, err = rec.communicate()
-    assert rec.returncode == 0, err
+    assert rec.returncode in (0, 130) and "Traceback" not in err, err  # stopped by Ctrl-C, cleanly
     fr = rig.frames(cap)
     t_lost, t_back = cap.gaps[0]
     refs = fr.of("REF", t_back)
@@ -324,6 +340,8 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
     for n in rig.cfg.nodes:
         assert (after[n]["pid"], after[n]["restarts"]) == (before[n]["pid"], before[n]["restarts"]), (n, after[n])
     assert after["bus-dcs"]["state"] == "running" and after["bus-dcs"]["pid"] != bpid, after["bus-dcs"]
+    if prio:  # whoever started the new broker, it serves at the brokers' real-time priority
+        assert sched == (os.SCHED_FIFO, prio), (sched, after["bus-dcs"].get("reason"))
     # every client of the bus reconnected
     for n, m in metrics.items():
         assert (m.get("bus_reconnects") or 0) >= 1, (n, m.get("bus_reconnects"))
@@ -362,23 +380,41 @@ def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path):
     assert n_babble > 0, "no babble frame on the bus"
     b0, b1 = fr.first_other[babble_id], fr.last_other[babble_id]
     # the flood: the babbler's frames alone keep the bus busy most of the time
-    util = fr.other_busy_s[babble_id] / max(b1 - b0, 1e-9)
-    assert util >= 0.5, f"babble occupies only {util:.0%} of the bus"
+    share = fr.other_busy_s[babble_id] / max(b1 - b0, 1e-9)
+    assert share >= 0.5, f"babble occupies only {share:.0%} of the bus"
     base = slot_offsets(fr, sched, t_b - base_s + 0.5, t_b, exclude=(node,))
     during = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05, exclude=(node,))
     own = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05)
-    expected = (b1 - b0 - 0.1) / sched.cycle_s * sum(1 for w in sched.exclusive if w.owner != node)
-    assert during.frames >= 0.5 * expected, f"only {during.frames} of ~{expected:.0f} exclusive frames during the babble"
-    assert during.outside == [], f"{len(during.outside)} frames outside their windows: {during.outside[:5]}"
+    # precondition: without the babbler the machine keeps the schedule (else it is the machine
+    # that is judged, not the rig: said so in the message)
+    assert base.outside == [], (f"without any fault, {len(base.outside)} of {base.frames} exclusive frames were "
+                                f"outside their windows (machine too loaded to judge a babbler): {base.outside[:5]}")
+    n_cycles = (b1 - b0 - 0.1) / sched.cycle_s
+    # enough undisturbed cycles to judge (a REF much later than one babble frame means the
+    # machine, not the babbler, held the time master back: those cycles are left out)
+    assert during.cycles >= 0.5 * n_cycles, (f"only {during.cycles} of ~{n_cycles:.0f} cycles had their REF on time "
+                                             f"(baseline: {base.cycles} kept, {base.disturbed} disturbed)")
+    expected = during.cycles * sum(1 for w in sched.exclusive if w.owner != node)
+    assert during.frames >= 0.8 * expected, f"only {during.frames} of ~{expected} exclusive frames during the babble"
+    assert during.outside == [], (f"{len(during.outside)} of {during.frames} frames outside their windows during the "
+                                  f"babble: {during.outside[:5]} (baseline: {len(base.outside)} of {base.frames})")
     errs, errs0 = during.all_errors(), base.all_errors()
     p99, p99_0 = pct(errs, 99), pct(errs0, 99)
-    assert p99 <= BABBLE_P99_SANITY_US, f"slot offset error p99 {p99:.0f} us during the babble"
-    babbler = [e for e in own.offset_err_us.get(node, [])]
+    # a frame of the schedule wins arbitration against the babbler: it waits for one babble
+    # frame at most, on top of the benchmark's goal for the slot offset itself
+    from rig.bench import GOAL_SLOT_P99_US
+
+    one_frame_us = worst_frame_s(8, False, sched.bitrate) * 1e6
+    bound = GOAL_SLOT_P99_US + one_frame_us
+    assert p99 <= bound, f"slot offset error p99 {p99:.0f} us during the babble > {bound:.0f} us"
     report("babbling idiot", node=node, rate_hz=rate, can_id=hex(babble_id), babble_frames=n_babble,
-           babble_bus_share=f"{util:.0%}", frames_checked=during.frames, outside=len(during.outside),
+           babble_bus_share=f"{share:.0%}", cycles_checked=during.cycles, cycles_disturbed=during.disturbed,
+           frames_checked=during.frames, outside=len(during.outside), baseline_outside=len(base.outside),
            offset_err_p50_us=round(pct(errs, 50), 1), offset_err_p99_us=round(p99, 1),
-           offset_err_max_us=round(max(errs), 1), baseline_p99_us=round(p99_0, 1),
+           offset_err_max_us=round(max(errs), 1), baseline_p50_us=round(pct(errs0, 50), 1),
+           baseline_p99_us=round(p99_0, 1), bound_us=round(bound, 1),
            per_owner_p99_us={o: round(pct(v, 99), 1) for o, v in during.offset_err_us.items()},
-           babbler_own_frames=len(babbler), runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99")
-                                                                  for n in m},
+           babbler_own={"frames": len(own.offset_err_us.get(node, [])),
+                        "outside": sum(1 for o in own.outside if o[0] == sched.windows_of_node(node)[0].slots[0].name)},
+           runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99") for n in m},
            babbler_counts=(m[node].get("counts") or {}).get("babble_frames"), rig_up_s=round(rig.up_s, 1))
