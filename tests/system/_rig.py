@@ -364,6 +364,31 @@ def slot_offsets(fr: Frames, sched: Schedule, t0: float, t1: float, exclude: Seq
     return out
 
 
+def bus_delays_us(fr: Frames, sched: Schedule, dump: dict, owner: str, t0: float, t1: float) -> list[float]:
+    """How long ``owner``'s slots took from its runtime's send to their start on the bus, us.
+
+    ``dump`` is the node's raw samples (``$RIG_RUNTIME_DUMP``, written when the node stops):
+    ``slot_offset`` holds, per slot sent, the send time and its offset from the planned trigger.
+    Each send in [t0, t1] is matched to the first frame of the owner's window that started after
+    it, within the window (a REF the node sent as time master matches nothing: left out).
+    """
+    import bisect
+
+    out: list[float] = []
+    sample = (dump or {}).get("slot_offset") or {}
+    for w in sched.windows_of_node(owner):
+        frames = sorted((d for sl in w.slots for d in fr.of(sl.name)), key=lambda d: d.start)
+        starts = [d.start for d in frames]
+        for t_send, off in zip(sample.get("t", ()), sample.get("v", ())):
+            if not t0 <= t_send <= t1:
+                continue
+            planned = t_send - off
+            k = bisect.bisect_left(starts, t_send - 50e-6)
+            if k < len(starts) and 0.0 <= starts[k] - planned <= w.width_s:
+                out.append((starts[k] - t_send) * 1e6)
+    return out
+
+
 def demand_steps_pct(demands: Sequence[Decoded], design: dict[str, float]) -> list[float]:
     """Largest change of any demand (% of its design value) between successive CORE_DEMAND frames."""
     out = []

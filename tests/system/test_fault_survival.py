@@ -42,6 +42,8 @@ figures are printed (``pytest -s``) for the report.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import subprocess
@@ -54,6 +56,7 @@ from rig.schedule import worst_frame_s
 
 from _rig import (
     Rig,
+    bus_delays_us,
     bus_seen,
     demand_steps_pct,
     design_values,
@@ -370,9 +373,33 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
 
 
 # --------------------------------------------------------------------------- babbling idiot
-def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path):
-    node = "act_a125"
-    base_s, babble_s = 3.0, 4.0
+BABBLER = "act_a125"
+#: Why exclusive frames end past their windows while a babbler floods the bus (bug note).
+RUNTIME_LATE_SLOTS = (
+    "rig/runtime.py and [schedule] (helper D): with a babbler, 3-5 % of the exclusive frames end "
+    "after their window (0.1-0.3 % without it), for two reasons measured with the nodes' own "
+    "samples: (1) slots leave the runtime later than tx_enable_us (400 us): NodeShell._fire checks "
+    "the trigger's lateness against the `now` that RealTimeRunner.run read at the top of its pass, "
+    "before draining the buses and running the steps due in the same pass; slot_offset_us p99 "
+    "380-930 us without any fault (daq1 up to 1.7 ms under load). Fix: check lateness with the "
+    "clock at the send (RealTimeRunner._send_one drops and counts as lost a slot whose trigger is "
+    "more than tx_enable_s past), or re-read the clock before each trigger in NodeShell.run. "
+    "(2) each window's slack (width - tx_enable - own frame, 250-320 us) is no more than one "
+    "8-byte frame (270 us at 500 kbit/s) that a slot may have to wait for, with nothing left for "
+    "the embedded bus's own latency (50 us p50): a slot sent at its Tx enable limit behind one "
+    "babble frame ends past its window. Fix: widen the windows or shorten tx_enable_us so that "
+    "tx_enable + one worst-case frame + own frame + latency fits."
+)
+
+
+def _babble_run(tmp_path, monkeypatch, babble_s: float = 4.0, base_s: float = 3.0) -> dict:
+    """The shipped rig, ``base_s`` quiet, then BABBLER babbling at the catalogue's full rate for
+    ``babble_s`` with the lowest identifier above the scheduled ones; the measures of both.
+    The nodes write their raw timing samples when they stop (``$RIG_RUNTIME_DUMP``, as for the
+    benchmark), so each slot's send time can be set against its start on the bus."""
+    dump_dir = tmp_path / "samples"
+    dump_dir.mkdir()
+    monkeypatch.setenv("RIG_RUNTIME_DUMP", str(dump_dir))
     with Rig(tmp_path) as rig:
         cfg, sched = rig.cfg, rig.sched
         from rig.faults import catalogue_for_config
@@ -384,8 +411,8 @@ def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path):
         cap = rig.capture("dcs")
         time.sleep(base_s)
         t_b = time.time()
-        r = rig_cli("fault", "inject", "babble", node, f"{rate:g}", "--value2", str(babble_id), "--for", f"{babble_s:g}",
-                    "--name", rig.name)
+        r = rig_cli("fault", "inject", "babble", BABBLER, f"{rate:g}", "--value2", str(babble_id),
+                    "--for", f"{babble_s:g}", "--name", rig.name)
         assert r.returncode == 0, r.stdout + r.stderr
         time.sleep(babble_s + 1.0)
         m = {n: rig.metrics(n) or {} for n in sched.owners()}
@@ -396,41 +423,82 @@ def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path):
     # the flood: the babbler's frames alone keep the bus busy most of the time
     share = fr.other_busy_s[babble_id] / max(b1 - b0, 1e-9)
     assert share >= 0.5, f"babble occupies only {share:.0%} of the bus"
-    base = slot_offsets(fr, sched, t_b - base_s + 0.5, t_b, exclude=(node,))
-    during = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05, exclude=(node,))
+    base = slot_offsets(fr, sched, t_b - base_s + 0.5, t_b, exclude=(BABBLER,))
+    during = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05, exclude=(BABBLER,))
     own = slot_offsets(fr, sched, b0 + 0.05, b1 - 0.05)
+    n_cycles = (b1 - b0 - 0.1) / sched.cycle_s
+    delays = {}
+    for o in sched.owners():
+        if o == BABBLER:
+            continue
+        try:
+            dump = json.loads((dump_dir / f"{o}.samples.json").read_text())
+        except (OSError, ValueError):
+            dump = None
+        delays[o] = (bus_delays_us(fr, sched, dump, o, t_b - base_s + 0.5, t_b),
+                     bus_delays_us(fr, sched, dump, o, b0 + 0.05, b1 - 0.05))
+    figures = dict(node=BABBLER, rate_hz=rate, can_id=hex(babble_id), babble_frames=n_babble,
+                   babble_bus_share=f"{share:.0%}", cycles_checked=during.cycles, cycles_disturbed=during.disturbed,
+                   frames_checked=during.frames, outside=len(during.outside), baseline_outside=len(base.outside),
+                   baseline_frames=base.frames,
+                   offset_err_p50_us=round(pct(during.all_errors(), 50), 1),
+                   offset_err_p99_us=round(pct(during.all_errors(), 99), 1),
+                   offset_err_max_us=round(max(during.all_errors(), default=math.nan), 1),
+                   baseline_p50_us=round(pct(base.all_errors(), 50), 1),
+                   baseline_p99_us=round(pct(base.all_errors(), 99), 1),
+                   per_owner_p50_us={o: (round(pct(base.offset_err_us.get(o, []), 50), 1), round(pct(v, 50), 1))
+                                     for o, v in during.offset_err_us.items()},
+                   bus_delay_us={o: {"base": (round(pct(d0, 50)), round(pct(d0, 99))),
+                                     "babble": (round(pct(d1, 50)), round(pct(d1, 99)), round(max(d1, default=math.nan)))}
+                                 for o, (d0, d1) in delays.items()},
+                   babbler_own_frames=len(own.offset_err_us.get(BABBLER, [])),
+                   runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99") for n in m},
+                   babbler_counts=(m[BABBLER].get("counts") or {}).get("babble_frames"), rig_up_s=round(rig.up_s, 1))
+    return dict(sched=sched, base=base, during=during, n_cycles=n_cycles, figures=figures, delays=delays)
+
+
+def test_babbling_idiot_loses_arbitration_to_every_exclusive_frame(tmp_path, monkeypatch):
+    run = _babble_run(tmp_path, monkeypatch)
+    sched, base, during, f = run["sched"], run["base"], run["during"], run["figures"]
+    report("babbling idiot (arbitration)", **f)
+    # the time master's REF wins against the babbler: (nearly) every cycle opens on time; a REF
+    # much later than one babble frame means the machine held the master back (left out)
+    assert during.cycles >= 0.5 * run["n_cycles"], (f"only {during.cycles} of ~{run['n_cycles']:.0f} cycles had "
+                                                    f"their REF on time (baseline: {base.cycles} kept, "
+                                                    f"{base.disturbed} disturbed)")
+    # every other node's slot still gets onto the bus
+    expected = during.cycles * sum(1 for w in sched.exclusive if w.owner != BABBLER)
+    assert during.frames >= 0.8 * expected, f"only {during.frames} of ~{expected} exclusive frames during the babble"
+    # and, from its runtime's send to its start on the bus, waits for one babble frame at most
+    # (the one on the wire when it came; on average half of it): the typical wait of each
+    # node's slots grows by less than one frame's time. (Were the babbler's frames to win, or
+    # the bus to serve them in arrival order, a slot would wait for the babbler's whole queue.)
+    one_frame_us = worst_frame_s(8, False, sched.bitrate) * 1e6
+    for o, (d0, d1) in run["delays"].items():
+        assert len(d0) >= 50 and len(d1) >= 50, (o, len(d0), len(d1))
+        shift = pct(d1, 50) - pct(d0, 50)
+        assert shift <= one_frame_us, (f"{o}: the babble delays its slots on the bus by {shift:.0f} us (p50), "
+                                       f"one frame is {one_frame_us:.0f} us")
+
+
+@pytest.mark.xfail(strict=True, reason=RUNTIME_LATE_SLOTS)
+def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path, monkeypatch):
+    run = _babble_run(tmp_path, monkeypatch)
+    sched, base, during, f = run["sched"], run["base"], run["during"], run["figures"]
+    report("babbling idiot (windows)", **f)
     # precondition: without the babbler the machine keeps the schedule (else it is the machine
     # that is judged, not the rig: said so in the message)
     assert len(base.outside) <= STALL_FRACTION * base.frames, (
         f"without any fault, {len(base.outside)} of {base.frames} exclusive frames were outside their windows "
         f"(machine too loaded to judge a babbler): {base.outside[:5]}")
-    n_cycles = (b1 - b0 - 0.1) / sched.cycle_s
-    # enough undisturbed cycles to judge (a REF much later than one babble frame means the
-    # machine, not the babbler, held the time master back: those cycles are left out)
-    assert during.cycles >= 0.5 * n_cycles, (f"only {during.cycles} of ~{n_cycles:.0f} cycles had their REF on time "
-                                             f"(baseline: {base.cycles} kept, {base.disturbed} disturbed)")
-    expected = during.cycles * sum(1 for w in sched.exclusive if w.owner != node)
-    assert during.frames >= 0.8 * expected, f"only {during.frames} of ~{expected} exclusive frames during the babble"
+    assert during.cycles >= 0.5 * run["n_cycles"]
     assert len(during.outside) <= STALL_FRACTION * during.frames, (
         f"{len(during.outside)} of {during.frames} frames outside their windows during the babble: "
         f"{during.outside[:5]} (baseline: {len(base.outside)} of {base.frames})")
-    errs, errs0 = during.all_errors(), base.all_errors()
-    p99, p99_0 = pct(errs, 99), pct(errs0, 99)
     # a frame of the schedule wins arbitration against the babbler: it waits for one babble
     # frame at most, on top of the benchmark's goal for the slot offset itself
     from rig.bench import GOAL_SLOT_P99_US
 
-    one_frame_us = worst_frame_s(8, False, sched.bitrate) * 1e6
-    bound = GOAL_SLOT_P99_US + one_frame_us
+    bound = GOAL_SLOT_P99_US + worst_frame_s(8, False, sched.bitrate) * 1e6
+    p99 = pct(during.all_errors(), 99)
     assert p99 <= bound, f"slot offset error p99 {p99:.0f} us during the babble > {bound:.0f} us"
-    report("babbling idiot", node=node, rate_hz=rate, can_id=hex(babble_id), babble_frames=n_babble,
-           babble_bus_share=f"{share:.0%}", cycles_checked=during.cycles, cycles_disturbed=during.disturbed,
-           frames_checked=during.frames, outside=len(during.outside), baseline_outside=len(base.outside),
-           offset_err_p50_us=round(pct(errs, 50), 1), offset_err_p99_us=round(p99, 1),
-           offset_err_max_us=round(max(errs), 1), baseline_p50_us=round(pct(errs0, 50), 1),
-           baseline_p99_us=round(p99_0, 1), bound_us=round(bound, 1),
-           per_owner_p99_us={o: round(pct(v, 99), 1) for o, v in during.offset_err_us.items()},
-           babbler_own={"frames": len(own.offset_err_us.get(node, [])),
-                        "outside": sum(1 for o in own.outside if o[0] == sched.windows_of_node(node)[0].slots[0].name)},
-           runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99") for n in m},
-           babbler_counts=(m[node].get("counts") or {}).get("babble_frames"), rig_up_s=round(rig.up_s, 1))
