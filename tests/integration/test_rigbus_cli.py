@@ -103,7 +103,8 @@ def test_rig_bench_bus_quick_writes_json(tmp_path):
 
 
 def test_rig_bench_argument_errors_are_one_line(capsys):
-    for argv in (["bench"], ["bench", "nosuch"], ["bench", "bus", "--frobnicate"]):
+    # (a bare `rig bench` is valid: it runs the whole-rig benchmark)
+    for argv in (["bench", "nosuch"], ["bench", "bus", "--frobnicate"]):
         with pytest.raises(SystemExit) as ei:
             main(argv)
         assert ei.value.code == 2
