@@ -28,12 +28,16 @@ inject``, a SIGKILL to a broker), and measures from the recorded frames:
   it marks the gap in its .log.
 - **A babbling idiot** (``rig fault inject babble act_a125`` at the catalogue's full rate with
   the lowest identifier above the scheduled ones, so it outranks every event message of the
-  arbitrating window): the other nodes' exclusive frames still start and end inside their
-  windows (:func:`_rig.slot_offsets`, against the REF that opened their cycle), and their slot
-  offset error on the bus stays within the benchmark's goal (300 us) plus the one babble frame
-  a scheduled frame may have to wait for. Its precondition: without the babbler the frames are
-  inside their windows (all but STALL_FRACTION, sporadic stalls of a loaded machine; else the
-  machine, not the rig, is what fails), and the same holds during the babble.
+  arbitrating window and floods the bus): the time master's REF still opens (nearly) every cycle
+  on time, and the wait from each runtime's send to the slot's start on the bus (the nodes' raw
+  samples, ``$RIG_RUNTIME_DUMP``) grows by less than one frame's time: the schedule wins
+  arbitration. That every other node's slots also still arrive (as often as without the
+  babbler) and inside their windows, with the slot offset error p99 within the benchmark's
+  goal (300 us) plus one babble frame, is a strict xfail with its bug note (RUNTIME_LATE_SLOTS):
+  the babbler's retries take the other nodes' CPU (their slots are lost as late), slots leave
+  the runtime past their Tx enable, and the windows' slack is one frame with no room for the
+  bus's latency. Its precondition: without the babbler the frames are inside their windows (all
+  but STALL_FRACTION, sporadic stalls of a loaded machine).
 
 The machine these run on may be loaded by other work: the bounds the issue states (2 cycles,
 2 s, 1 s, ±1 %) are asserted as stated; the rest are generous sanity bounds, and the measured
@@ -376,10 +380,15 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
 BABBLER = "act_a125"
 #: Why exclusive frames end past their windows while a babbler floods the bus (bug note).
 RUNTIME_LATE_SLOTS = (
-    "rig/runtime.py and [schedule] (helper D): with a babbler, 3-5 % of the exclusive frames end "
-    "after their window (0.1-0.3 % without it), for two reasons measured with the nodes' own "
-    "samples: (1) slots leave the runtime later than tx_enable_us (400 us): NodeShell._fire checks "
-    "the trigger's lateness against the `now` that RealTimeRunner.run read at the top of its pass, "
+    "rig/runtime.py and [schedule] (helper D). While act_a125 babbles (on a quiet machine): "
+    "(0) the FIFO-20 nodes lose 15-45 % of their slots as late (lost_slots; the core at FIFO 25 "
+    "2 %): the babbler's runtime keeps trying its configured 20,000 frames/s with non-blocking "
+    "sends of which the bus takes ~3,300/s, so it and the broker take ~15 % of a core more each, "
+    "at real-time priority, from the CPUs the simulated ECUs share. Fix: back the babble off "
+    "while the bus refuses (wait until the socket is writable, or by one frame time per refused "
+    "send), so that a babbler costs the bus, not the other nodes' CPU. "
+    "(1) slots leave the runtime later than tx_enable_us (400 us): NodeShell._fire checks the "
+    "trigger's lateness against the `now` that RealTimeRunner.run read at the top of its pass, "
     "before draining the buses and running the steps due in the same pass; slot_offset_us p99 "
     "380-930 us without any fault (daq1 up to 1.7 ms under load). Fix: check lateness with the "
     "clock at the send (RealTimeRunner._send_one drops and counts as lost a slot whose trigger is "
@@ -388,7 +397,8 @@ RUNTIME_LATE_SLOTS = (
     "8-byte frame (270 us at 500 kbit/s) that a slot may have to wait for, with nothing left for "
     "the embedded bus's own latency (50 us p50): a slot sent at its Tx enable limit behind one "
     "babble frame ends past its window. Fix: widen the windows or shorten tx_enable_us so that "
-    "tx_enable + one worst-case frame + own frame + latency fits."
+    "tx_enable + one worst-case frame + own frame + latency fits. "
+    "Measured: 3-7 % of the frames end past their windows with the babbler (0.1-0.6 % without)."
 )
 
 
@@ -410,6 +420,7 @@ def _babble_run(tmp_path, monkeypatch, babble_s: float = 4.0, base_s: float = 3.
         babble_id = max(scheduled_ids) + 1  # outranks every event message, not the schedule
         cap = rig.capture("dcs")
         time.sleep(base_s)
+        m0 = {n: rig.metrics(n) or {} for n in sched.owners()}
         t_b = time.time()
         r = rig_cli("fault", "inject", "babble", BABBLER, f"{rate:g}", "--value2", str(babble_id),
                     "--for", f"{babble_s:g}", "--name", rig.name)
@@ -437,6 +448,12 @@ def _babble_run(tmp_path, monkeypatch, babble_s: float = 4.0, base_s: float = 3.
             dump = None
         delays[o] = (bus_delays_us(fr, sched, dump, o, t_b - base_s + 0.5, t_b),
                      bus_delays_us(fr, sched, dump, o, b0 + 0.05, b1 - 0.05))
+    def delta(n: str, key: str):
+        a, b = (m0[n].get("counts") or {}).get(key), (m[n].get("counts") or {}).get(key)
+        return None if a is None or b is None else b - a
+
+    delivered = {o: (round(len(base.offset_err_us.get(o, [])) / max(base.cycles, 1), 3),
+                     round(len(v) / max(during.cycles, 1), 3)) for o, v in during.offset_err_us.items()}
     figures = dict(node=BABBLER, rate_hz=rate, can_id=hex(babble_id), babble_frames=n_babble,
                    babble_bus_share=f"{share:.0%}", cycles_checked=during.cycles, cycles_disturbed=during.disturbed,
                    frames_checked=during.frames, outside=len(during.outside), baseline_outside=len(base.outside),
@@ -451,10 +468,13 @@ def _babble_run(tmp_path, monkeypatch, babble_s: float = 4.0, base_s: float = 3.
                    bus_delay_us={o: {"base": (round(pct(d0, 50)), round(pct(d0, 99))),
                                      "babble": (round(pct(d1, 50)), round(pct(d1, 99)), round(max(d1, default=math.nan)))}
                                  for o, (d0, d1) in delays.items()},
+                   slots_delivered_base_babble=delivered,
+                   lost_empty_slots={n: (delta(n, "lost_slots"), delta(n, "empty_slots")) for n in m},
                    babbler_own_frames=len(own.offset_err_us.get(BABBLER, [])),
                    runtime_slot_p99_us={n: (m[n].get("slot_offset_us") or {}).get("p99") for n in m},
                    babbler_counts=(m[BABBLER].get("counts") or {}).get("babble_frames"), rig_up_s=round(rig.up_s, 1))
-    return dict(sched=sched, base=base, during=during, n_cycles=n_cycles, figures=figures, delays=delays)
+    return dict(sched=sched, base=base, during=during, n_cycles=n_cycles, figures=figures, delays=delays,
+                delivered=delivered)
 
 
 def test_babbling_idiot_loses_arbitration_to_every_exclusive_frame(tmp_path, monkeypatch):
@@ -466,9 +486,6 @@ def test_babbling_idiot_loses_arbitration_to_every_exclusive_frame(tmp_path, mon
     assert during.cycles >= 0.5 * run["n_cycles"], (f"only {during.cycles} of ~{run['n_cycles']:.0f} cycles had "
                                                     f"their REF on time (baseline: {base.cycles} kept, "
                                                     f"{base.disturbed} disturbed)")
-    # every other node's slot still gets onto the bus
-    expected = during.cycles * sum(1 for w in sched.exclusive if w.owner != BABBLER)
-    assert during.frames >= 0.8 * expected, f"only {during.frames} of ~{expected} exclusive frames during the babble"
     # and, from its runtime's send to its start on the bus, waits for one babble frame at most
     # (the one on the wire when it came; on average half of it): the typical wait of each
     # node's slots grows by less than one frame's time. (Were the babbler's frames to win, or
@@ -481,7 +498,7 @@ def test_babbling_idiot_loses_arbitration_to_every_exclusive_frame(tmp_path, mon
                                        f"one frame is {one_frame_us:.0f} us")
 
 
-@pytest.mark.xfail(strict=True, reason=RUNTIME_LATE_SLOTS)
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=RUNTIME_LATE_SLOTS)
 def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path, monkeypatch):
     run = _babble_run(tmp_path, monkeypatch)
     sched, base, during, f = run["sched"], run["base"], run["during"], run["figures"]
@@ -492,6 +509,9 @@ def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path, monkeyp
         f"without any fault, {len(base.outside)} of {base.frames} exclusive frames were outside their windows "
         f"(machine too loaded to judge a babbler): {base.outside[:5]}")
     assert during.cycles >= 0.5 * run["n_cycles"]
+    # every other node still gets its slot onto the bus, as often as without the babbler
+    for o, (d0, d1) in run["delivered"].items():
+        assert d1 >= min(0.95, d0 - STALL_FRACTION), f"{o}: its slot on the bus in {d1:.0%} of the cycles ({d0:.0%} without the babbler)"
     assert len(during.outside) <= STALL_FRACTION * during.frames, (
         f"{len(during.outside)} of {during.frames} frames outside their windows during the babble: "
         f"{during.outside[:5]} (baseline: {len(base.outside)} of {base.frames})")
