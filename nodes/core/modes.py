@@ -64,9 +64,12 @@ class CoreParams:
     #: the core leaves degraded_hold, ms.
     recover_ms: float = num(100.0, check=lambda v: v >= 0, expect="a number >= 0")
     #: An ACT_*_STATUS not received intact for this long is missing, ms. The core needs all three
-    #: for its bumpless start; after the start a missing one (a dead or stopped actuator node)
-    #: puts the core in degraded_hold until it is back.
+    #: for its bumpless start.
     act_timeout_ms: float = num(50.0, **POSITIVE)
+    #: After the start, an ACT_*_STATUS missing this long (a dead or stopped actuator node) puts
+    #: the core in degraded_hold until it is back, ms. Longer than act_timeout_ms: the law does
+    #: not need the positions, and a few slots lost on a loaded machine must not freeze it.
+    act_hold_ms: float = num(250.0, **POSITIVE)
     #: Actuator health codes (DBC VAL_ names of ACT_*_STATUS.HEALTH) under which the core also
     #: holds its demand (empty: actuator faults are left to the fault-tolerant law).
     hold_on_health: list[str] = num([])
@@ -83,6 +86,8 @@ class CoreParams:
     restart_watch_s: float = num(2.0, **POSITIVE)
 
     def _check(self, where) -> None:
+        if self.act_hold_ms < self.act_timeout_ms:
+            raise where.child("act_hold_ms").error(f"at least act_timeout_ms = {self.act_timeout_ms:g}", self.act_hold_ms)
         known = ("tracking_error", "lock_in_place", "hard_over", "lvdt_fault", "demand_lost_hold", "safe_position")
         for i, h in enumerate(self.hold_on_health):
             if h not in known:

@@ -25,7 +25,7 @@ Per step (500 Hz in config/rig.toml) the node
        measurement y = [dn_h, dpi_t] and setpoint r; its command u becomes the demand.
    ``degraded_hold``
        entered when a needed value is invalid (VALID bit 0) or missing for
-       ``sensor_timeout_ms``, when an ACT_*_STATUS is missing for ``act_timeout_ms`` (a dead or
+       ``sensor_timeout_ms``, when an ACT_*_STATUS is missing for ``act_hold_ms`` (a dead or
        stopped actuator node), or when an actuator reports a health in ``hold_on_health``: the
        demand is held and the controller frozen. After ``recover_ms`` of good data the
        controller restarts bumplessly from the held demand, and the mode is ``normal`` again.
@@ -149,6 +149,7 @@ class CoreNode(Node):
         self.transfer_step_pct = 0.0
         self._sensor_s = self.p.sensor_timeout_ms * 1e-3
         self._act_s = self.p.act_timeout_ms * 1e-3
+        self._act_hold_s = self.p.act_hold_ms * 1e-3
         self._recover_s = self.p.recover_ms * 1e-3
         self._period_s = self.p.control_period_ms * 1e-3
         self._hold_on = set(self.p.hold_on_health)
@@ -292,7 +293,7 @@ class CoreNode(Node):
                 return False, f"{label} invalid"
         if self.mode != "init":
             for a in ACTUATORS:
-                if not self.act[a].fresh(t, self._act_s):
+                if not self.act[a].fresh(t, self._act_hold_s):
                     return False, f"{a} missing"
         if self._hold_on:
             for a in ACTUATORS:

@@ -85,7 +85,8 @@ BROKER_RESUME_S = 1.0
 #: A stopped node's membership bit is set again within this after SIGCONT, s.
 STOP_RECOVER_S = 1.0
 #: Sanity bounds where the machine's load decides (generous; the figures are reported).
-DEGRADE_WITHIN_S = 0.5
+#: The core holds within its own timeout (act_hold_ms or sensor_timeout_ms) plus this, s.
+DEGRADE_MARGIN_S = 0.25
 NODE_BACK_WITHIN_S = 15.0
 #: Exclusive frames a loaded machine pushes out of their windows with no fault at all (a stall
 #: of every real-time process at once: the kernel's RT throttling, other rigs on the machine),
@@ -234,7 +235,8 @@ def test_node_sigkill_core_degrades_holds_and_recovers(tmp_path, node):
     cs = fr.of("CORE_STATUS", t_last)
     t_deg = next(x.t for x in cs if x.signals["MODE"] == hold)
     degrade_s = t_deg - t_last
-    assert degrade_s <= DEGRADE_WITHIN_S, f"degraded_hold {degrade_s:.3f} s after the node fell silent"
+    timeout_s = (cfg.core.act_hold_ms if node.startswith("act_") else cfg.core.sensor_timeout_ms) / 1000.0
+    assert degrade_s <= timeout_s + DEGRADE_MARGIN_S, f"degraded_hold {degrade_s:.3f} s after the node fell silent"
     # degraded_hold all the time the node was away, the demand held unchanged
     away = [x for x in cs if t_deg <= x.t <= t_back]
     assert away and all(x.signals["MODE"] == hold for x in away), sorted({x.signals["MODE"] for x in away})

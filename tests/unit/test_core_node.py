@@ -370,7 +370,8 @@ def test_missing_actuator_status_holds_then_recovers():
     t_gone = f.t
     f.acts = False
     while mode(f.step()) == "normal":
-        assert f.t - t_gone <= PC.act_timeout_ms * 1e-3 + 0.012
+        assert f.t - t_gone <= PC.act_hold_ms * 1e-3 + 0.012
+    assert f.t - t_gone >= PC.act_hold_ms * 1e-3 - 0.012  # a few lost slots do not freeze the law
     assert f.node.status()["degraded_reason"] == "wf missing"
     held = f.demand()
     f.run(0.3)
