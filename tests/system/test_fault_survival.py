@@ -383,7 +383,7 @@ BABBLER = "act_a125"
 #: Why exclusive frames end past their windows while a babbler floods the bus (bug note).
 RUNTIME_LATE_SLOTS = (
     "rig/runtime.py and [schedule] (helper D). While act_a125 babbles (on a quiet machine): "
-    "(0) the FIFO-20 nodes lose 15-45 % of their slots as late (lost_slots; the core at FIFO 25 "
+    "(0) the FIFO-20 nodes lose 10-75 % of their slots as late (lost_slots; the core at FIFO 25 "
     "2 %): the babbler's runtime keeps trying its configured 20,000 frames/s with non-blocking "
     "sends of which the bus takes ~3,300/s, so it and the broker take ~15 % of a core more each, "
     "at real-time priority, from the CPUs the simulated ECUs share. Fix: back the babble off "
