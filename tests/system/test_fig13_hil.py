@@ -60,7 +60,7 @@ def test_online_observer_reconstructs_a8_loss(tmp_path):
     sc = scn.load_scenario(SCEN / "a8-observer.toml")
     cfg = load_config(ROOT / "config" / "rig.toml")
     hil = scn.run(sc, scn.LiveDriver(cfg, rig_name(None) + "-obs", bus="rigbus"))
-    c = next(c for c in hil.checks if c.signal == "fhat_a8")
+    c = next(c for c in hil.checks if c.name.startswith("F-hat_A8"))
     assert c.passed, describe(hil)
     t, v = hil.trace.signal("fhat_a8")
     assert len(t) > 100  # read from CORE_STATUS frames on the bus
