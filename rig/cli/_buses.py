@@ -221,7 +221,7 @@ class Signals:
 
     ``with Signals() as sig:`` makes SIGTERM and SIGHUP end the command like Ctrl-C (a
     KeyboardInterrupt, so ``finally`` blocks close buses and files); ``sig.quiet()`` then ignores
-    SIGINT and SIGTERM while the command writes its last bytes. Outside the main thread (a
+    SIGINT, SIGTERM and SIGHUP while the command writes its last bytes. Outside the main thread (a
     command run from a test's thread) nothing is changed.
     """
 
@@ -252,8 +252,8 @@ class Signals:
     def quiet(self) -> None:
         import signal
 
-        self._set(signal.SIGINT, signal.SIG_IGN)
-        self._set(signal.SIGTERM, signal.SIG_IGN)
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            self._set(sig, signal.SIG_IGN)
 
     def __exit__(self, *exc) -> None:
         import signal

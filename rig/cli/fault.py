@@ -28,6 +28,8 @@ rig that is not up.
 
 from __future__ import annotations
 
+from rig.cli import _buses
+
 import argparse
 import difflib
 import json
@@ -244,49 +246,6 @@ def _timeout(args) -> float:
     return args.timeout
 
 
-class _Interrupts:
-    """SIGTERM and SIGHUP end the command like Ctrl-C (so the held fault is cleared); ``quiet()``
-    ignores further ones while it clears. Restored on exit; nothing is changed off the main thread."""
-
-    def __init__(self):
-        self._saved: dict = {}
-
-    def _set(self, sig, handler) -> None:
-        import signal
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            return
-        try:
-            old = signal.signal(sig, handler)
-        except (ValueError, OSError):
-            return
-        self._saved.setdefault(sig, old)
-
-    def __enter__(self) -> "_Interrupts":
-        import signal
-
-        def _raise(signum, frame):
-            raise KeyboardInterrupt
-
-        self._set(signal.SIGTERM, _raise)
-        self._set(signal.SIGHUP, _raise)
-        return self
-
-    def quiet(self) -> None:
-        import signal
-
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            self._set(sig, signal.SIG_IGN)
-
-    def __exit__(self, *exc) -> None:
-        import signal
-
-        for sig, old in self._saved.items():
-            signal.signal(sig, old)
-        self._saved.clear()
-
-
 class StatusLine:
     """A line rewritten in place on a terminal; nothing in between when not a terminal."""
 
@@ -491,7 +450,7 @@ def run_inject(args) -> int:
     context(args, need_rig=True)
     line = StatusLine()
     code = 0
-    with _Interrupts() as sig:
+    with _buses.Signals() as sig:
         try:
             if at_s > 0:
                 try:
