@@ -144,7 +144,10 @@ def test_percentiles_on_measured_samples(measured):
     # p99: at most 1 % of the samples above it, at least 1 % at or above it (up to one sample)
     assert np.mean(v > p["p99"] + 0.05) <= 0.01 + 1.0 / v.size
     assert np.mean(v >= p["p99"] - 0.05) >= 0.01 - 1.0 / v.size
-    assert abs(np.mean(v <= p["p50"] + 0.05) - 0.5) <= 0.5 / math.sqrt(v.size) + 1.0 / v.size + 0.01
+    # p50: a median of samples with ties (offsets are quantised to the clock's float resolution):
+    # at most half strictly below it and at least half at or below it, up to one sample
+    assert np.mean(v < p["p50"] - 0.05) <= 0.5 + 1.0 / v.size
+    assert np.mean(v <= p["p50"] + 0.05) >= 0.5 - 1.0 / v.size
 
 
 def test_merge_of_windows_bounds_the_whole(measured):
