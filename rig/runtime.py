@@ -1218,6 +1218,7 @@ class RealTimeRunner:
         self.clock = clock
         self.started = clock()
         self.stop = False
+        self._pending: list[Out] = []
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -1332,6 +1333,49 @@ class RealTimeRunner:
         for out in outs:
             self._send_one(out)
 
+    def _emit(self, out: Out) -> None:
+        """The shell's frames as they are ready: slots, REF and events go out at once; a step's
+        frames on the other buses (the plant's five sensor frames, say) are held until the end
+        of the shell's run and then written together (:meth:`_flush`)."""
+        if out.kind == "untimed":
+            self._pending.append(out)
+        else:
+            self._send_one(out)
+
+    def _flush(self) -> None:
+        pend = self._pending
+        if not pend:
+            return
+        self._pending = []
+        if len(pend) == 1:
+            self._send_one(pend[0])
+            return
+        groups: dict[str, list[Out]] = {}
+        for out in pend:
+            groups.setdefault(out.bus, []).append(out)
+        for b, outs in groups.items():
+            batch = getattr(self.buses.get(b), "send_batch", None)
+            if batch is None or len(outs) == 1:
+                for out in outs:
+                    self._send_one(out)
+                continue
+            shell = self.shell
+            t = self.clock()
+            try:
+                batch([o.msg for o in outs], timeout=_SEND_TIMEOUT_S.get("untimed", 0.005))
+            except can.CanError as exc:
+                for out in outs:
+                    shell.record_send(out, t, ok=False)
+                shell._limit("send:" + b, t, "%s: send on %s failed: %s", shell.name, b, exc)
+                continue
+            except (OSError, ValueError) as exc:
+                for out in outs:
+                    shell.record_send(out, t, ok=False)
+                self._bus_failed(b, exc)
+                continue
+            for out in outs:
+                shell.record_send(out, t)
+
     def _send_one(self, out: Out) -> None:
         shell = self.shell
         bus = self.buses.get(out.bus)
@@ -1426,7 +1470,8 @@ class RealTimeRunner:
                     if b != tt:
                         self._drain(b)
             sent = shell.counts["tx_frames"] + shell.counts["tx_errors"]
-            shell.run(now, emit=self._send_one)
+            shell.run(now, emit=self._emit)
+            self._flush()
             if tt is not None and tt in self.buses and shell.counts["tx_frames"] + shell.counts["tx_errors"] != sent:
                 self._drain(tt)  # a send may have moved received frames into a local queue
             now = clock()
@@ -1502,7 +1547,8 @@ class RealTimeRunner:
                     pass
                 t_go = clock()
                 shell.spin.add(t_go, t_go - t_spin)
-                shell.run(t_go, emit=self._send_one)
+                shell.run(t_go, emit=self._emit)
+                self._flush()
                 if self._boosted:
                     self._boost(False)
                 quiet = False  # a send may have moved received frames into the bus's own queue

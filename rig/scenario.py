@@ -646,8 +646,10 @@ class LiveDriver(Driver):
         return fresh
 
     #: CORE_STATUS.CMD_RESULT codes after which a command is sent again (the core could not
-    #: take it now), and how often.
-    RETRY_RESULTS = {2: "rate_limited", 9: "busy"}
+    #: take it now), and how often. A command with no answer (the frame or every CORE_STATUS
+    #: that carried the answer was lost) is sent again too: setpoint, law and F-hat commands
+    #: carry absolute values, so a repeat of one that was taken changes nothing.
+    RETRY_RESULTS = {None: "no answer", 2: "rate_limited", 9: "busy"}
     RETRIES = 4
 
     def command(self, signals: dict[str, float]) -> None:
@@ -665,7 +667,8 @@ class LiveDriver(Driver):
                                  "attempt": attempt + 1})
             if res not in self.RETRY_RESULTS:
                 return
-            self.advance(self.now() + wait_s)
+            if res is not None:  # (no answer: the 0.5 s of waiting for it were the pause)
+                self.advance(self.now() + wait_s)
 
     def _answer(self, seq: int, timeout_s: float) -> int | None:
         """The CMD_RESULT of the first CORE_STATUS after now whose CMD_SEQ is ``seq``."""

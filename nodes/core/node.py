@@ -1,6 +1,6 @@
 """The core control node: sensor and actuator frames in, the fault-tolerant law, demands out.
 
-Per step (500 Hz in config/rig.toml) the node
+Per step (100 Hz in config/rig.toml: once per basic cycle, [schedule].step_lead_us before its window) the node
 
 1. reads REF (membership vector and time master, as the core sees them; the core is the
    primary time master, its runtime sends REF), DAQ_SPOOL, DAQ_GASPATH and ACT_*_STATUS. Only

@@ -5,9 +5,12 @@ A pure ``step(t, inputs) -> outputs`` node on the harness bus. Per call it
 1. advances the model in fixed steps ``h = 1 / step_rate_hz`` up to ``t`` (at most
    ``max_catchup_steps`` per call; the rest are lost and counted), each step: faults updated,
    actuators driven by the latest drive currents, engine (exact ZOH) fed with what it sees of the
-   actuator positions, sensor lags following;
-2. takes the frames received since the last call: drive currents (HS_DRIVE_*) and test commands
-   (TEST_CMD); a frame with ``Rx.status != "ok"`` is refused and counted;
+   actuator positions, sensor lags following. The node may be called at a fraction of the
+   model rate (config/rig.toml: 1 kHz model, 500 Hz calls, one per I/O period): a drive current
+   received between two calls then applies from the first model step at or after its
+   timestamp, as it would at one call per step;
+2. takes the other frames received since the last call: test commands (TEST_CMD); a frame
+   with ``Rx.status != "ok"`` is refused and counted;
 3. every ``io_period_ms`` samples the sensors and returns HS_LVDT_WF/A8/A125, HS_SPEED and
    HS_PRESS (raw counts; COUNTER is left to the runtime), every ``status_period_ms``
    PLANT_STATUS.
@@ -50,6 +53,8 @@ from rig.faults import (
     catalogue_for_config,
 )
 from rig.node import Node, Rx, Tx
+
+_DRIVE_NAMES = frozenset(DRIVE_MESSAGES.values())
 
 #: Sensor target name -> channel name.
 SENSOR_TARGETS = {"nh": "nh", "tc": "tc", "p_hi": "p_hi", "p_lo": "p_lo",
@@ -175,12 +180,23 @@ class PlantNode(Node):
         if n > self.params.max_catchup_steps:
             self.lost_steps += n - self.params.max_catchup_steps
             n = self.params.max_catchup_steps
-        for _ in range(max(n, 0)):
-            self._model_step(self._t0 + self.k * self.h)
+        # drive currents apply from the first model step at or after their receive time; the
+        # rest of the inputs (test commands) are taken at the call's time, after the steps
+        pending = [rx for rx in inputs if rx.name in _DRIVE_NAMES] if n > 1 else ()
+        others = [rx for rx in inputs if rx.name not in _DRIVE_NAMES] if pending else inputs
+        i = 0
+        for j in range(max(n, 0)):
+            tk = self._t0 + (k_old + j) * self.h
+            while i < len(pending) and not pending[i].t > tk:
+                self._take(max(pending[i].t, self.t if self.t is not None else tk), pending[i])
+                i += 1
+            self._model_step(tk)
         if k_new > k_old:
             self.k = k_new
         self.t = t
-        for rx in inputs:
+        for rx in pending[i:]:
+            self._take(t, rx)
+        for rx in others:
             self._take(t, rx)
         self._update_faults(t)
         out: list[Tx] = []

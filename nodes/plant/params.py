@@ -241,7 +241,8 @@ class SensorsParams:
 class PlantParams:
     """``[plant]``: the plant (myRIO role) node."""
 
-    #: Fixed model step, Hz (the [nodes.*] entry of the plant must step at the same rate).
+    #: Fixed model step, Hz: a whole multiple of the rate of the plant's [nodes.*] entry, which
+    #: advances the model by that many steps per call (and calls at least once per I/O period).
     step_rate_hz: float = num(1000.0, **POSITIVE)
     #: Harness I/O period (sensor frames), ms; a multiple of the step. GenMsgCycleTime in the DBC.
     io_period_ms: float = num(2.0, **POSITIVE)
@@ -286,9 +287,16 @@ class PlantParams:
         if self.harness_bus not in buses:
             raise where.child("harness_bus").error("one of " + ", ".join(f'"{b}"' for b in buses), self.harness_bus)
         for name, n in cfg.sections.get("nodes", {}).items():
-            if n.impl.split(":")[0] == "nodes.plant.node" and abs(n.rate_hz - self.step_rate_hz) > 1e-9:
+            if n.impl.split(":")[0] != "nodes.plant.node":
+                continue
+            # the node may be called less often than the model steps (it catches up in whole
+            # steps), but at least once per I/O period, so that every sensor sample goes out
+            k = self.step_rate_hz / n.rate_hz
+            io_calls = self.io_period_ms * 1e-3 * n.rate_hz
+            if k < 1 - 1e-9 or abs(k - round(k)) > 1e-6 or io_calls < 1 - 1e-9 or abs(io_calls - round(io_calls)) > 1e-6:
                 raise where.child("step_rate_hz").error(
-                    f"the rate of [nodes.{name}] ({n.rate_hz:g} Hz), which runs the plant", self.step_rate_hz
+                    f"a whole multiple of the rate of [nodes.{name}] ({n.rate_hz:g} Hz), which runs the plant "
+                    f"at least once per io_period_ms ({self.io_period_ms:g} ms)", self.step_rate_hz
                 )
         from rig.dbc import load_dbc
 

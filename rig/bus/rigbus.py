@@ -44,7 +44,7 @@ import socket
 import sys
 import threading
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import can
 from can import BusState, CanOperationError, CanProtocol, Message
@@ -516,7 +516,17 @@ class RigBus(can.BusABC):
         ``timeout``: seconds to wait while the bus holds senders back (None: wait as long as it
         takes; the broker disconnects a stalled receiver after a bound, so the wait is bounded).
         """
-        rec = self._record(msg)
+        self._send_records(self._record(msg), timeout)
+
+    def send_batch(self, msgs: Sequence[Message], timeout: float | None = None) -> None:
+        """Transmit ``msgs`` in order with one write: the broker takes them in as one batch (one
+        wake-up instead of one per frame). All or none are sent, as for :meth:`send`; a frame
+        that cannot be encoded raises before anything is written."""
+        recs = b"".join([self._record(m) for m in msgs])
+        if recs:
+            self._send_records(recs, timeout)
+
+    def _send_records(self, rec: bytes, timeout: float | None) -> None:
         now = time.monotonic()
         if now - self._last_drain > DRAIN_PERIOD_S:
             self._last_drain = now
@@ -540,7 +550,7 @@ class RigBus(can.BusABC):
             except OSError as exc:
                 self._lost(gen, str(exc))
                 raise CanOperationError(f"{self.channel_info}: lost the broker ({exc}); frame not sent") from None
-            if n == RECORD:
+            if n == len(rec):
                 return
             self._send_slow(sock, gen, rec, n, timeout)
 

@@ -434,6 +434,24 @@ def test_receive_own_messages_rules():
         assert a[0].timestamp == b[0].timestamp == c[0].timestamp
 
 
+def test_send_batch_delivers_in_order_as_separate_sends_would():
+    with rb(receive_own_messages=True) as tx, rb() as rx:
+        frames = [can.Message(arbitration_id=0x80 + i, is_extended_id=False, data=bytes([i] * (i + 1))) for i in range(5)]
+        tx.send_batch(frames)
+        tx.send(can.Message(arbitration_id=0x90, is_extended_id=False, data=b"\x09"))
+        got = recv_n(rx, 6)
+        echo = recv_n(tx, 6)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == \
+            [(f.arbitration_id, bytes(f.data)) for f in frames] + [(0x90, b"\x09")]
+        assert [m.arbitration_id for m in echo] == [m.arbitration_id for m in got]
+        assert all(a.timestamp <= b.timestamp for a, b in zip(got, got[1:]))
+        # a frame that cannot be encoded: nothing of the batch is written
+        bad = can.Message(arbitration_id=0x800, is_extended_id=False)
+        with pytest.raises(can.CanOperationError, match="identifier 0x800"):
+            tx.send_batch([frames[0], bad])
+        assert rx.recv(0.2) is None
+
+
 def test_fd_remote_error_and_extended_frames_pass():
     with rb(fd=True) as a, rb(fd=True) as b, rb() as classic:
         frames = [

@@ -147,6 +147,38 @@ def test_late_calls_catch_up_and_count_lost_steps():
     assert plant.status()["lost_steps"] == 80
 
 
+def test_called_at_half_the_model_rate_it_steps_as_at_full_rate():
+    """Called every 2 ms (config/rig.toml) the plant takes two 1 ms model steps per call, and a
+    drive current received between calls applies from the first step at or after its timestamp:
+    the same trajectory as one call per model step."""
+    rng = np.random.default_rng(3)
+    # actuator nodes answer at their own phase: frames every 2 ms, 0.3 ms after a plant I/O
+    frames = [drive(a, float(rng.uniform(-3, 3)), t=0.0003 + 0.002 * k) for k in range(250) for a in ACTUATORS]
+    plants = {}
+    for every in (1, 2):
+        plant = PlantNode(params=plant_params())
+        i, out = 0, []
+        for k in range(0, 501, every):
+            t = k * H
+            inputs = []
+            while i < len(frames) and frames[i].t <= t + 1e-12:
+                inputs.append(frames[i])
+                i += 1
+            out.append((t, {tx.name: dict(tx.signals) for tx in plant.step(t, inputs)}))
+        plants[every] = (plant, out)
+    (full, out1), (half, out2) = plants[1], plants[2]
+    assert full.k == half.k == 500 and half.lost_steps == 0
+    for a in ACTUATORS:
+        assert half.actuators[a].x_mm == pytest.approx(full.actuators[a].x_mm, abs=1e-12)
+        assert half.actuators[a].x_mm != 0.0
+    # every sensor frame of the 500 Hz calls equals the one-call-per-step plant's at that time
+    by_t = dict(out1)
+    assert len(out2) == 251
+    for t, frames2 in out2:
+        io = {n: v for n, v in frames2.items() if n != "PLANT_STATUS"}
+        assert io and io == {n: v for n, v in by_t[t].items() if n != "PLANT_STATUS"}
+
+
 def test_determinism_per_seed():
     def raw(seed):
         plant = PlantNode(params=plant_params(noise=True), seed=seed)
@@ -398,7 +430,8 @@ def test_shipped_config_is_the_default_and_builds_the_node():
     [
         (lambda d: d["plant"].update(step_rat_hz=1.0), r"plant\.step_rat_hz: unknown key \(did you mean 'step_rate_hz'\?\)"),
         (lambda d: d["plant"].update(io_period_ms=2.5), r"plant\.io_period_ms: expected a whole number \(>= 1\) of plant steps"),
-        (lambda d: d["plant"].update(step_rate_hz=2000.0), r"plant\.step_rate_hz: expected the rate of \[nodes\.plant\] \(1000 Hz\)"),
+        (lambda d: d["nodes"]["plant"].update(rate_hz=300.0), r"plant\.step_rate_hz: expected a whole multiple of the rate of \[nodes\.plant\] \(300 Hz\)"),
+        (lambda d: d["nodes"]["plant"].update(rate_hz=250.0), r"at least once per io_period_ms \(2 ms\)"),
         (lambda d: d["plant"].update(harness_bus="harnes"), r"plant\.harness_bus: expected one of"),
         (lambda d: d["plant"]["actuators"]["a8"].pop("per_mm"), r"plant\.actuators\.a8\.per_mm: expected a positive number, got nothing"),
         (lambda d: d["plant"]["actuators"]["a8"].update(lvdt_stroke_mm=50.0), r"lvdt_stroke_mm: expected a stroke > the largest travel 60"),
@@ -459,5 +492,9 @@ def test_plant_runs_in_the_lockstep_harness():
     ls.run_until(1.0)
     st = plant.status()
     assert st["test_cmd"]["accepted"] == 1 and st["refused_test_cmds"] == 0 and st["faults_expired"] == 1
-    assert {i: seen[i] for i in (128, 129, 130, 144, 145, 240)} == {128: 500, 129: 500, 130: 500, 144: 500, 145: 500, 240: 10}
+    # one sensor frame each per 2 ms I/O period of the second (the first call, one node period
+    # after the start, may fall on either side of t = 0 + 2 ms), PLANT_STATUS at 10 Hz
+    n_io = seen[128]
+    assert n_io in (499, 500)
+    assert {i: seen[i] for i in (128, 129, 130, 144, 145, 240)} == {128: n_io, 129: n_io, 130: n_io, 144: n_io, 145: n_io, 240: 10}
     assert plant.seed != PlantParams().seed  # reseeded by the harness
