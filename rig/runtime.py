@@ -101,6 +101,8 @@ _P_REF, _P_TRIG, _P_WATCH, _P_ARB, _P_BABBLE, _P_STEP = 0, 1, 2, 3, 4, 5
 _INF = math.inf
 #: Under SCHED_FIFO, the runner sleeps at a raised priority when its next Tx trigger is this near.
 BOOST_AHEAD_S = 1.5e-3
+#: a scheduled node reads the cycle's REF this long before its first Tx trigger's spin
+REF_READ_AHEAD_S = 300e-6
 #: How long a send may wait while the bus holds senders back, by kind of frame.
 _SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
@@ -1219,6 +1221,8 @@ class RealTimeRunner:
         self.started = clock()
         self.stop = False
         self._pending: list[Out] = []
+        #: offset of the node's first Tx trigger in a cycle (from the REF)
+        self._first_trigger_s = min((w.offset_s for w in shell.my_windows), default=0.0)
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -1503,12 +1507,27 @@ class RealTimeRunner:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
                 # their own timestamps and are read before each step
                 fds = [self._wake_r]
-                # wake on the scheduled bus only when a REF may come before the planned wake-up
-                # (it moves the triggers); other frames carry their timestamps and are read at
-                # the next wake-up anyway, so they need not cost one each
+                # wake on the scheduled bus only while a REF is needed at once: before the node is
+                # synchronised, and once the REF is late for the node's first Tx trigger of the
+                # cycle. Otherwise the REF (with its bus timestamp) is read at the wake-up planned
+                # for that trigger, early enough to place it, so the nodes do not all wake together
+                # at the start of each cycle; other frames carry their timestamps too and are
+                # read at the next wake-up, so they need not cost one each.
                 expect = shell.expected_ref_s()
                 fd = -1
-                if tt is not None and tt in self._fds and (expect is None or wake >= expect - 1.5e-3):
+                watch = expect is None
+                if not watch and not shell.is_master and tt is not None:
+                    if shell.my_windows:
+                        first = self._first_trigger_s
+                        t_ref = expect + first - spin - REF_READ_AHEAD_S
+                        if now >= t_ref:
+                            watch = True  # the REF is late for it: wake as soon as it comes
+                        elif wake > t_ref:
+                            wake = t_ref
+                            timeout = wake - now
+                    else:
+                        watch = wake >= expect - 1.5e-3
+                if tt is not None and tt in self._fds and watch:
                     fd = self._fds[tt]
                     if fd < 0:
                         sock = getattr(self.buses.get(tt), "_sock", None)

@@ -905,7 +905,10 @@ def compute_figures(trace: Trace, sc: Scenario) -> dict[str, Any]:
         t, v = trace.signal("pi_t")
         step = next(a.setpoint.get("pi_t_pct", 0.0) for a in sc.actions if a.at_s == t_sp and a.setpoint)
         if step:
-            fig["pi_t_settling_time_s"] = _settling_time(t, v, t_sp, step, 0.05)
+            # with the smoothing of the scenario's own settle check on pi_t (sensor noise alone
+            # can poke out of a 5 % band), so that the figure and the check agree
+            smooth = next((c.smooth_s for c in sc.checks if c.kind == "settle" and c.signal == "pi_t"), 0.0)
+            fig["pi_t_settling_time_s"] = _settling_time(t, _smooth(t, v, smooth), t_sp, step, 0.05)
     return fig
 
 

@@ -191,7 +191,9 @@ def test_cpu_total_and_bench_processes(measured):
     assert all(v >= 0 for v in cpu.values())
     assert set(res["cpu_pct_bench"]) == {"monitor", "bare_loop"}
     # the whole machine was at least as busy as the rig (clock-tick rounding aside)
-    assert res["cpu_pct_machine"] + 5.0 >= cpu["total"] and res["cpu_pct_others"] >= 0
+    # (the per-process and the machine counters are read at slightly different moments: on a loaded
+    # machine the windows differ by up to a few tenths of a second)
+    assert res["cpu_pct_machine"] + 5.0 + 0.25 * cpu["total"] >= cpu["total"] and res["cpu_pct_others"] >= 0
 
 
 def test_proc_cpu_reads_what_the_process_used():
