@@ -27,7 +27,8 @@ E = CFG.plant.engine
 DESIGN = {"wf": E.wf_design_kg_s, "a8": E.a8_design_m2, "a125": E.a125_design_m2}
 UNIT = CFG.controller.norm_unit_pct / 100.0
 PC = CFG.core
-DT = 0.002
+#: the core's step as config/rig.toml runs it (one control update per step)
+DT = 1.0 / CFG.nodes["core"].rate_hz
 
 
 def choices(msg: str, sig: str) -> dict[int, str]:
@@ -61,7 +62,7 @@ class Feed:
 
     def periodic(self) -> list[Rx]:
         rx = []
-        if self.k % 5 == 0:
+        if self.k % max(1, round(0.010 / DT)) == 0:
             if self.daq:
                 rx.append(Rx(self.t, "dcs", "DAQ_SPOOL", {"NH_VALID": self.nh_valid, "NH_STATUS": 0 if self.nh_valid else 1,
                                                            "NH_PCT": self.nh, "SAMPLE_SEQ": 0, "COUNTER": 0, "CRC": 0}))
@@ -160,7 +161,7 @@ def test_init_until_every_input_then_bumpless_start():
         u = np.array([norm.to_norm(a, v) for a, v in f.demand().items()])
         steps.append(np.linalg.norm(u - prev))
         prev = u
-    assert max(steps) < 0.002  # normalised, per 2 ms step: < 0.04 % of design
+    assert max(steps) < 0.002 * DT / 0.002  # normalised: < 0.04 % of design per 2 ms of node time
     assert all(b <= a * 1.001 + 1e-12 for a, b in zip(steps[1:], steps[2:]))
     assert f.node.status()["starts"] == 1
 

@@ -57,18 +57,19 @@ def dbc_with(tmp_path: Path, old: str, new: str) -> str:
 def test_shipped_schedule_is_valid_and_matches_the_design(generic):
     s = build_schedule(load(base()))
     assert s.bus == "dcs" and s.cycle_s == 0.010 and s.cycles == 4 and s.masters == ("core", "daq1")
-    assert [w.name for w in s.windows] == ["REF", "DAQ_SPOOL", "DAQ_GASPATH", "ACT_WF_STATUS", "ACT_A8_STATUS",
-                                           "ACT_A125_STATUS", "CORE", "ARB"]
-    assert [w.owner for w in s.exclusive] == ["daq1", "daq2", "act_wf", "act_a8", "act_a125", "core"]
+    assert [w.name for w in s.windows] == ["REF", "DAQ_SPOOL", "DAQ_GASPATH", "CORE", "ACT_WF_STATUS", "ACT_A8_STATUS",
+                                           "ACT_A125_STATUS", "ARB"]
+    assert [w.owner for w in s.exclusive] == ["daq1", "daq2", "core", "act_wf", "act_a8", "act_a125"]
     assert [sl.name for sl in s.window_of["CORE_SMC"].slots] == ["CORE_DEMAND", "CORE_STATUS", "CORE_SMC"]
     assert s.event_messages == {"MON_CMD", "TEST_CMD"}
-    # the core has time to compute between the last actuator window and its own
+    # the core's step (step_lead before its window) comes after the DAQ values are on the bus, so
+    # the demand is computed from this cycle's samples
     core = s.window_of["CORE_DEMAND"]
-    assert core.offset_s - s.window_of["ACT_A125_STATUS"].end_s >= s.step_lead_s - 1e-9
+    assert core.offset_s - s.window_of["DAQ_GASPATH"].end_s >= s.step_lead_s - 1e-9
     # every exclusive window holds its Tx enable, its frames and slack for the bus's own latency
     for w in s.exclusive:
         assert w.width_s - w.tx_enable_s - sum(x.worst_s for x in w.slots) >= 200e-6
-    assert s.cycle_s - s.handover_s >= s.ref_window.width_s
+    assert s.cycle_s - s.handover_s >= s.ref_window.width_s - 1e-9
 
 
 def test_frame_times_use_worst_case_stuffing():
@@ -85,7 +86,7 @@ def test_load_and_minimum_cycle(generic):
     assert s.load() == pytest.approx(per_cycle / 0.010)
     fmin, laid = s.min_cycle_s()
     assert fmin == pytest.approx(per_cycle + 270e-6)
-    assert laid == pytest.approx(per_cycle + 270e-6 + 250e-6 + 6 * 400e-6)
+    assert laid == pytest.approx(per_cycle + 270e-6 + 250e-6 + 5 * 520e-6 + 680e-6)
     h = untimed_load(cfg, "harness")
     want = sum(bits.worst_case_bits(m.length) / 1e6 / (m.cycle_time / 1000)
                for m in __import__("cantools").database.load_file(str(ROOT / "dbc/harness.dbc")).messages if m.cycle_time)
@@ -182,15 +183,15 @@ GOLDEN = [
     ("ARB messages", lambda d: win(d, "ARB").update(messages=["MON_CMD"]),
      "window ARB: an arbitrating window carries any event message; expected no messages, got MON_CMD"),
     ("past the cycle", lambda d: win(d, "ARB").update(width_us=3000),
-     "window ARB: ends at 10700 us, after the end of the basic cycle (10000 us)"),
+     "window ARB: ends at 11300 us, after the end of the basic cycle (10000 us)"),
     ("overlap", lambda d: win(d, "DAQ_GASPATH").update(offset_us=1400),
-     "window DAQ_GASPATH (1400 .. 2300 us) overlaps window DAQ_SPOOL (600 .. 1500 us)"),
+     "window DAQ_GASPATH (1400 .. 2400 us) overlaps window DAQ_SPOOL (600 .. 1600 us)"),
     ("fit", lambda d: win(d, "CORE").update(width_us=1000),
-     "window CORE: Tx enable 400 us + 3 frames of 810 us (worst-case stuffing at 500 kbit/s) = 1210 us; "
+     "window CORE: Tx enable 680 us + 3 frames of 810 us (worst-case stuffing at 500 kbit/s) = 1490 us; "
      "expected <= the window's 1000 us"),
     ("fit one", lambda d: win(d, "DAQ_SPOOL").update(tx_enable_us=800),
      "window DAQ_SPOOL: Tx enable 800 us + 1 frame of 210 us (worst-case stuffing at 500 kbit/s) = 1010 us; "
-     "expected <= the window's 900 us"),
+     "expected <= the window's 1000 us"),
     ("ARB narrow", lambda d: win(d, "ARB").update(width_us=200),
      "window ARB: 200 us; expected at least one 8-byte frame (270 us at 500 kbit/s)"),
     ("unscheduled periodic", lambda d: win(d, "CORE").update(messages=["CORE_DEMAND", "CORE_STATUS"]),
@@ -200,7 +201,7 @@ GOLDEN = [
     ("takeover", lambda d: d["schedule"].update(takeover_step_us=9500),
      "schedule.takeover_step_us: the last potential master would take over 20500 us after the last REF; "
      "expected within 2 basic cycles (watch_us + 1 x takeover_step_us < 10000 us)"),
-    ("handover tail", lambda d: win(d, "ARB").update(width_us=2000),
+    ("handover tail", lambda d: win(d, "ARB").update(width_us=1400),
      "schedule: 2 time masters need a free tail after the last window for a master handover; "
      "expected >= 600 us (the reference window's width), got 300 us"),
     ("step lead", lambda d: d["schedule"].update(step_lead_us=10000),
@@ -303,14 +304,14 @@ def test_rig_schedule_show_prints_matrix_timing_and_load(generic, tmp_path, caps
     assert heads[:9] == ["window", "kind", "owner", "offset_us", "end_us", "width_us", "tx_enable_us", "frames_us",
                          "slack_us"]
     core = next(ln for ln in lines if ln.startswith("CORE "))
-    assert core.split()[:9] == ["CORE", "exclusive", "core", "6100", "7700", "1600", "400", "810", "390"]
+    assert core.split()[:9] == ["CORE", "exclusive", "core", "3600", "5300", "1700", "680", "810", "210"]
     assert "CORE_DEMAND 1/0, CORE_STATUS 1/0, CORE_SMC 1/0" in core
     assert any(ln.split()[:4] == ["(free)", "idle", "-", "9400"] for ln in lines)
     assert any(ln.split() == ["DAQ_SPOOL", "DAQ_SPOOL", "0x100", "x", "x", "x", "x"] for ln in lines)
     assert any(ln.split() == ["frames_us", "2310", "2310", "2310", "2310"] for ln in lines)
     assert ("bus dcs: scheduled load 23.1 % (busiest basic cycle: 2310 us of frames per 10000 us, worst-case "
-            "stuffing); arbitrating windows 1700 us per cycle (room for 6 8-byte frames)") in lines
-    assert ("bus-limited minimum basic cycle: 2.580 ms (frames back to back); 5.230 ms with this layout's "
+            "stuffing); arbitrating windows 1100 us per cycle (room for 4 8-byte frames)") in lines
+    assert ("bus-limited minimum basic cycle: 2.580 ms (frames back to back); 6.110 ms with this layout's "
             "Tx enable intervals") in lines
     harness = next(ln for ln in lines if ln.startswith("bus harness"))
     assert harness.startswith("bus harness (1000 kbit/s, untimed): load 39.1 % from GenMsgCycleTime")
@@ -326,7 +327,7 @@ def test_rig_schedule_check_exit_codes(generic, tmp_path, capsys):
     bad = _copy_rig(tmp_path / "bad", data)
     assert main(["schedule", "check", "--config", str(bad)]) == 2
     err = capsys.readouterr().err
-    assert err == "error: window DAQ_GASPATH (1400 .. 2300 us) overlaps window DAQ_SPOOL (600 .. 1500 us)\n"
+    assert err == "error: window DAQ_GASPATH (1400 .. 2400 us) overlaps window DAQ_SPOOL (600 .. 1600 us)\n"
     assert main(["schedule", "show", "--config", str(bad)]) == 2
     assert main(["schedule", "check", "--config", str(tmp_path / "nope.toml")]) == 2
 
