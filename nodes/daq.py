@@ -199,9 +199,11 @@ class ChannelCheck:
         self.bad_since = None
         self.good_since = None
 
-    def seen(self, t_step: float) -> None:
-        """A sample arrived in the step at ``t_step``."""
-        self.seen_t = t_step
+    def seen(self, t: float) -> None:
+        """A new sample with receive time ``t`` (its bus timestamp: staleness is the age of the
+        newest sample, however many of them one step takes in)."""
+        if self.seen_t is None or t > self.seen_t:
+            self.seen_t = t
 
     def age(self, t_step: float, stale_s: float) -> None:
         """Staleness at step time ``t_step``: no sample for ``stale_s`` confirms "stale" at once."""
@@ -332,7 +334,7 @@ class DaqNode(Node):
                 raw = int(rx.signals["NH_FREQ_RAW"])
                 code = self._electrical(raw, self._nh_rail)
                 nh.sample(rx.t, code, self.cal.nh.to_eng(raw) if code == "ok" else math.nan)
-                nh.seen(t)
+                nh.seen(rx.t)
                 self.seq = self.speed.counter & 0xFF
         nh.age(t, self.stale_s)
         return [Tx("DAQ_SPOOL", {
@@ -358,13 +360,13 @@ class DaqNode(Node):
                 code = ch if ch != "ok" else cl
                 self.pi_t.sample(rx.t, code, p_hi / p_lo if code == "ok" else math.nan)
                 for c in (self.p_hi, self.p_lo, self.pi_t):
-                    c.seen(t)
+                    c.seen(rx.t)
                 self.seq = self.press.counter & 0xFF
             elif rx.name == "HS_SPEED" and self.speed.accept(rx):
                 raw = int(rx.signals["TC_RAW"])
                 code = self._electrical(raw, self._tc_rail)
                 self.t_gas.sample(rx.t, code, self._tc_table[raw] if code == "ok" else math.nan)
-                self.t_gas.seen(t)
+                self.t_gas.seen(rx.t)
         for c in (self.pi_t, self.p_hi, self.p_lo, self.t_gas):
             c.age(t, self.stale_s)
         pi = self.pi_t

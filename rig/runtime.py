@@ -103,6 +103,8 @@ _INF = math.inf
 BOOST_AHEAD_S = 1.5e-3
 #: a scheduled node reads the cycle's REF this long before its first Tx trigger's spin
 REF_READ_AHEAD_S = 300e-6
+#: before a Tx trigger, a sleep shorter than this is spun through
+MIN_SLEEP_S = 300e-6
 #: How long a send may wait while the bus holds senders back, by kind of frame.
 _SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
@@ -666,8 +668,16 @@ class NodeShell:
         if self.realtime and d <= precise:
             g = self._guard_s()
             if precise - max(d, now) < g:
+                if d <= now and self._trig and self._trig[0][0] == precise and not self._slot_fresh(self._trig[0][2]):
+                    # the step is overdue and the coming slot has nothing new without it: a slot
+                    # sent a step's time late beats an empty one
+                    return d
                 return precise  # after the trigger (it has priority at equal times)
         return d
+
+    def _slot_fresh(self, w: Window) -> bool:
+        fresh = self.fresh
+        return all(sl.name in fresh for sl in w.slots_in(self.cycle_count))
 
     def next_event(self, now: float) -> tuple[float, bool]:
         """``(t, precise)``: when to call :meth:`run` next, and whether it is a Tx trigger or REF
@@ -1503,6 +1513,10 @@ class RealTimeRunner:
             if timeout > 2e-3 and self._gc_manual:
                 self._idle_gc(now, shell.busy_next(now) - now)
                 timeout = wake - clock()
+            if precise and 0 < timeout < MIN_SLEEP_S and wake == t_next - spin:
+                # a sleep this short before a Tx trigger or REF costs a wake-up whose lateness
+                # (50-200 us here, sometimes more) is most of it: spin through instead
+                timeout = 0.0
             if timeout > 0:
                 # wake on the scheduled bus only (REF moves the triggers); other buses carry
                 # their own timestamps and are read before each step

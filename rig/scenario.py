@@ -117,14 +117,14 @@ class Action:
                     raise where.child("fhat").child(k).error("a number in (0, 1]", v)
 
 
-CHECK_KINDS = ("band", "settle", "steady_state", "no_lost_slots", "full_membership", "no_refused_commands")
+CHECK_KINDS = ("band", "span", "settle", "steady_state", "no_lost_slots", "full_membership", "no_refused_commands")
 
 
 @dataclass(frozen=True)
 class Check:
     """``[[checks]]``: one pass/fail criterion, with its measured value reported."""
 
-    kind: Literal["band", "settle", "steady_state", "no_lost_slots", "full_membership", "no_refused_commands"]
+    kind: Literal["band", "span", "settle", "steady_state", "no_lost_slots", "full_membership", "no_refused_commands"]
     name: str = ""
     signal: str = ""
     #: band: the signal stays in [lo, hi] from from_s to to_s (to_s 0 = the end).
@@ -143,12 +143,19 @@ class Check:
     tol: float = num(0.0, **NON_NEGATIVE)
     #: Evaluate on a moving mean over this window (0: raw samples), to look through sensor noise.
     smooth_s: float = num(0.0, **NON_NEGATIVE)
+    #: span: the signal moves by at most this much (max - min) from from_s to to_s.
+    max_span: float = num(0.0, **NON_NEGATIVE)
+    #: no_lost_slots: at most this fraction of the scheduled slots lost; full_membership: at
+    #: most this fraction of the REFs from from_s with a member missing (0: none at all).
+    max_frac: float = num(0.0, **NON_NEGATIVE)
 
     def _check(self, where: Where) -> None:
-        if self.kind in ("band", "settle", "steady_state") and not self.signal:
+        if self.kind in ("band", "span", "settle", "steady_state") and not self.signal:
             raise where.child("signal").error(f"a signal name for a {self.kind} check")
         if self.kind == "band" and not (self.lo < self.hi):
             raise where.child("hi").error(f"a number above lo = {self.lo:g}", self.hi)
+        if self.kind == "span" and not self.max_span > 0:
+            raise where.child("max_span").error("a positive number for a span check", self.max_span)
         if self.kind == "settle" and self.step == 0.0:
             raise where.child("step").error("a non-zero step", self.step)
         if self.kind == "steady_state" and self.signal not in STEADY_KEYS:
@@ -946,6 +953,17 @@ def evaluate(c: Check, trace: Trace, sc: Scenario, m0: dict, m1: dict) -> CheckR
         lo, hi = float(np.nanmin(v[m])), float(np.nanmax(v[m]))
         ok = lo >= c.lo and hi <= c.hi
         return CheckResult(c.title, c.kind, ok, {"min": round(lo, 5), "max": round(hi, 5)}, lim)
+    if c.kind == "span":
+        t, v = trace.signal(c.signal)
+        v = _smooth(t, v, c.smooth_s)
+        to = c.to_s or d + 1.0
+        m = (t >= c.from_s) & (t <= to)
+        lim = f"max - min <= {c.max_span:g} from {c.from_s:g} s" + (f" to {c.to_s:g} s" if c.to_s else "")
+        if not m.any():
+            return CheckResult(c.title, c.kind, False, None, lim, "no samples in the interval")
+        lo, hi = float(np.nanmin(v[m])), float(np.nanmax(v[m]))
+        return CheckResult(c.title, c.kind, hi - lo <= c.max_span,
+                           {"span": round(hi - lo, 5), "min": round(lo, 5), "max": round(hi, 5)}, lim)
     if c.kind == "settle":
         t, v = trace.signal(c.signal)
         v = _smooth(t, v, c.smooth_s)
@@ -963,13 +981,26 @@ def evaluate(c: Check, trace: Trace, sc: Scenario, m0: dict, m1: dict) -> CheckR
     if c.kind == "no_lost_slots":
         lost = {n: (m1.get(n, {}).get("lost_slots") or 0) - (m0.get(n, {}).get("lost_slots") or 0) for n in m1}
         total = sum(lost.values())
-        return CheckResult(c.title, c.kind, total == 0, {"lost_slots": total, **{k: v for k, v in lost.items() if v}}, "0")
+        if not c.max_frac:
+            return CheckResult(c.title, c.kind, total == 0, {"lost_slots": total, **{k: v for k, v in lost.items() if v}}, "0")
+        # scheduled slots in the run: one per member per REF seen
+        slots = len(trace.series.get("REF", ([], []))[0]) * max(1, len(trace.member_ids))
+        frac = total / slots if slots else math.inf
+        return CheckResult(c.title, c.kind, frac <= c.max_frac,
+                           {"lost_slots": total, "of": slots, "pct": round(100 * frac, 3) if slots else None,
+                            **{k: v for k, v in lost.items() if v}}, f"<= {100 * c.max_frac:g} % of the slots")
     if c.kind == "full_membership":
         ts, vs = trace.series.get("REF", ([], []))
         want = sum(1 << i for i in trace.member_ids)
         bad = [t for t, s in zip(ts, vs) if t >= c.from_s and (int(s.get("MEMBERSHIP", 0)) & want) != want]
-        return CheckResult(c.title, c.kind, bool(ts) and not bad, {"refs": len(ts), "incomplete": len(bad)},
-                           f"every REF from {c.from_s:g} s")
+        if not c.max_frac:
+            return CheckResult(c.title, c.kind, bool(ts) and not bad, {"refs": len(ts), "incomplete": len(bad)},
+                               f"every REF from {c.from_s:g} s")
+        n = sum(1 for t in ts if t >= c.from_s)
+        frac = len(bad) / n if n else math.inf
+        return CheckResult(c.title, c.kind, bool(n) and frac <= c.max_frac,
+                           {"refs": len(ts), "incomplete": len(bad), "pct": round(100 * frac, 3) if n else None},
+                           f"<= {100 * c.max_frac:g} % of the REFs from {c.from_s:g} s incomplete")
     if c.kind == "no_refused_commands":
         ts, vs = trace.series.get("CORE_STATUS", ([], []))
         if not vs:
