@@ -19,6 +19,8 @@ filter alone applies to every bus; ``BUS,filter,...`` to that bus.
 
 from __future__ import annotations
 
+import math
+
 import argparse
 import queue
 import sys
@@ -83,7 +85,7 @@ def _check_args(args) -> None:
         raise UsageError(f"rig dump: -T: expected milliseconds >= 0, got {args.timeout_ms}")
     if args.log and (args.ascii or args.binary):
         raise UsageError("rig dump: -L (log format) cannot be combined with -a or -i")
-    if args.interval <= 0:
+    if not (math.isfinite(args.interval) and args.interval > 0):
         raise UsageError(f"rig dump: --interval: expected seconds > 0, got {args.interval}")
 
 

@@ -15,6 +15,7 @@ its last flush. A status line on stderr shows frames, rate and elapsed time.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -44,11 +45,11 @@ def run(args) -> int:
     from rig.dbc import Codec
     from rig.recorder import Recorder, check_suffix
 
-    if args.duration is not None and args.duration <= 0:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"rig record: --duration: expected seconds > 0, got {args.duration:g}")
     if args.count is not None and args.count < 1:
         raise UsageError(f"rig record: -n: expected a count >= 1, got {args.count}")
-    if args.flush_interval < 0:
+    if not (math.isfinite(args.flush_interval) and args.flush_interval >= 0):
         raise UsageError(f"rig record: --flush-interval: expected seconds >= 0, got {args.flush_interval:g}")
     check_suffix(args.file)
     cfg, rig = _buses.load(args)

@@ -1,10 +1,11 @@
 """No lost data: ``rig record`` writes every frame the broker delivered, at full load.
 
-Each test runs its own brokers (a fresh rig name) with bit-timing emulation on (the shipped
-[bus] settings: dcs 500 kbit/s, harness 1 Mbit/s). The recorder (``rig record`` as a process)
-attaches first; then sender processes saturate the buses through the brokers: on dcs one
-sender of 8-byte frames as fast as the emulated bus takes them and one of 4-byte frames, on
-harness one of 8-byte frames. Every frame carries its sender's sequence number. When the
+Each test runs its own brokers (a fresh rig name) with the shipped [bus] settings: dcs at
+500 kbit/s with bit-timing emulation, harness (the plant's wires) without it. The recorder
+(``rig record`` as a process) attaches first; then sender processes saturate the buses through
+the brokers: on dcs one sender of 8-byte frames as fast as the emulated bus takes them and one
+of 4-byte frames, on harness one of 8-byte frames as fast as the broker and the recorder take
+them (backpressure). Every frame carries its sender's sequence number. When the
 senders are done the broker's own counts are read (frames transmitted per bus, and frames
 delivered to the recorder's connection) and the recorder is stopped:
 
@@ -203,9 +204,12 @@ def _run_full_load(tmp_path: Path, seconds: float, sig: int, suffix: str) -> dic
     rec = Recording(out)
     load = None
     try:
+        from rig.config import load_config
+
+        shipped = load_config(ROOT / "config" / "rig.toml").bus
         for bus in ("dcs", "harness"):
             st = _stats(bus)
-            assert st["bit_timing"] is True and st["frames"] == 0, st
+            assert st["bit_timing"] is shipped[bus].bit_timing and st["frames"] == 0, st
         load = Load(seconds)
         load.go()
         sent = load.finish(timeout=seconds + 120)
@@ -284,8 +288,12 @@ def test_sigkill_under_load_leaves_a_readable_prefix(tmp_path, suffix):
 
         _wait(lambda: on_disk() > 2000, 60, "frames flushed to disk under load")
         time.sleep(0.5)
-        before = on_disk()
-        assert before > 0
+
+        def readable() -> int | None:
+            n = on_disk()
+            return n if n > 0 else None  # (-1: caught in the middle of a flush)
+
+        before = _wait(readable, 10, "a readable file between flushes")
         rec.p.send_signal(signal.SIGKILL)
         rec.p.wait(20)
     finally:
