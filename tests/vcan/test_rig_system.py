@@ -32,7 +32,7 @@ TIME_SCALE = float(os.environ.get("RIG_VCAN_TIME_SCALE", "20"))
 
 #: Keys that are sampling times of the rig (scaled by TIME_SCALE), and step rates (divided).
 #: Physical constants of the plant (``*_tau_ms``, rate limits) are left alone.
-_TIME_KEY = re.compile(r"(^|_)(period|timeout|stale|cycle|offset|width|tx_enable|watch|takeover_step|step_lead)_(ms|us|s)$")
+_TIME_KEY = re.compile(r"(^|_)(period|timeout|stale|cycle|offset|width|tx_enable|watch|takeover_step|step_lead|hold)_(ms|us|s)$")
 _RATE_KEY = re.compile(r"(^|_)rate_hz$")
 
 
