@@ -58,6 +58,9 @@ from rig.dbc import Codec
 from rig.errors import ConfigError, RigError
 from rig.node import Node, Rx, Tx
 
+#: A step that comes this many control periods late or more runs this many updates, each longer.
+MAX_UPDATES_PER_STEP = 20
+
 ACTUATORS = ("wf", "a8", "a125")
 STATUS_MSGS = {"ACT_WF_STATUS": "wf", "ACT_A8_STATUS": "a8", "ACT_A125_STATUS": "a125"}
 DEMAND_SIGS = {"wf": "WF_DEMAND", "a8": "A8_DEMAND", "a125": "A125_DEMAND"}
@@ -266,11 +269,21 @@ class CoreNode(Node):
                 self.good_since = None
                 self.counts["degraded"] += 1
             elif self.t_ctrl is None or t - self.t_ctrl >= self._period_s - 1e-9:
-                dt = self._period_s if self.t_ctrl is None else t - self.t_ctrl
+                # the law runs every control_period_ms of node time: a step that covers several
+                # periods (one step per 10 ms basic cycle, a 2 ms law) runs that many updates on
+                # the measurement it has (zero-order hold), at most MAX_UPDATES_PER_STEP
+                if self.t_ctrl is None:
+                    n, dt = 1, self._period_s
+                else:
+                    span = t - self.t_ctrl
+                    n = min(MAX_UPDATES_PER_STEP, max(1, int(span / self._period_s + 1e-6)))
+                    dt = span / n
                 self.t_ctrl = t
-                self.u = self.ctrl.update(dt, self.y_norm(), self.r_norm())
+                y, r = self.y_norm(), self.r_norm()
+                for _ in range(n):
+                    self.u = self.ctrl.update(dt, y, r)
                 self._set_demand_from_u(self.u)
-                self.counts["updates"] += 1
+                self.counts["updates"] += n
                 if t <= self._watch_until:
                     self._watch_step()
                 self._refresh_law_status()

@@ -43,8 +43,9 @@ LAW = choices("CORE_STATUS", "LAW")
 class Feed:
     """Drives one CoreNode: sensor and actuator frames every 10 ms, commands when asked."""
 
-    def __init__(self, positions=None, nh_pct=100.0, pi_t=None):
+    def __init__(self, positions=None, nh_pct=100.0, pi_t=None, dt=None):
         self.node = CoreNode("core", CFG)
+        self.dt = DT if dt is None else dt
         self.t = 0.0
         self.k = 0
         self.nh = nh_pct
@@ -62,7 +63,7 @@ class Feed:
 
     def periodic(self) -> list[Rx]:
         rx = []
-        if self.k % max(1, round(0.010 / DT)) == 0:
+        if self.k % max(1, round(0.010 / self.dt)) == 0:
             if self.daq:
                 rx.append(Rx(self.t, "dcs", "DAQ_SPOOL", {"NH_VALID": self.nh_valid, "NH_STATUS": 0 if self.nh_valid else 1,
                                                            "NH_PCT": self.nh, "SAMPLE_SEQ": 0, "COUNTER": 0, "CRC": 0}))
@@ -85,12 +86,12 @@ class Feed:
             DCS.encode(o.name, o.signals)
         self.out = {o.name: dict(o.signals) for o in out}
         self.history.append({"t": self.t, **{o.name: dict(o.signals) for o in out}})
-        self.t = round(self.t + DT, 9)
+        self.t = round(self.t + self.dt, 9)
         self.k += 1
         return self.out
 
     def run(self, seconds: float) -> dict[str, dict]:
-        for _ in range(int(round(seconds / DT))):
+        for _ in range(int(round(seconds / self.dt))):
             self.step()
         return self.out
 
@@ -269,7 +270,8 @@ def test_every_answer_is_shown_long_enough_when_commands_come_together():
 # ------------------------------------------------------------------------------ laws, F-hat
 @pytest.mark.parametrize("law", ["lqr", "ca", "asmc", "smc"])
 def test_law_switch_is_bumpless_and_reported(law):
-    f = Feed()
+    # one law update per step (the switch's own jump, not the 5 updates of a 10 ms node step)
+    f = Feed(dt=PC.control_period_ms * 1e-3)
     f.run(0.1)
     f.setpoint(0.0, 1.85)
     f.nh, f.pi_t = 100.0, E.pi_t_design  # the engine does not move: the demand integrates
