@@ -942,26 +942,20 @@ def evaluate(c: Check, trace: Trace, sc: Scenario, m0: dict, m1: dict) -> CheckR
     import numpy as np
 
     d = sc.scenario.duration_s
-    if c.kind == "band":
+    if c.kind in ("band", "span"):
+        # the signal's extremes over [from_s, to_s]: inside [lo, hi] (band), or moving by at most
+        # max_span (span)
         t, v = trace.signal(c.signal)
         v = _smooth(t, v, c.smooth_s)
         to = c.to_s or d + 1.0
         m = (t >= c.from_s) & (t <= to)
-        lim = f"[{c.lo:g}, {c.hi:g}] from {c.from_s:g} s" + (f" to {c.to_s:g} s" if c.to_s else "")
+        lim = (f"[{c.lo:g}, {c.hi:g}]" if c.kind == "band" else f"max - min <= {c.max_span:g}") \
+            + f" from {c.from_s:g} s" + (f" to {c.to_s:g} s" if c.to_s else "")
         if not m.any():
             return CheckResult(c.title, c.kind, False, None, lim, "no samples in the interval")
         lo, hi = float(np.nanmin(v[m])), float(np.nanmax(v[m]))
-        ok = lo >= c.lo and hi <= c.hi
-        return CheckResult(c.title, c.kind, ok, {"min": round(lo, 5), "max": round(hi, 5)}, lim)
-    if c.kind == "span":
-        t, v = trace.signal(c.signal)
-        v = _smooth(t, v, c.smooth_s)
-        to = c.to_s or d + 1.0
-        m = (t >= c.from_s) & (t <= to)
-        lim = f"max - min <= {c.max_span:g} from {c.from_s:g} s" + (f" to {c.to_s:g} s" if c.to_s else "")
-        if not m.any():
-            return CheckResult(c.title, c.kind, False, None, lim, "no samples in the interval")
-        lo, hi = float(np.nanmin(v[m])), float(np.nanmax(v[m]))
+        if c.kind == "band":
+            return CheckResult(c.title, c.kind, lo >= c.lo and hi <= c.hi, {"min": round(lo, 5), "max": round(hi, 5)}, lim)
         return CheckResult(c.title, c.kind, hi - lo <= c.max_span,
                            {"span": round(hi - lo, 5), "min": round(lo, 5), "max": round(hi, 5)}, lim)
     if c.kind == "settle":

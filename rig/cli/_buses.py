@@ -15,6 +15,7 @@ from __future__ import annotations
 import difflib
 import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -194,10 +195,27 @@ class Pump:
             if msg is not None:
                 self.fn(name, msg)
 
-    def stop(self) -> None:
+    def stop(self, drain_s: float = 0.0) -> int:
+        """Stop the threads; with ``drain_s``, then hand on what the buses had already received
+        (a recorder stopped at full load has thousands of frames in its socket), for at most
+        that long. Returns the number of frames drained."""
         self.stop_event.set()
         for t in self.threads:
             t.join(timeout=1.0)
+        n = 0
+        if drain_s > 0:
+            deadline = time.monotonic() + drain_s
+            for name, bus in self.buses:
+                while time.monotonic() < deadline:
+                    try:
+                        msg = bus.recv(0.0)
+                    except Exception:  # disconnected: nothing more to drain from it
+                        break
+                    if msg is None:
+                        break
+                    self.fn(name, msg)
+                    n += 1
+        return n
 
 
 def reconnect_count(bus: can.BusABC) -> int | None:

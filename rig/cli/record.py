@@ -117,7 +117,7 @@ def run(args) -> int:
         sig.quiet()  # a second Ctrl-C or SIGTERM must not cut the file's trailer short
         try:
             if pump is not None:
-                pump.stop()
+                pump.stop(drain_s=5.0)  # every frame the broker delivered goes into the file
             _buses.close_all(b for _, b in buses)
             rec.stop()
         finally:

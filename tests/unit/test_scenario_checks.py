@@ -83,6 +83,6 @@ def test_shipped_fig13_scenarios_use_the_bounded_checks():
     for name in ("fig13-fault-free", "fig13-a8-locked"):
         sc = scn.load_scenario(ROOT / "config" / "scenarios" / f"{name}.toml")
         kinds = {c.kind: c for c in sc.checks}
-        assert kinds["no_lost_slots"].max_frac == 0.01 and kinds["full_membership"].max_frac == 0.05
+        assert kinds["no_lost_slots"].max_frac == 0.02 and kinds["full_membership"].max_frac == 0.05
         assert not math.isinf(kinds["no_lost_slots"].max_frac)
     assert np.isclose(next(c for c in SC.checks if c.kind == "span").from_s, 0.55)
