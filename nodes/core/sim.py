@@ -186,10 +186,17 @@ def fig4_profile(t: float) -> float:
     return f
 
 
+#: low-pass on the fig4 reconstruction, s
+FIG4_FILTER_TAU_S = 0.02
+
+
 def run_fig4(params: ControllerParams, *, dt: float = 0.001, progress: Callable | None = None) -> SimResult:
     """The observer alone: A8 command 0.1 held, f_A8 stepping through FIG4_PROFILE."""
     ctrl = Controller.from_params(params)
     obs = ctrl.observer
+    # the paper's Fig. 4 is the reconstruction itself: a short low-pass only, whatever the rig's
+    # closed loop filters the estimate with ([controller.observer].filter_tau_s)
+    obs.filter_tau_s = min(obs.filter_tau_s, FIG4_FILTER_TAU_S)
     ia = ctrl._obs_idx
     ik = ctrl._known_idx
     io = ctrl._out_idx
