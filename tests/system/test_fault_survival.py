@@ -167,7 +167,9 @@ def test_core_sigkill_backup_master_hold_restart_bumpless(tmp_path):
     for a in ("wf", "a8", "a125"):
         msgs = fr.of(f"ACT_{a.upper()}_STATUS", t_cmd)
         pos0 = [s for s in msgs if s.t <= old[-1].t][-1].signals["POSITION"]
-        gap = [s for s in msgs if old[-1].t < s.t <= new_followed[0].t]
+        # (from one basic cycle after the last demand: a status sent within a cycle of it may
+        # still show the demand before it, the actuator's step having come first)
+        gap = [s for s in msgs if old[-1].t + sched.cycle_s < s.t <= new_followed[0].t]
         assert gap, a
         seen[a] = sorted({names.get(s.signals["HEALTH"], "?") for s in gap})
         assert not any(s.signals["HEALTH"] == safe for s in gap), f"{a} went to its safe position"
