@@ -343,6 +343,7 @@ class NodeShell:
         self.faults: list[ActiveFault] = []
         self._babble_due: float | None = None
         self._babble_seq = 0
+        self._babble_refused = False
         # ----------------------------------------------------------- metrics
         self.slot_offset = Rolling(60.0, 16384)
         self.bus_offset = Rolling(60.0, 16384)
@@ -364,7 +365,7 @@ class NodeShell:
             "lost_slots": 0, "guardian_refusals": 0, "late_steps": 0, "overruns": 0, "empty_slots": 0,
             "silenced_slots": 0, "steps": 0, "step_errors": 0, "tx_frames": 0, "tx_errors": 0, "ref_missing": 0,
             "ref_sent": 0, "late_refs": 0, "late_handovers": 0, "takeovers": 0, "yields": 0, "dual_master_refs": 0, "foreign_refs": 0,
-            "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "input_overflow": 0, "metrics_dropped": 0,
+            "bad_refs": 0, "event_overflow": 0, "events_sent": 0, "babble_frames": 0, "babble_backoffs": 0, "input_overflow": 0, "metrics_dropped": 0,
             "unknown_frames": 0, "filtered_frames": 0, "cmd_refused": 0, "bus_reconnects": 0,
         }
         self.tx_by_bus = {b: 0 for b in self.buses}
@@ -931,6 +932,7 @@ class NodeShell:
         if self._silenced(now):  # silence wins: nothing at all goes out
             self._babble_due = max(due, now) + period
             return
+        self._babble_refused = False
         while due <= now and n < BABBLE_BURST_MAX:
             self._babble_seq += 1
             msg = can.Message(arbitration_id=cid, is_extended_id=False, data=struct.pack("<Q", self._babble_seq),
@@ -939,6 +941,14 @@ class NodeShell:
             self.counts["babble_frames"] += 1
             due += period
             n += 1
+            if self._babble_refused:
+                # the bus is full (its transmit queue refused the frame): a babbling controller
+                # keeps the bus busy, not the CPU; try again one frame time later
+                self._babble_refused = False
+                self.counts["babble_backoffs"] += 1
+                st = self.bus.get(bus)
+                due = max(due, now + worst_frame_s(8, False, st.bitrate if st is not None else 500_000.0))
+                break
         if due <= now:  # too far behind: do not try to catch up
             due = now + period
         self._babble_due = due
@@ -1059,6 +1069,8 @@ class NodeShell:
         """The runner sent ``out`` at ``t_send`` (just before the bus call); ``ok`` False: it failed."""
         if not ok:
             self.counts["tx_errors"] += 1
+            if out.kind == "babble":
+                self._babble_refused = True
             return
         self.counts["tx_frames"] += 1
         self.tx_by_bus[out.bus] = self.tx_by_bus.get(out.bus, 0) + 1

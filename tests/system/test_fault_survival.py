@@ -384,25 +384,14 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
 BABBLER = "act_a125"
 #: Why exclusive frames end past their windows while a babbler floods the bus (bug note).
 RUNTIME_LATE_SLOTS = (
-    "rig/runtime.py and [schedule] (helper D). While act_a125 babbles (on a quiet machine): "
-    "(0) the FIFO-20 nodes lose 10-75 % of their slots as late (lost_slots; the core at FIFO 25 "
-    "2 %): the babbler's runtime keeps trying its configured 20,000 frames/s with non-blocking "
-    "sends of which the bus takes ~3,300/s, so it and the broker take ~15 % of a core more each, "
-    "at real-time priority, from the CPUs the simulated ECUs share. Fix: back the babble off "
-    "while the bus refuses (wait until the socket is writable, or by one frame time per refused "
-    "send), so that a babbler costs the bus, not the other nodes' CPU. "
-    "(1) slots leave the runtime later than tx_enable_us (400 us): NodeShell._fire checks the "
-    "trigger's lateness against the `now` that RealTimeRunner.run read at the top of its pass, "
-    "before draining the buses and running the steps due in the same pass; slot_offset_us p99 "
-    "380-930 us without any fault (daq1 up to 1.7 ms under load). Fix: check lateness with the "
-    "clock at the send (RealTimeRunner._send_one drops and counts as lost a slot whose trigger is "
-    "more than tx_enable_s past), or re-read the clock before each trigger in NodeShell.run. "
-    "(2) each window's slack (width - tx_enable - own frame, 250-320 us) is no more than one "
-    "8-byte frame (270 us at 500 kbit/s) that a slot may have to wait for, with nothing left for "
-    "the embedded bus's own latency (50 us p50): a slot sent at its Tx enable limit behind one "
-    "babble frame ends past its window. Fix: widen the windows or shorten tx_enable_us so that "
-    "tx_enable + one worst-case frame + own frame + latency fits. "
-    "Measured: 3-7 % of the frames end past their windows with the babbler (0.1-0.6 % without)."
+    "rig/runtime.py: the slot timing itself, not the babbler. Measured on the quiet machine on "
+    "2026-12-16, after the babbler was made to back off one frame time when the bus refuses a "
+    "frame (counts.babble_backoffs) and the windows got 200 us of slack: every exclusive frame "
+    "stays inside its window and each node's slot is on the bus as often as without the babbler, "
+    "but the slot offset error p99 during the babble is ~810 us against the bound of 570 us (the "
+    "300 us goal plus one 8-byte frame): the nodes' own p99 without any fault is already ~340 us "
+    "(rig bench), above the 300 us goal the bound is built on. Fix: the slot p99 of rig bench "
+    "under 300 us (a batch receive path, less per-frame Python per wake-up)."
 )
 
 

@@ -392,3 +392,34 @@ def test_writer_process_writes_files_and_log_lines_then_ends(tmp_path, capfd):
     assert json.loads((tmp_path / "m" / "a.json").read_text()) == {"x": 2}
     assert not (tmp_path / "m" / ".a.tmp").exists()
     assert "hello from the loop" in capfd.readouterr().err
+
+
+def test_a_babbler_backs_off_one_frame_time_when_the_bus_refuses(cfg):
+    """A babbling controller whose bus refuses its frames (the transmit queue is full) tries
+    again one frame time later instead of spinning on refused sends: it costs the bus, not the
+    CPU the other nodes share."""
+    from rig.schedule import worst_frame_s
+
+    sh = shell(cfg, "n4")
+    ref, start = synced(sh)
+    sh.insert_fault("babble", now=start, value=20_000.0, value2=7.0, duration_s=1.0)
+    sent, refused = [], []
+
+    def emit(out):
+        if out.kind != "babble":
+            sh.record_send(out, out.msg.timestamp)
+            return
+        ok = len(sent) < 3  # the bus takes three, then refuses
+        (sent if ok else refused).append(out)
+        sh.record_send(out, start, ok=ok)
+
+    t = start + 0.008  # in the arbitrating window, far behind the 50 us babble period
+    sh.run(t, emit=emit)
+    assert len(sent) == 3 and len(refused) == 1  # the burst stops at the first refusal
+    assert sh.counts["babble_backoffs"] == 1
+    assert sh._babble_due == pytest.approx(t + worst_frame_s(8, False, 500_000))
+    # while the bus accepts, a burst goes on up to its period's worth
+    sent.clear(), refused.clear()
+    n = sh.counts["babble_frames"]
+    sh.run(t + 0.001, emit=lambda out: sh.record_send(out, t, ok=True))
+    assert sh.counts["babble_frames"] - n > 1 and sh.counts["babble_backoffs"] == 1
