@@ -1373,55 +1373,48 @@ class RealTimeRunner:
         if not pend:
             return
         self._pending = []
-        if len(pend) == 1:
-            self._send_one(pend[0])
-            return
         groups: dict[str, list[Out]] = {}
         for out in pend:
             groups.setdefault(out.bus, []).append(out)
         for b, outs in groups.items():
-            batch = getattr(self.buses.get(b), "send_batch", None)
-            if batch is None or len(outs) == 1:
+            if len(outs) > 1 and not hasattr(self.buses.get(b), "send_batch"):
                 for out in outs:
-                    self._send_one(out)
-                continue
-            shell = self.shell
-            t = self.clock()
-            try:
-                batch([o.msg for o in outs], timeout=_SEND_TIMEOUT_S.get("untimed", 0.005))
-            except can.CanError as exc:
-                for out in outs:
-                    shell.record_send(out, t, ok=False)
-                shell._limit("send:" + b, t, "%s: send on %s failed: %s", shell.name, b, exc)
-                continue
-            except (OSError, ValueError) as exc:
-                for out in outs:
-                    shell.record_send(out, t, ok=False)
-                self._bus_failed(b, exc)
-                continue
-            for out in outs:
-                shell.record_send(out, t)
+                    self._send_outs(b, [out])
+            else:
+                self._send_outs(b, outs)
 
     def _send_one(self, out: Out) -> None:
+        self._send_outs(out.bus, [out])
+
+    def _send_outs(self, b: str, outs: list[Out]) -> None:
+        """Send ``outs`` (all on bus ``b``; several only where the bus has ``send_batch``) with
+        one bus call, and account each of them."""
         shell = self.shell
-        bus = self.buses.get(out.bus)
+        bus = self.buses.get(b)
         t = self.clock()
         if bus is None:
-            shell.record_send(out, t, ok=False)
+            for out in outs:
+                shell.record_send(out, t, ok=False)
             return
         try:
             # a slot or REF that the bus holds back for long is of no use any more
-            bus.send(out.msg, timeout=_SEND_TIMEOUT_S.get(out.kind, 0.005))
+            if len(outs) == 1:
+                bus.send(outs[0].msg, timeout=_SEND_TIMEOUT_S.get(outs[0].kind, 0.005))
+            else:
+                bus.send_batch([o.msg for o in outs], timeout=_SEND_TIMEOUT_S.get(outs[0].kind, 0.005))
         except can.CanError as exc:  # disconnected, bus-off, held back: counted, not fatal
-            shell.record_send(out, t, ok=False)
-            if out.kind != "babble":
-                shell._limit("send:" + out.bus, t, "%s: send on %s failed: %s", shell.name, out.bus, exc)
+            for out in outs:
+                shell.record_send(out, t, ok=False)
+            if outs[0].kind != "babble":
+                shell._limit("send:" + b, t, "%s: send on %s failed: %s", shell.name, b, exc)
             return
         except (OSError, ValueError) as exc:
-            shell.record_send(out, t, ok=False)
-            self._bus_failed(out.bus, exc)
+            for out in outs:
+                shell.record_send(out, t, ok=False)
+            self._bus_failed(b, exc)
             return
-        shell.record_send(out, t)
+        for out in outs:
+            shell.record_send(out, t)
 
     # ----------------------------------------------------------------- metrics
     def snapshot(self, now: float | None = None, budget: int | None = None) -> dict[str, Any]:

@@ -19,9 +19,8 @@ filter alone applies to every bus; ``BUS,filter,...`` to that bus.
 
 from __future__ import annotations
 
-import math
-
 import argparse
+import math
 import queue
 import sys
 import time
