@@ -355,6 +355,10 @@ class SupervisorConfig:
     realtime: bool = True
     #: SCHED_FIFO priority of the embedded-bus brokers (every frame passes through them).
     broker_rt_priority: int = num(30, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
+    #: CPU idle-state exit latency in microseconds that each real-time node asks of Linux's PM QoS
+    #: (``/dev/cpu_dma_latency``, as cyclictest does) while it runs; 0: idle CPUs poll instead of
+    #: halting; -1: no request.
+    cpu_latency_us: int = num(0, check=lambda v: -1 <= v <= 10_000_000, expect="an integer -1..10000000")
 
 
 #: Section name -> "module:Class" (trailing * = table of named tables).

@@ -14,6 +14,8 @@ A node (:class:`rig.node.Node`) has no clock, socket or sleep. Its runtime gives
   frames of a trigger encoded before the final spin; under SCHED_FIFO (the supervisor's
   ``[nodes.*].rt_priority``), a raised priority from 1.5 ms before a Tx trigger until it is
   served, so that the node does not queue behind the others that are all taking in the REF;
+  under SCHED_FIFO, a CPU idle-latency request (``[supervisor].cpu_latency_us``, Linux PM QoS)
+  so that a timer does not wait for a halted vCPU to be run again by its host;
   a wake-up per frame only when a REF may come (other frames carry their timestamps and are
   read at the next wake-up); the metrics file and the log written by a helper process (a disk
   write, or a thread holding the GIL while descheduled, can stall for milliseconds); a metrics
@@ -452,6 +454,18 @@ class NodeShell:
         self._trig = [(t + shift, p + shift, w) for (t, p, w) in self._trig]
         self._arb = [(a + shift, e + shift, w) for (a, e, w) in self._arb]
         self._prepared = None
+
+    @property
+    def awaiting_own_ref(self) -> bool:
+        """The time master has sent this cycle's REF and not yet seen it on the bus."""
+        return self.is_master and self._ref_open_own is not None and self.bus[self.tt_bus].echo
+
+    def echo_wait_s(self, t: float) -> float:
+        """How long past the Tx trigger at ``t`` the master may wait for its own REF to come back
+        (half the window's Tx enable; 0 when ``t`` is not a Tx trigger)."""
+        if self._trig and self._trig[0][0] == t:
+            return 0.5 * self._trig[0][2].tx_enable_s
+        return 0.0
 
     def _heard(self, name: str, start: float, dur: float) -> None:
         """A frame of an exclusive window was on the bus from ``start`` for ``dur`` seconds."""
@@ -1186,6 +1200,52 @@ def set_timer_slack(ns: int = 1) -> bool:
         return False
 
 
+def _drop_realtime() -> int:
+    """If this process runs under SCHED_FIFO, switch it to normal scheduling and return its
+    priority (0: it was not real-time)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return 0
+        prio = os.sched_getparam(0).sched_priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return prio
+    except (OSError, AttributeError):
+        return 0
+
+
+def _restore_realtime(prio: int) -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError) as exc:
+        log.warning("SCHED_FIFO %d not restored after start-up: %s", prio, exc)
+
+
+#: Linux's PM QoS device: while a process holds it open with a value written, no CPU enters an
+#: idle state whose exit latency is above that many microseconds.
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def request_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> tuple[int | None, str]:
+    """Hold a CPU idle-state latency request of ``us`` microseconds (as cyclictest does) for the
+    life of the process; returns ``(fd, "")``, or ``(None, why)`` when it is not available.
+
+    On a virtual machine an idle vCPU halts and its wake-up waits for the host to run it again:
+    a timer there fires 0.1-10 ms late, now and then (measured on the rig's 2-vCPU test machine:
+    sleep lateness p99 146 us without the request, 36 us with it; see docs/bench.md). With 0,
+    an idle CPU polls instead of halting. The request ends when the descriptor is closed (at exit,
+    whatever the exit)."""
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        return None, f"{device}: {exc.strerror or exc}"
+    try:
+        os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
+    except OSError as exc:
+        os.close(fd)
+        return None, f"{device}: {exc.strerror or exc}"
+    return fd, ""
+
+
 class _Reader(threading.Thread):
     """Reads a bus without a file descriptor into a deque and wakes the main loop."""
 
@@ -1259,6 +1319,13 @@ class RealTimeRunner:
         self.writer: WriterProcess | None = writer
         self._gc_manual = False
         self._gc_full = self._gc_mid = clock()
+        self._boosted = False
+        self.read_priority()
+        for b in self.buses:
+            self._attach(b)
+
+    def read_priority(self) -> None:
+        """Take the process's SCHED_FIFO priority (if any) as the base of the Tx-trigger boost."""
         self._rt_base = 0
         try:
             if os.sched_getscheduler(0) == os.SCHED_FIFO:
@@ -1267,9 +1334,6 @@ class RealTimeRunner:
             pass
         #: priority for the stretch before a Tx trigger: above the steps of every node
         self._rt_boost = min(98, max(self._rt_base + 6, 26))
-        self._boosted = False
-        for b in self.buses:
-            self._attach(b)
 
     # ----------------------------------------------------------------- buses
     def _attach(self, b: str) -> None:
@@ -1581,6 +1645,21 @@ class RealTimeRunner:
                 shell.prepare(t_next)
                 t_spin = clock()
                 shell.wake_error.add(t_spin, t_spin - (t_next - spin))
+                if tt is not None and shell.awaiting_own_ref and tt in self.buses:
+                    # the time master's REF is not back yet: its start on the bus moves this
+                    # trigger (TTCAN's master follows its own reference message too), so look for
+                    # the echo while spinning, and plan again when it has come
+                    # (until a little past the trigger: the REF may still be waiting for the bus,
+                    # and then the cycle has not begun)
+                    moved = False
+                    limit = t_next + shell.echo_wait_s(t_next)
+                    while clock() < limit:
+                        self._drain(tt)
+                        if not shell.awaiting_own_ref:
+                            moved = shell.next_event(clock())[0] != t_next
+                            break
+                    if moved:
+                        continue
                 while clock() < t_next:
                     pass
                 t_go = clock()
@@ -1632,7 +1711,7 @@ class RealTimeRunner:
     def dump_samples(self, path: Path) -> None:
         """Write the raw samples of the timing windows (``t``, seconds) as JSON (benchmarks)."""
         out = {}
-        for key in ("slot_offset", "bus_offset", "wake_error", "spin", "tet", "ref_jitter"):
+        for key in ("slot_offset", "bus_offset", "wake_error", "spin", "tet", "ref_jitter", "sleep_late"):
             t, v = getattr(self.shell, key).items()
             out[key] = {"t": t.tolist(), "v": v.tolist()}
         out["counts"] = dict(self.shell.counts)
@@ -1732,6 +1811,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     buses: dict[str, can.BusABC] = {}
     runner: RealTimeRunner | None = None
+    # started under SCHED_FIFO (the supervisor's rt_priority): initialise at normal priority (the
+    # imports, the DBC and the node's set-up take most of a second of CPU, which at a real-time
+    # priority would hold up the running nodes on that CPU), then take the priority back to run
+    rt_prio = _drop_realtime()
     try:
         cfg = load_config(args.config)
         rig = rig_name(args.name or os.environ.get("RIG_NAME") or cfg.rig.name)
@@ -1749,7 +1832,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except OSError as exc:
                 log.info("%s: nice %+d refused: %s", args.node, nc.nice, exc)
         set_timer_slack(1)
-        rt = os.sched_getscheduler(0) == os.SCHED_FIFO if hasattr(os, "sched_getscheduler") else False
+        writer = WriterProcess()
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None
         shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
@@ -1762,7 +1845,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         for b in nc.buses:
             buses[b] = opener(b)
-        writer = WriterProcess()
         root = logging.getLogger()
         root.handlers[:] = [_PipeLogHandler(writer)]
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
@@ -1772,11 +1854,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         gc.collect()
         gc.freeze()
         runner.manual_gc()
+        if rt_prio:
+            _restore_realtime(rt_prio)
+            runner.read_priority()
+        rt = runner._rt_base > 0
+        qos = ""
+        if rt and cfg.supervisor.cpu_latency_us >= 0:
+            qos_fd, why = request_cpu_latency(cfg.supervisor.cpu_latency_us)
+            qos = f", CPU latency request {cfg.supervisor.cpu_latency_us} us" if qos_fd is not None else \
+                f", no CPU latency request ({why})"
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "",
-                 f", SCHED_FIFO {os.sched_getparam(0).sched_priority}" if rt else "")
+                 f", SCHED_FIFO {runner._rt_base}{qos}" if rt else "")
         runner.run(args.duration)
         dump = os.environ.get("RIG_RUNTIME_DUMP")
         if dump:
@@ -1801,8 +1892,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             writer.close()
 
 
-__all__ = ["ActiveFault", "NodeShell", "Out", "RUNTIME_FAULTS", "RealTimeRunner", "main", "send_in_arbitrating_window",
-           "set_realtime", "set_timer_slack"]
+__all__ = ["ActiveFault", "NodeShell", "Out", "RUNTIME_FAULTS", "RealTimeRunner", "main", "request_cpu_latency",
+           "send_in_arbitrating_window", "set_realtime", "set_timer_slack"]
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
