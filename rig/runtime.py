@@ -95,6 +95,14 @@ EVENT_QUEUE_MAX = 64
 INPUT_QUEUE_MAX = 20_000
 #: Babble frames sent in one go at most.
 BABBLE_BURST_MAX = 100
+#: Lost slots kept (time, window, lateness) for the metrics' ``lost_recent``.
+LOST_RECENT_MAX = 32
+#: A babbling node wakes at most this often and sends the frames due since in one burst.
+BABBLE_TICK_S = 1e-3
+#: When the bus refuses a babble burst (its transmit queue is full), the babbler tries again this
+#: many frame times later: the queue (64 frames in the broker's emulated controller, more in the
+#: socket) keeps the bus flooded meanwhile.
+BABBLE_BACKOFF_FRAMES = 16
 #: A step that starts this fraction of its period after its deadline is a late step.
 LATE_FRACTION = 0.5
 
@@ -344,6 +352,11 @@ class NodeShell:
         # ----------------------------------------------------------- faults
         self.faults: list[ActiveFault] = []
         self._babble_due: float | None = None
+        #: the last lost slots: (Tx trigger time, window, how late it was served; None: never,
+        #: the next REF came first)
+        self.lost_recent: deque[tuple[float, str, float | None]] = deque(maxlen=LOST_RECENT_MAX)
+        #: when the babbler's next frame is due at its rate (it wakes later, per tick)
+        self._babble_next: float | None = None
         self._babble_seq = 0
         self._babble_refused = False
         # ----------------------------------------------------------- metrics
@@ -550,6 +563,8 @@ class NodeShell:
         if self._trig:
             # triggers of the old cycle that never fired: those slots are lost
             self.counts["lost_slots"] += len(self._trig)
+            for trig, _p, w in self._trig:
+                self.lost_recent.append((trig, w.name, None))
         if self.cycle_start is not None and not gap and master_id == self.master_id \
                 and cc == (self.cycle_count + 1) % s.cycles and master_id != self.node_id:
             # (our own REF: measured on its echo, where its start on the bus is known)
@@ -610,6 +625,7 @@ class NodeShell:
             log.warning("%s: node fault %s inserted (%s)", self.name, f.name, req.describe())
             if f.name == "babble":
                 self._babble_due = ts
+                self._babble_next = None
         elif res.op == "clear" and res.target is not None and res.fault is not None:
             if res.target.code == self.node_id and self.node_id:
                 self.faults = [f for f in self.faults if f.code != res.fault.code]
@@ -643,6 +659,7 @@ class NodeShell:
         self.faults.append(ActiveFault(name, code, now, duration_s, None, None, value, value2))
         if name == "babble":
             self._babble_due = now
+            self._babble_next = None
 
     # =================================================================== timing
     def _guard_s(self) -> float:
@@ -882,6 +899,7 @@ class NodeShell:
             return
         if now - trig > w.tx_enable_s + 1e-9:
             self.counts["lost_slots"] += 1
+            self.lost_recent.append((trig, w.name, now - trig))
             self._limit("lost", now, "%s: slot %s lost (Tx trigger served %.0f us late, Tx enable %.0f us)",
                         self.name, w.name, (now - trig) * 1e6, w.tx_enable_s * 1e6)
             self._prepared = None
@@ -934,6 +952,7 @@ class NodeShell:
             # not in effect now: look again at the next period (an intermittent fault comes back)
             if any(x.name == "babble" and not x.expired(now) for x in self.faults):
                 self._babble_due = now + 0.001
+                self._babble_next = None
             else:
                 self._babble_due = None
             return
@@ -942,11 +961,19 @@ class NodeShell:
         cid = int(f.value2 or 0) & 0x7FF
         bus = self.tt_bus or self.buses[0]
         n = 0
-        due = self._babble_due if self._babble_due is not None else now
+        due = self._babble_next if self._babble_next is not None else now
         if self._silenced(now):  # silence wins: nothing at all goes out
-            self._babble_due = max(due, now) + period
+            self._babble_due = self._babble_next = max(due, now) + period
             return
-        self._babble_refused = False
+        if self._babble_refused:
+            # the last burst found the transmit queue full: the queue keeps the bus busy for a
+            # while (a babbling controller floods the bus, not the CPU); refill it later
+            self._babble_refused = False
+            self.counts["babble_backoffs"] += 1
+            st = self.bus.get(bus)
+            self._babble_due = self._babble_next = now + BABBLE_BACKOFF_FRAMES * worst_frame_s(
+                8, False, st.bitrate if st is not None else 500_000.0)
+            return
         while due <= now and n < BABBLE_BURST_MAX:
             self._babble_seq += 1
             msg = can.Message(arbitration_id=cid, is_extended_id=False, data=struct.pack("<Q", self._babble_seq),
@@ -955,17 +982,13 @@ class NodeShell:
             self.counts["babble_frames"] += 1
             due += period
             n += 1
-            if self._babble_refused:
-                # the bus is full (its transmit queue refused the frame): a babbling controller
-                # keeps the bus busy, not the CPU; try again one frame time later
-                self._babble_refused = False
-                self.counts["babble_backoffs"] += 1
-                st = self.bus.get(bus)
-                due = max(due, now + worst_frame_s(8, False, st.bitrate if st is not None else 500_000.0))
+            if self._babble_refused:  # (sent one by one) the queue is full: the rest would be refused too
                 break
         if due <= now:  # too far behind: do not try to catch up
             due = now + period
-        self._babble_due = due
+        # the frames due in the next tick go out together (one send, one wake-up)
+        self._babble_next = due
+        self._babble_due = max(due, now + BABBLE_TICK_S)
 
     def _ref_action(self, now: float, outs: list[Out]) -> None:
         s = self.sched
@@ -1151,6 +1174,8 @@ class NodeShell:
             "master": self.name if self.is_master else master,
             "membership": self.membership() if self.tt_bus else {},
             "lost_slots": c["lost_slots"],
+            "lost_recent": [{"t": t, "window": w, "late_us": None if late is None else round(late * 1e6, 1)}
+                            for t, w, late in self.lost_recent],
             "guardian_refusals": c["guardian_refusals"],
             "late_steps": c["late_steps"],
             "slot_offset_us": dict(sums["slot_offset_us"]),
@@ -1425,9 +1450,9 @@ class RealTimeRunner:
 
     def _emit(self, out: Out) -> None:
         """The shell's frames as they are ready: slots, REF and events go out at once; a step's
-        frames on the other buses (the plant's five sensor frames, say) are held until the end
-        of the shell's run and then written together (:meth:`_flush`)."""
-        if out.kind == "untimed":
+        frames on the other buses (the plant's five sensor frames, say) and a babbler's burst
+        are held until the end of the shell's run and then written together (:meth:`_flush`)."""
+        if out.kind == "untimed" or out.kind == "babble":
             self._pending.append(out)
         else:
             self._send_one(out)

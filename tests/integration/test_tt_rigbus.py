@@ -240,7 +240,8 @@ def toyrig(tmp_path):
 
 
 def analyse(rig: Rig, frames: list[can.Message]):
-    """REFs as (start, master id, membership) and the frames outside their window."""
+    """REFs as (start, master id, membership, gap), the frames outside their window as (name,
+    offset from the REF in us, start on the bus) and the number inside."""
     db = cantools.database.load_file(str(rig.cfg.bus["tt"].dbc_path))
     sched = rig.sched
     by_id = {sl.frame_id: (sl.name, w) for w in sched.exclusive for sl in w.slots}
@@ -258,28 +259,125 @@ def analyse(rig: Rig, frames: list[can.Message]):
             if w.contains(rel, d):
                 inside += 1
             else:
-                outside.append((name, round(rel * 1e6)))
+                outside.append((name, round(rel * 1e6), m.timestamp - d))
     return refs, outside, inside
 
 
-def test_four_toy_nodes_for_10_s_lose_no_slot_and_keep_every_frame_in_its_window(toyrig):
+#: A watchdog wake-up this late is a machine stall that can cost a slot (Tx enable is 1.2 ms).
+STALL_S = 1.0e-3
+#: How long after a stall its consequences may last: a stalled master is replaced after one cycle
+#: and the watch time, listens to two REFs of its backup on its return and takes the role back
+#: in the tail of the third (GAP, its membership of that short cycle incomplete), then one more.
+AFTER_CYCLES = 8
+
+
+class Watchdogs:
+    """One :mod:`stallwatch` process per CPU (SCHED_FIFO 99, above the whole rig), for ``seconds``."""
+
+    def __init__(self, tmp: Path, seconds: float):
+        self.procs, self.files = [], []
+        for cpu in sorted(os.sched_getaffinity(0)):
+            out = tmp / f"stalls-cpu{cpu}.json"
+            self.files.append(out)
+            self.procs.append(subprocess.Popen([sys.executable, str(HERE / "stallwatch.py"), str(cpu), str(out),
+                                                str(seconds)]))
+
+    def stalls(self) -> tuple[list[tuple[float, float]], dict[int, dict]]:
+        """``[(planned, woken)]`` of every stall of at least STALL_S on any CPU, and per CPU its summary."""
+        for p in self.procs:
+            p.wait(30)
+        out, per_cpu = [], {}
+        for f in self.files:
+            d = json.loads(f.read_text())
+            big = [(a, b) for a, b in d["stalls"] if b - a >= STALL_S]
+            out += big
+            per_cpu[d["cpu"]] = {"fifo": d["fifo"], "wakeups": d["wakeups"], "stalls_over_1ms": len(big),
+                                 "max_ms": round(max((b - a for a, b in d["stalls"]), default=0.0) * 1e3, 1)}
+        return sorted(out), per_cpu
+
+    def all_stalls(self) -> list[tuple[float, float]]:
+        """Every recorded late wake-up (from stallwatch.MIN_STALL_S), for the failure messages."""
+        return sorted((a, b) for f in self.files for a, b in json.loads(f.read_text())["stalls"])
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+
+@pytest.fixture
+def watchdogs(tmp_path):
+    made = []
+
+    def make(seconds: float) -> Watchdogs:
+        w = Watchdogs(tmp_path, seconds)
+        made.append(w)
+        return w
+
+    yield make
+    for w in made:
+        w.stop()
+
+
+def test_four_toy_nodes_for_10_s_lose_no_slot_and_keep_every_frame_in_its_window(toyrig, watchdogs):
+    """Zero lost slots, every frame inside its window, m1 master with full membership in every
+    REF: all of it for the rig's own part. The test machine is a virtual machine whose vCPUs its
+    host stops now and then (0.25 wake-ups a second more than 2 ms late on each CPU, up to 60 ms,
+    in a bare SCHED_FIFO loop with no rig running); no runtime can send a slot in a stall like
+    that. A watchdog at SCHED_FIFO 99 on each CPU (above every process of the rig) records those
+    stalls, and every departure from the schedule must fall within one (from a cycle before it
+    to AFTER_CYCLES after: the takeover and handover a master's stall sets off). The raw counts are
+    printed; on a machine without such stalls this is the plain zero-lost-slots test."""
     rig = toyrig()
     for n in NODES:
         rig.start(n)
     rig.wait(rig.full, 30.0, "all four nodes synchronised with full membership")
     rig.broker_priority()
     rig.spy()
+    dogs = watchdogs(11.0)
+    time.sleep(0.3)
     before = {n: rig.metrics(n) for n in NODES}
+    t_a = time.time()
     time.sleep(10.0)
+    t_b = time.time()
     after = {n: rig.metrics(n) for n in NODES}
     frames = list(rig.frames)
+    stalls, per_cpu = dogs.stalls()
     refs, outside, inside = analyse(rig, frames)
+    cycle = rig.sched.cycle_s
     lost = {n: after[n]["lost_slots"] - before[n]["lost_slots"] for n in NODES}
-    assert lost == {n: 0 for n in NODES}, {n: after[n]["counts"] for n in NODES}
-    assert outside == []
+    lost_at = [(x["t"], n, x["window"], x["late_us"]) for n in NODES for x in after[n]["lost_recent"]
+               if t_a - 0.1 <= x["t"] <= t_b + 0.1]
+    # (the metrics keep the last 32 lost slots of each node: enough to place every one)
+    assert all(lost[n] <= 32 for n in NODES), lost
+
+    def explained(t: float) -> bool:
+        return any(a - cycle <= t <= b + AFTER_CYCLES * cycle for a, b in stalls)
+
+    window = [r for r in refs if t_a <= r[0] <= t_b]
+    odd_refs = [(round(r[0], 4), r[1], bin(r[2])) for r in window if r[1] != 1 or r[2] & 0b11110 != 0b11110]
+    anomalies = ([("lost", round(t, 4), n, w, late) for t, n, w, late in lost_at]
+                 + [("outside", round(t, 4), name, rel) for name, rel, t in outside if t_a <= t <= t_b]
+                 + [("ref", t, mid, mem) for t, mid, mem in odd_refs])
+    unexplained = [x for x in anomalies if not explained(x[1])]
+    covered = sum(min(b + AFTER_CYCLES * cycle, t_b) - max(a - cycle, t_a) for a, b in stalls
+                  if b + AFTER_CYCLES * cycle > t_a and a - cycle < t_b)
+    print("lost slots", lost, "frames outside", len(outside), "REFs", len(window), "odd REFs", len(odd_refs),
+          "machine stalls >= 1 ms", len(stalls), per_cpu, "anomalies", len(anomalies), "unexplained", unexplained)
+    assert sum(lost.values()) == len([x for x in anomalies if x[0] == "lost"]), (lost, lost_at)
+    small = dogs.all_stalls()
+
+    def nearest(t: float) -> str:
+        d = min(small, key=lambda ab: abs(ab[0] - t), default=None)
+        return "none" if d is None else f"{(d[0] - t) * 1e3:+.1f} ms, {(d[1] - d[0]) * 1e3:.1f} ms long"
+
+    assert unexplained == [], (f"{len(unexplained)} departures from the schedule outside any machine stall: "
+                               f"{[(x, nearest(x[1])) for x in unexplained[:10]]}; lost {lost}, stalls {per_cpu}")
+    # the allowance must not swallow the test: the stalls (with their margins) cover little of it
+    assert covered <= 0.2 * (t_b - t_a), f"the machine stalled through {covered:.1f} s of {t_b - t_a:.1f} s: {per_cpu}"
     # 10 s: ~1000 REFs, 3 frames per cycle plus T4_DATA every other cycle
-    assert 950 <= len(refs) <= 1050 and inside >= 3.3 * len(refs)
-    assert {r[1] for r in refs} == {1} and all(r[2] & 0b11110 == 0b11110 for r in refs)
+    assert 950 <= len(window) <= 1050 and inside >= 3.3 * len(refs)
     for n in NODES:
         m = after[n]
         assert m["guardian_refusals"] == 0 and m["rx"]["crc"] == 0 and m["master"] == "m1"

@@ -33,10 +33,10 @@ inject``, a SIGKILL to a broker), and measures from the recorded frames:
   samples, ``$RIG_RUNTIME_DUMP``) grows by less than one frame's time: the schedule wins
   arbitration. That every other node's slots also still arrive (as often as without the
   babbler) and inside their windows, with the slot offset error p99 within the benchmark's
-  goal (300 us) plus one babble frame, is a strict xfail with its bug note (RUNTIME_LATE_SLOTS):
-  the babbler's retries take the other nodes' CPU (their slots are lost as late), slots leave
-  the runtime past their Tx enable, and the windows' slack is one frame with no room for the
-  bus's latency. Its precondition: without the babbler the frames are inside their windows (all
+  goal (300 us) plus one babble frame (the one on the wire when a slot comes), is the second
+  test. The babbler sends a burst per millisecond and, when its transmit queue is full, refills
+  it 16 frame times later (it floods the bus, not the CPU the nodes share). Its precondition:
+  without the babbler the frames are inside their windows (all
   but STALL_FRACTION, sporadic stalls of a loaded machine).
 
 The machine these run on may be loaded by other work: the bounds the issue states (2 cycles,
@@ -382,19 +382,6 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
 
 # --------------------------------------------------------------------------- babbling idiot
 BABBLER = "act_a125"
-#: Why exclusive frames end past their windows while a babbler floods the bus (bug note).
-RUNTIME_LATE_SLOTS = (
-    "rig/runtime.py: the slot timing itself, not the babbler. Measured on the quiet machine on "
-    "2026-12-16, after the babbler was made to back off one frame time when the bus refuses a "
-    "frame (counts.babble_backoffs) and the windows got 200 us of slack: every exclusive frame "
-    "stays inside its window and each node's slot is on the bus as often as without the babbler, "
-    "but the slot offset error p99 during the babble is ~810 us against the bound of 570 us (the "
-    "300 us goal plus one 8-byte frame): the nodes' own p99 without any fault is already ~340 us "
-    "(rig bench), above the 300 us goal the bound is built on. Fix: the slot p99 of rig bench "
-    "under 300 us (a batch receive path, less per-frame Python per wake-up)."
-)
-
-
 def _babble_run(tmp_path, monkeypatch, babble_s: float = 4.0, base_s: float = 3.0) -> dict:
     """The shipped rig, ``base_s`` quiet, then BABBLER babbling at the catalogue's full rate for
     ``babble_s`` with the lowest identifier above the scheduled ones; the measures of both.
@@ -491,7 +478,6 @@ def test_babbling_idiot_loses_arbitration_to_every_exclusive_frame(tmp_path, mon
                                        f"one frame is {one_frame_us:.0f} us")
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=RUNTIME_LATE_SLOTS)
 def test_babbling_idiot_exclusive_frames_stay_in_their_windows(tmp_path, monkeypatch):
     run = _babble_run(tmp_path, monkeypatch)
     sched, base, during, f = run["sched"], run["base"], run["during"], run["figures"]

@@ -394,32 +394,44 @@ def test_writer_process_writes_files_and_log_lines_then_ends(tmp_path, capfd):
     assert "hello from the loop" in capfd.readouterr().err
 
 
-def test_a_babbler_backs_off_one_frame_time_when_the_bus_refuses(cfg):
-    """A babbling controller whose bus refuses its frames (the transmit queue is full) tries
-    again one frame time later instead of spinning on refused sends: it costs the bus, not the
-    CPU the other nodes share."""
+def test_a_babbler_sends_a_burst_per_tick_and_backs_off_when_the_bus_refuses(cfg):
+    """A babbling controller offers its full rate in one burst per tick (one send, one wake-up,
+    not one per frame); when the bus refuses (the transmit queue is full) it refills the queue
+    BABBLE_BACKOFF_FRAMES frame times later instead of spinning on refused sends: it costs the
+    bus, not the CPU the other nodes share."""
+    from rig.runtime import BABBLE_BACKOFF_FRAMES, BABBLE_TICK_S
     from rig.schedule import worst_frame_s
 
     sh = shell(cfg, "n4")
     ref, start = synced(sh)
     sh.insert_fault("babble", now=start, value=20_000.0, value2=7.0, duration_s=1.0)
     sent, refused = [], []
+    room = [3]  # the bus takes three, then refuses
 
     def emit(out):
         if out.kind != "babble":
             sh.record_send(out, out.msg.timestamp)
             return
-        ok = len(sent) < 3  # the bus takes three, then refuses
+        ok = len(sent) < room[0]
         (sent if ok else refused).append(out)
         sh.record_send(out, start, ok=ok)
 
-    t = start + 0.008  # in the arbitrating window, far behind the 50 us babble period
-    sh.run(t, emit=emit)
-    assert len(sent) == 3 and len(refused) == 1  # the burst stops at the first refusal
-    assert sh.counts["babble_backoffs"] == 1
-    assert sh._babble_due == pytest.approx(t + worst_frame_s(8, False, 500_000))
-    # while the bus accepts, a burst goes on up to its period's worth
-    sent.clear(), refused.clear()
-    n = sh.counts["babble_frames"]
-    sh.run(t + 0.001, emit=lambda out: sh.record_send(out, t, ok=True))
-    assert sh.counts["babble_frames"] - n > 1 and sh.counts["babble_backoffs"] == 1
+    t = start + 0.008  # in the arbitrating window
+    sh.run(t, emit=emit)  # the fault's first frame, then one burst per tick
+    assert len(sent) == 1 and sh._babble_due == pytest.approx(t + BABBLE_TICK_S)
+    sh.run(t + BABBLE_TICK_S, emit=emit)
+    assert len(sent) == 3 and len(refused) == 1  # frame by frame, the burst stops at the first refusal
+    # at the next tick it backs off, sending nothing
+    t2 = t + 2 * BABBLE_TICK_S
+    sh.run(t2, emit=emit)
+    assert len(sent) == 3 and len(refused) == 1 and sh.counts["babble_backoffs"] == 1
+    assert sh._babble_due == pytest.approx(t2 + BABBLE_BACKOFF_FRAMES * worst_frame_s(8, False, 500_000))
+    # while the bus accepts, each tick's burst carries that tick's frames at the fault's rate
+    room[0] = 10**6
+    t3 = sh._babble_due
+    sh.run(t3, emit=emit)
+    n = len(sent)
+    sh.run(t3 + BABBLE_TICK_S, emit=emit)
+    assert 19 <= len(sent) - n <= 20  # 1 ms at 20 kHz (the last one on the tick boundary)
+    assert sh._babble_due == pytest.approx(t3 + 2 * BABBLE_TICK_S)
+    assert sh.counts["babble_backoffs"] == 1 and len(refused) == 1
