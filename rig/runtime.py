@@ -457,8 +457,11 @@ class NodeShell:
         if self.cycle_start is None:
             return
         shift = start - self.cycle_start
-        if not 0.0 <= shift < self.sched.ref_window.width_s:
-            return  # not this cycle's REF on the bus (it was sent at cycle_start, and it cannot start before)
+        if not 0.0 <= shift < 0.5 * self.sched.cycle_s:
+            # (it was sent at cycle_start and cannot start before). Later than the REF window is
+            # still this cycle's REF (the echo matched its payload): a bus or broker that took it
+            # late moved the cycle for every node, which all align on it, so the master follows
+            return
         prev = self._own_ref_start
         if prev is not None and 0.5 * self.sched.cycle_s < start - prev < 1.5 * self.sched.cycle_s:
             self.ref_jitter.add(start, abs((start - prev) - self.sched.cycle_s))
