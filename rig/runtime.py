@@ -1241,13 +1241,6 @@ def _drop_realtime() -> int:
         return 0
 
 
-def _restore_realtime(prio: int) -> None:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except (OSError, AttributeError) as exc:
-        log.warning("SCHED_FIFO %d not restored after start-up: %s", prio, exc)
-
-
 #: Linux's PM QoS device: while a process holds it open with a value written, no CPU enters an
 #: idle state whose exit latency is above that many microseconds.
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
@@ -1883,7 +1876,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         gc.freeze()
         runner.manual_gc()
         if rt_prio:
-            _restore_realtime(rt_prio)
+            set_realtime(rt_prio)
             runner.read_priority()
         rt = runner._rt_base > 0
         qos = ""

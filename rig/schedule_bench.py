@@ -137,13 +137,11 @@ def _fifo(prio: int):
     return setup
 
 
-def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
-    """The baseline: ``due += period; sleep(due - now)``, wake-up error recorded (worker role)."""
-    from rig.runtime import set_timer_slack
-
-    set_timer_slack(1)
+def wake_errors(duration_s: float, period_s: float = PERIOD_S, first_due: float | None = None) -> list[float]:
+    """Sleep on the absolute deadlines ``first_due + k * period_s`` (default: one period from
+    now) for ``duration_s``; the wake-up error of each, in seconds (``time.time()``)."""
     errs = []
-    due = time.time() + period_s
+    due = time.time() + period_s if first_due is None else first_due
     end = due + duration_s
     while due < end:
         dt = due - time.time()
@@ -151,7 +149,15 @@ def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
             time.sleep(dt)
         errs.append(time.time() - due)
         due += period_s
-    Path(out).write_text(json.dumps(errs))
+    return errs
+
+
+def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
+    """The baseline: ``due += period; sleep(due - now)``, wake-up error recorded (worker role)."""
+    from rig.runtime import set_timer_slack
+
+    set_timer_slack(1)
+    Path(out).write_text(json.dumps(wake_errors(duration_s, period_s)))
     return 0
 
 

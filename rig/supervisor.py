@@ -1286,7 +1286,7 @@ def collect_status(rig: str, run_dir: Path) -> dict[str, Any]:
             "cycle_count": _num(m.get("cycle_count")),
             "time_master": bool(m.get("time_master")) if m else False,
             "lost_slots": _num(m.get("lost_slots")),
-            "lost_recent": [x for x in (m.get("lost_recent") or []) if isinstance(x, dict)][-8:]
+            "lost_recent": [x for x in m["lost_recent"] if isinstance(x, dict)][-8:]
             if isinstance(m.get("lost_recent"), list) else [],
             "guardian_refusals": _num(m.get("guardian_refusals")),
             "late_steps": _num(m.get("late_steps")),

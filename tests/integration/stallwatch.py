@@ -1,11 +1,12 @@
 """A machine-stall watchdog for the timing tests: ``python stallwatch.py CPU OUT SECONDS``.
 
-Pinned to one CPU at SCHED_FIFO 99 (above every process of the rig, so that nothing of the rig
-can delay it), it sleeps on absolute 1 ms deadlines for SECONDS and writes to OUT (JSON) every
-wake-up that came more than ``MIN_STALL_S`` late: ``{"cpu": N, "fifo": bool, "wakeups": N,
-"stalls": [[t_planned, t_woken], ...]}`` in ``time.time()`` seconds (the rig's clock). A wake-up
-that late at the highest priority is the machine's (a vCPU the host did not run, a halted CPU
-woken late), not the rig's: the four-toy test sets every lost slot against these.
+The benchmark's bare absolute-deadline loop (:func:`rig.schedule_bench.wake_errors`) at 1 ms,
+pinned to one CPU at SCHED_FIFO 99 (above every process of the rig, so that nothing of the rig
+can delay it), for SECONDS. It writes to OUT (JSON) every stretch in which it woke more than
+``MIN_STALL_S`` late: ``{"cpu": N, "fifo": bool, "wakeups": N, "stalls": [[t_planned, t_woken],
+...]}`` in ``time.time()`` seconds (the rig's clock), the catch-up wake-ups after a stall merged
+into it. A wake-up that late at the highest priority is the machine's (a vCPU the host did not
+run, a halted CPU woken late), not the rig's: the four-toy test sets every lost slot against these.
 """
 
 from __future__ import annotations
@@ -15,8 +16,25 @@ import os
 import sys
 import time
 
+from rig.schedule_bench import wake_errors
+
 PERIOD_S = 1e-3
 MIN_STALL_S = 0.5e-3
+
+
+def stalls(first_due: float, errs: list[float], period_s: float = PERIOD_S) -> list[list[float]]:
+    """``[planned, woken]`` of each late stretch: wake-ups later than MIN_STALL_S, overlapping
+    ones (a stall and the deadlines it ate) merged."""
+    out: list[list[float]] = []
+    for i, e in enumerate(errs):
+        if e <= MIN_STALL_S:
+            continue
+        due = first_due + i * period_s
+        if out and due <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], due + e)
+        else:
+            out.append([due, due + e])
+    return out
 
 
 def main(argv: list[str]) -> int:
@@ -27,23 +45,10 @@ def main(argv: list[str]) -> int:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(99))
     except (OSError, AttributeError):
         fifo = False
-    stalls = []
-    n = 0
-    t0 = time.time()
-    due = t0 + PERIOD_S
-    while due - t0 < seconds:
-        d = due - time.time()
-        if d > 0:
-            time.sleep(d)
-        woke = time.time()
-        n += 1
-        if woke - due > MIN_STALL_S:
-            stalls.append([due, woke])
-        due += PERIOD_S
-        if woke > due:  # skip the deadlines a stall ate
-            due = woke + PERIOD_S
+    first = time.time() + PERIOD_S
+    errs = wake_errors(seconds, PERIOD_S, first)
     with open(out + ".tmp", "w") as f:
-        json.dump({"cpu": cpu, "fifo": fifo, "wakeups": n, "stalls": stalls}, f)
+        json.dump({"cpu": cpu, "fifo": fifo, "wakeups": len(errs), "stalls": stalls(first, errs)}, f)
     os.replace(out + ".tmp", out)
     return 0
 

@@ -276,6 +276,7 @@ class Watchdogs:
 
     def __init__(self, tmp: Path, seconds: float):
         self.procs, self.files = [], []
+        self.data: list[dict] = []
         for cpu in sorted(os.sched_getaffinity(0)):
             out = tmp / f"stalls-cpu{cpu}.json"
             self.files.append(out)
@@ -286,9 +287,9 @@ class Watchdogs:
         """``[(planned, woken)]`` of every stall of at least STALL_S on any CPU, and per CPU its summary."""
         for p in self.procs:
             p.wait(30)
+        self.data = [json.loads(f.read_text()) for f in self.files]
         out, per_cpu = [], {}
-        for f in self.files:
-            d = json.loads(f.read_text())
+        for d in self.data:
             big = [(a, b) for a, b in d["stalls"] if b - a >= STALL_S]
             out += big
             per_cpu[d["cpu"]] = {"fifo": d["fifo"], "wakeups": d["wakeups"], "stalls_over_1ms": len(big),
@@ -296,8 +297,9 @@ class Watchdogs:
         return sorted(out), per_cpu
 
     def all_stalls(self) -> list[tuple[float, float]]:
-        """Every recorded late wake-up (from stallwatch.MIN_STALL_S), for the failure messages."""
-        return sorted((a, b) for f in self.files for a, b in json.loads(f.read_text())["stalls"])
+        """Every recorded late stretch (from stallwatch.MIN_STALL_S), for the failure messages
+        (after :meth:`stalls`)."""
+        return sorted((a, b) for d in self.data for a, b in d["stalls"])
 
     def stop(self) -> None:
         for p in self.procs:
