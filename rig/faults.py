@@ -62,6 +62,12 @@ from rig.errors import UsageError
 TARGET_KINDS = ("actuator", "sensor", "lvdt", "node", "bus")
 #: Who applies a fault.
 OWNERS = ("plant", "node", "bus")
+#: Who applies a fault (:attr:`FaultSpec.route`).
+ROUTES = ("plant", "runtime", "supervisor", "broker")
+#: Node faults applied by a node's runtime (from TEST_CMD frames).
+RUNTIME_FAULTS = ("silence", "babble", "slot_slip")
+#: Node faults applied by the supervisor (signals to the process).
+SUPERVISOR_FAULTS = ("kill", "stop")
 
 #: FIU convention: an intermittent contact burst lasts 20 ms .. 60 s.
 BURST_MIN_MS = 20.0
@@ -226,6 +232,19 @@ class FaultSpec:
     def applies_to(self, target: Target) -> bool:
         return target.kind in self.kinds
 
+    @property
+    def route(self) -> str:
+        """Who applies it: ``plant`` (the plant's fault insertion, by TEST_CMD on the harness bus),
+        ``runtime`` (a node's runtime, by TEST_CMD), ``supervisor`` (a signal to the process) or
+        ``broker`` (the bus itself). One of :data:`ROUTES`."""
+        if self.owner == "plant":
+            return "plant"
+        if self.owner == "bus":
+            return "broker"
+        if self.name in SUPERVISOR_FAULTS:
+            return "supervisor"
+        return "runtime"
+
 
 @dataclass(frozen=True)
 class FaultRequest:
@@ -257,6 +276,38 @@ class FaultRequest:
     @property
     def intermittent(self) -> bool:
         return self.on_ms is not None
+
+    def in_effect(self, t_s: float, start_s: float) -> bool:
+        """Whether the fault acts at ``t_s`` when it started at ``start_s``.
+
+        Not before its start, not from ``duration_ms`` after it (0: until cleared), and, with
+        the intermittent option, only in the first ``on_ms`` of each ``on_ms + off_ms`` period
+        counted from its start. This is the one duty cycle of the rig: the runtime, the plant's
+        fault insertion and the live injector all ask it.
+
+        >>> req = CATALOGUE.request("loe", "a8", value=0.5, duration_ms=1000, on_ms=100, off_ms=300)
+        >>> [req.in_effect(t, 2.0) for t in (1.9, 2.05, 2.2, 2.45, 3.0)]
+        [False, True, False, True, False]
+        """
+        elapsed = t_s - start_s
+        if elapsed < 0 or (self.duration_ms and elapsed >= self.duration_ms * 1e-3):
+            return False
+        return self.duty_on(elapsed)
+
+    def duty_on(self, elapsed_s: float) -> bool:
+        """In the "on" part of the intermittent duty cycle ``elapsed_s`` after the start (always,
+        for a permanent fault)."""
+        if self.on_ms is None or self.off_ms is None or self.on_ms + self.off_ms <= 0:
+            return True
+        return elapsed_s % ((self.on_ms + self.off_ms) * 1e-3) < self.on_ms * 1e-3
+
+    def next_duty_edge(self, elapsed_s: float) -> float:
+        """Seconds after the start at which the duty cycle next turns on or off (inf when permanent)."""
+        if self.on_ms is None or self.off_ms is None or self.on_ms + self.off_ms <= 0:
+            return math.inf
+        on, period = self.on_ms * 1e-3, (self.on_ms + self.off_ms) * 1e-3
+        phase = elapsed_s % period
+        return elapsed_s + (on - phase if phase < on else period - phase)
 
     def describe(self) -> str:
         """A one-line description: ``loe on a8: value=0.4, for 2000 ms``."""
@@ -860,6 +911,9 @@ class TestCmdDecoder:
 
 
 __all__ = [
+    "ROUTES",
+    "RUNTIME_FAULTS",
+    "SUPERVISOR_FAULTS",
     "BURST_MAX_MS",
     "BURST_MIN_MS",
     "CATALOGUE",
