@@ -33,6 +33,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from rig.errors import ConfigError
+from rig.profile import Profile
+from rig.profile import load as profile_load
 
 #: Root of the source tree (holds config/, dbc/). Valid for editable installs and checkouts.
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -361,24 +363,26 @@ class SupervisorConfig:
     cpu_latency_us: int = num(0, check=lambda v: -1 <= v <= 10_000_000, expect="an integer -1..10000000")
 
 
-#: Section name -> "module:Class" (trailing * = table of named tables).
+#: The bench's own sections: name -> "module:Class" (trailing * = table of named tables). The
+#: system under test adds its own through its profile (:attr:`rig.profile.Profile.config_sections`).
 SECTION_TYPES: dict[str, str] = {
     "rig": "rig.config:RigSection",
     "bus": "rig.config:BusConfig*",
     "nodes": "rig.config:NodeConfig*",
     "supervisor": "rig.config:SupervisorConfig",
     "schedule": "rig.schedule:ScheduleConfig",
-    "controller": "nodes.core.params:ControllerParams",
-    "plant": "nodes.plant.params:PlantParams",
-    "daq": "nodes.daq:DaqParams",
-    "actuators": "nodes.actuator:ActuatorParams",
-    "core": "nodes.core.modes:CoreParams",
 }
 
 
 def register_section(name: str, spec: str) -> None:
     """Add a section type (``module:Class``), for projects that extend the rig."""
     SECTION_TYPES[name] = spec
+
+
+def section_types(profile: Profile | None = None) -> dict[str, str]:
+    """The bench's sections and those of the profile (default: the installed one)."""
+    prof = profile_load() if profile is None else profile
+    return {**SECTION_TYPES, **prof.config_sections}
 
 
 def _import(spec: str) -> type:
@@ -428,11 +432,13 @@ def default_config_path() -> Path:
     return PROJECT_ROOT / "config" / "rig.toml"
 
 
-def load_config(path: str | os.PathLike | None = None, *, data: dict | None = None) -> RigConfig:
+def load_config(path: str | os.PathLike | None = None, *, data: dict | None = None,
+                profile: Profile | None = None) -> RigConfig:
     """Load and check a rig configuration.
 
     ``data`` (a parsed TOML table) may be given instead of reading ``path``; ``path`` is still
-    used in messages and to resolve relative file names.
+    used in messages and to resolve relative file names. ``profile`` gives the system's own
+    sections (default: the installed profile; :data:`rig.profile.GENERIC` for the bench alone).
     """
     p = Path(path) if path is not None else default_config_path()
     shown = display_path(p)
@@ -448,14 +454,15 @@ def load_config(path: str | os.PathLike | None = None, *, data: dict | None = No
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{shown}: not valid TOML: {exc}") from None
     root = Where(shown)
-    unknown = [k for k in data if k not in SECTION_TYPES]
+    kinds = section_types(profile)
+    unknown = [k for k in data if k not in kinds]
     if unknown:
         k = unknown[0]
-        close = difflib.get_close_matches(k, list(SECTION_TYPES), n=1)
-        hint = f" (did you mean [{close[0]}]?)" if close else f" (known sections: {', '.join(SECTION_TYPES)})"
+        close = difflib.get_close_matches(k, list(kinds), n=1)
+        hint = f" (did you mean [{close[0]}]?)" if close else f" (known sections: {', '.join(kinds)})"
         raise ConfigError(f"{shown}: {k}: unknown section{hint}")
     sections: dict[str, Any] = {}
-    for name, spec in SECTION_TYPES.items():
+    for name, spec in kinds.items():
         many = spec.endswith("*")
         cls = _import(spec.rstrip("*"))
         w = root.child(name)

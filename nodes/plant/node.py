@@ -132,7 +132,7 @@ class PlantNode(Node):
             raise ConfigError(f"nodes.{name}.args: unknown key {unknown[0]!r} (known keys: noise, seed)")
         plant = getattr(cfg, "plant", None)
         if plant is None:
-            raise ConfigError("plant: expected a [plant] section (register it in rig.config.SECTION_TYPES)")
+            raise ConfigError("plant: expected a [plant] section (registered by the profile, nodes.profile)")
         return cls(name, plant, seed=args.get("seed"), noise=args.get("noise"), catalogue=catalogue_for_config(cfg))
 
     def reseed(self, seed: int) -> None:

@@ -271,32 +271,21 @@ args = {{ {args} }}
 
 #: Sections of the generic bench. The engine's sections ([plant], [controller], ...) check their
 #: own buses and messages even when absent; a toy rig is loaded without them.
-GENERIC_SECTIONS = ("rig", "bus", "nodes", "supervisor", "schedule")
-
-
 def load_toy(path: Path):
-    """Load a toy configuration with the generic sections only."""
+    """Load a toy configuration with the bench's own sections only (no system under test)."""
     import rig.config as rc
+    from rig.profile import GENERIC
 
-    saved = dict(rc.SECTION_TYPES)
-    try:
-        for k in list(rc.SECTION_TYPES):
-            if k not in GENERIC_SECTIONS:
-                del rc.SECTION_TYPES[k]
-        return rc.load_config(path)
-    finally:
-        rc.SECTION_TYPES.clear()
-        rc.SECTION_TYPES.update(saved)
+    return rc.load_config(path, profile=GENERIC)
 
 
-#: Command line of a toy node process: the runtime's entry point, with the generic sections only.
+#: Command line of a toy node process: the runtime's entry point, with the generic profile.
 RUNTIME_LAUNCHER = (
-    "import sys, rig.config as c\n"
-    "for k in list(c.SECTION_TYPES):\n"
-    "    if k not in {sections!r}: del c.SECTION_TYPES[k]\n"
+    "import os, sys\n"
+    "os.environ['RIG_PROFILE'] = 'generic'\n"
     "import rig.runtime\n"
     "sys.exit(rig.runtime.main(sys.argv[1:]))\n"
-).replace("{sections!r}", repr(GENERIC_SECTIONS))
+)
 
 
 # --------------------------------------------------------------------------- tests of the toy itself

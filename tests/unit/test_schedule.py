@@ -22,9 +22,7 @@ GENERIC = ("rig", "bus", "nodes", "supervisor", "schedule")
 @pytest.fixture
 def generic(monkeypatch):
     """Only the bench's own sections: the engine's sections are not under test here."""
-    for k in list(rc.SECTION_TYPES):
-        if k not in GENERIC:
-            monkeypatch.delitem(rc.SECTION_TYPES, k)
+    monkeypatch.setenv("RIG_PROFILE", "generic")
 
 
 def base() -> dict:

@@ -1,0 +1,56 @@
+"""The variable cycle engine's profile: what the generic bench (``rig/``) needs to know of it.
+
+Found by the bench through the entry point group ``rig.profile`` (see :mod:`rig.profile`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rig.profile import FaultStatus, LatencyProbe, Profile, SignalRef
+
+
+def design_values(cfg: Any) -> dict[str, float]:
+    """Design values of the named quantities, from ``[plant.engine]``."""
+    e = cfg.plant.engine
+    return {"nh": e.nh_design_pct, "pi_t": e.pi_t_design, "wf": e.wf_design_kg_s, "a8": e.a8_design_m2,
+            "a125": e.a125_design_m2}
+
+
+SIGNALS: dict[str, SignalRef] = {
+    "nh": SignalRef("DAQ_SPOOL", "NH_PCT", "nh", validity="NH_VALID"),
+    "pi_t": SignalRef("DAQ_GASPATH", "PI_T", "pi_t", validity="PI_T_VALID"),
+    "wf": SignalRef("ACT_WF_STATUS", "POSITION", "wf"),
+    "a8": SignalRef("ACT_A8_STATUS", "POSITION", "a8"),
+    "a125": SignalRef("ACT_A125_STATUS", "POSITION", "a125"),
+    "wf_cmd": SignalRef("CORE_DEMAND", "WF_DEMAND", "wf"),
+    "a8_cmd": SignalRef("CORE_DEMAND", "A8_DEMAND", "a8"),
+    "a125_cmd": SignalRef("CORE_DEMAND", "A125_DEMAND", "a125"),
+    "fhat_wf": SignalRef("CORE_STATUS", "FHAT_WF"),
+    "fhat_a8": SignalRef("CORE_STATUS", "FHAT_A8"),
+    "fhat_a125": SignalRef("CORE_STATUS", "FHAT_A125"),
+    "s_1": SignalRef("CORE_SMC", "S_1"),
+    "s_2": SignalRef("CORE_SMC", "S_2"),
+    "mode": SignalRef("CORE_STATUS", "MODE"),
+}
+
+PROFILE = Profile(
+    name="vce",
+    plant_impls=("nodes.plant.node:PlantNode",),
+    fault_status=FaultStatus("PLANT_STATUS", mask="FAULT_MASK", active="ACTIVE_FAULTS"),
+    signals=SIGNALS,
+    steady_keys=("wf", "a8", "a125", "nh", "pi_t"),
+    plot_panels=(("nh", "Δn_h (% of design)"), ("pi_t", "Δπ_t (% of design)"), ("wf", "ΔWf (% of design)"),
+                 ("a8", "ΔA8 (% of design)"), ("a125", "ΔA125 (% of design)")),
+    actuators=("wf", "a8", "a125"),
+    design_values=design_values,
+    config_sections={
+        "controller": "nodes.core.params:ControllerParams",
+        "plant": "nodes.plant.params:PlantParams",
+        "daq": "nodes.daq:DaqParams",
+        "actuators": "nodes.actuator:ActuatorParams",
+        "core": "nodes.core.modes:CoreParams",
+    },
+    status_order=("core",),
+    latency_probe=LatencyProbe("HS_PRESS", "COUNTER", "DAQ_GASPATH", "SAMPLE_SEQ", "CORE_DEMAND"),
+)

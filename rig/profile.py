@@ -1,0 +1,172 @@
+"""The profile: what the generic bench knows of the system under test, given by that system.
+
+``rig/`` knows buses, schedules, nodes and faults; it knows no engine. The engine's plant faults
+and their targets, the message that reports them, the named quantities that scenarios and
+benches read, the design values they are scaled by, the configuration sections of its nodes and
+its own subcommands come in through a :class:`Profile` that the system's package provides
+through the entry point group ``rig.profile`` (as python-can backends come through
+``can.interface``)::
+
+    [project.entry-points."rig.profile"]
+    vce = "nodes.profile:PROFILE"
+
+:func:`load` finds it; with no profile installed the bench runs as a plain TTCAN bench
+(:data:`GENERIC`: no plant faults, no named quantities). ``$RIG_PROFILE`` picks one by name when
+more than one is installed.
+
+>>> GENERIC.plant_faults, GENERIC.signals
+((), {})
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib.metadata import entry_points
+from typing import Any
+
+from rig.errors import ConfigError
+
+#: Entry point group of profiles.
+PROFILE_GROUP = "rig.profile"
+#: Entry point group of a profile's own subcommands (modules with ``add_subparser(sub)``).
+CLI_GROUP = "rig.cli"
+
+
+@dataclass(frozen=True)
+class SignalRef:
+    """A named quantity read from the bus: ``MESSAGE.SIGNAL``, scaled by the design value ``design``
+    (a key of :meth:`Profile.design_values`), optionally guarded by a validity signal of the same
+    message."""
+
+    message: str
+    signal: str
+    design: str | None = None
+    validity: str | None = None
+
+
+@dataclass(frozen=True)
+class FaultStatus:
+    """The message in which the plant reports its inserted faults: a bit mask of fault codes
+    (bit ``code`` set while that fault is in effect) and a count of active faults."""
+
+    message: str
+    mask: str
+    active: str
+
+
+@dataclass(frozen=True)
+class LatencyProbe:
+    """The sensor-to-demand chain that ``rig bench`` measures: a sample frame on the plant's bus
+    (with a counter), the DAQ frame that carries that sample's sequence number on the control
+    bus, and the demand frame that follows it."""
+
+    sample_message: str
+    sample_counter: str
+    daq_message: str
+    daq_sequence: str
+    demand_message: str
+
+
+@dataclass(frozen=True)
+class Profile:
+    """What a system under test tells the bench about itself.
+
+    Attributes
+    ----------
+    name : str
+        Short name (``vce``).
+    plant_faults : tuple of rig.faults.FaultSpec
+        Faults the plant inserts (owner ``plant``); node and bus faults are the bench's own.
+    plant_targets : tuple of rig.faults.Target
+        Their targets (actuators, sensors, wires).
+    plant_impls : tuple of str
+        ``module:Class`` of the node implementations that run the plant (the fault router sends
+        plant faults to the node running one of them).
+    fault_status : FaultStatus or None
+        Where the plant reports its faults.
+    signals : mapping of str to SignalRef
+        Named quantities (``nh``, ``pi_t``, ``wf_cmd``...) that scenarios, plots and campaigns read.
+    steady_keys : tuple of str
+        The quantities of a steady-state table, in order.
+    plot_panels : tuple of (str, str)
+        ``(quantity, axis label)`` panels of a scenario's report plot.
+    actuators : tuple of str
+        Actuator names in the order of the controller's F-hat vector.
+    design_values : callable
+        ``design_values(cfg) -> {key: value}``: the design point that :class:`SignalRef.design` names.
+    config_sections : mapping of str to str
+        Configuration sections of the profile's nodes (``name -> "module:Class"``).
+    status_order : tuple of str
+        Nodes listed first in status tables (the others follow in name order).
+    latency_probe : LatencyProbe or None
+        The chain ``rig bench`` measures.
+    """
+
+    name: str
+    plant_faults: tuple = ()
+    plant_targets: tuple = ()
+    plant_impls: tuple[str, ...] = ()
+    fault_status: FaultStatus | None = None
+    signals: Mapping[str, SignalRef] = field(default_factory=dict)
+    steady_keys: tuple[str, ...] = ()
+    plot_panels: tuple[tuple[str, str], ...] = ()
+    actuators: tuple[str, ...] = ()
+    design_values: Callable[[Any], dict[str, float]] = field(default=lambda cfg: {})
+    config_sections: Mapping[str, str] = field(default_factory=dict)
+    status_order: tuple[str, ...] = ()
+    latency_probe: LatencyProbe | None = None
+
+    def is_plant(self, impl: str) -> bool:
+        """Whether a node's ``impl`` (``module:Class``) runs the plant."""
+        return impl in self.plant_impls
+
+
+#: The bench with no system under test: TTCAN nodes, buses, node and bus faults only.
+GENERIC = Profile(name="generic")
+
+
+def load(name: str | None = None) -> Profile:
+    """The installed profile named ``name`` (default ``$RIG_PROFILE``, else the only one installed).
+
+    Raises
+    ------
+    ConfigError
+        When the named profile is not installed, or several are and none is named.
+    """
+    return _load(name or os.environ.get("RIG_PROFILE") or None)
+
+
+@lru_cache(maxsize=None)
+def _load(name: str | None) -> Profile:
+    eps = {ep.name: ep for ep in entry_points(group=PROFILE_GROUP)}
+    if name == GENERIC.name:
+        return GENERIC
+    if name is not None:
+        if name not in eps:
+            have = ", ".join(sorted(eps)) or "none"
+            raise ConfigError(f"profile {name!r}: not installed (entry point group {PROFILE_GROUP}: {have})")
+        return _checked(eps[name].load(), name)
+    if not eps:
+        return GENERIC
+    if len(eps) > 1:
+        raise ConfigError(f"profiles {', '.join(sorted(eps))} are installed: set $RIG_PROFILE to one of them")
+    (only,) = eps.values()
+    return _checked(only.load(), only.name)
+
+
+def _checked(obj: Any, name: str) -> Profile:
+    if not isinstance(obj, Profile):
+        raise ConfigError(f"profile {name!r}: entry point gives {type(obj).__name__}, expected rig.profile.Profile")
+    return obj
+
+
+def cli_modules() -> list[Any]:
+    """The subcommand modules that installed profiles add (entry point group ``rig.cli``), by name."""
+    return [ep.load() for ep in sorted(entry_points(group=CLI_GROUP), key=lambda e: e.name)]
+
+
+__all__ = ["CLI_GROUP", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_modules",
+           "load"]
