@@ -39,7 +39,8 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from nodes.calibration import HarnessCalibration
 from rig.config import NON_NEGATIVE, POSITIVE, num
@@ -244,7 +245,7 @@ class ActuatorNode(Node):
                        "lvdt_bad": 0, "lvdt_repeats": 0, "lvdt_faults": 0, "holds": 0, "safe_moves": 0}
 
     @classmethod
-    def from_config(cls, name: str, cfg, **args: Any) -> "ActuatorNode":
+    def from_config(cls, name: str, cfg, **args: Any) -> ActuatorNode:
         unknown = set(args) - {"actuator"}
         if unknown:
             raise ConfigError(f"nodes.{name}.args: unknown key {sorted(unknown)[0]!r} (known keys: actuator)")

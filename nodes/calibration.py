@@ -432,16 +432,16 @@ class HarnessCalibration:
         return self.drive[name].to_raw(eng_ma)
 
     @classmethod
-    def from_params(cls, p: "PlantParams") -> "HarnessCalibration":
+    def from_params(cls, p: PlantParams) -> HarnessCalibration:
         return _from_params(p)
 
     @classmethod
-    def from_config(cls, cfg: Any) -> "HarnessCalibration":
+    def from_config(cls, cfg: Any) -> HarnessCalibration:
         """From a loaded RigConfig (its ``plant`` section)."""
         return _from_params(cfg.plant)
 
 
-def _from_params(p: "PlantParams") -> HarnessCalibration:
+def _from_params(p: PlantParams) -> HarnessCalibration:
     s = p.sensors
     e = p.engine
     units = {"wf": "kg/s", "a8": "m2", "a125": "m2"}

@@ -41,7 +41,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -303,7 +304,7 @@ class DaqNode(Node):
         self.steps = 0
 
     @classmethod
-    def from_config(cls, name: str, cfg, **args: Any) -> "DaqNode":
+    def from_config(cls, name: str, cfg, **args: Any) -> DaqNode:
         unknown = set(args) - {"role"}
         if unknown:
             raise ConfigError(f"nodes.{name}.args: unknown key {sorted(unknown)[0]!r} (known keys: role)")

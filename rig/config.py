@@ -48,7 +48,7 @@ class Where:
     file: str
     key: str = ""
 
-    def child(self, name: str | int) -> "Where":
+    def child(self, name: str | int) -> Where:
         if isinstance(name, int):
             return Where(self.file, f"{self.key}[{name}]")
         return Where(self.file, f"{self.key}.{name}" if self.key else str(name))
@@ -406,7 +406,7 @@ class RigConfig:
     def bus_names(self) -> list[str]:
         return list(self.sections["bus"])
 
-    def with_name(self, name: str) -> "RigConfig":
+    def with_name(self, name: str) -> RigConfig:
         """A copy whose [rig].name is ``name``."""
         sections = dict(self.sections)
         sections["rig"] = dataclasses.replace(self.sections["rig"], name=name)

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping
 
 import can
 import cantools
@@ -288,7 +288,7 @@ class Encoder:
         Signal names the caller will provide; checked now.
     """
 
-    def __init__(self, codec: "Codec", name: str, signals: Iterable[str] = ()):
+    def __init__(self, codec: Codec, name: str, signals: Iterable[str] = ()):
         self.codec = codec
         self.msg = codec.message(name)
         self.name = name
@@ -317,7 +317,7 @@ class Encoder:
         self._limits = {s.name: (s.minimum, s.maximum) for s in self.msg.signals}
         self._ints = {s.name for s in self.msg.signals if s.scale == 1 and s.offset == 0 and not s.is_float}
         self._all_defaults = {s.name: 0 for s in self.msg.signals if s.multiplexer_ids is None}
-        self._layout = _compile(self.msg)
+        self._layout = _compile(self.msg) if codec.fast else None
         self._packer = _compile_packer(self._layout) if self._layout is not None else None
         self._length = self.msg.length
         self._muxed = self.msg.is_multiplexed()
@@ -325,6 +325,11 @@ class Encoder:
         self._seed = _e2e_seed(self.msg.frame_id)
         self._frame_id, self._extended, self._fd = self.msg.frame_id, self.msg.is_extended_frame, self.msg.is_fd
 
+
+    @property
+    def compiled(self) -> bool:
+        """Whether this encoder packs through the compiled fast path (else cantools)."""
+        return self._layout is not None
     def _prepare(self, signals: Mapping[str, float]) -> dict:
         data = dict(self._all_defaults) if not self._muxed else {}
         lims = self._lims
@@ -407,17 +412,21 @@ class Codec:
         DBC file.
     bus : str
         The bus name, used in messages.
+    fast : bool
+        Encode and decode the layouts it covers through compiled integer code (the default);
+        False sends every frame through cantools, the reference (for checking the fast path).
     """
 
-    def __init__(self, path: str | Path, bus: str = ""):
+    def __init__(self, path: str | Path, bus: str = "", *, fast: bool = True):
         self.path = Path(path)
+        self.fast = fast
         self.bus = bus or self.path.stem
         self.db = load_dbc(str(self.path))
         self._by_name = {m.name: m for m in self.db.messages}
         self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
         self._encoders: dict[str, Encoder] = {}
         # per message: fast layout (None: cantools decodes)
-        self._layouts: dict[str, tuple | None] = {m.name: _compile(m) for m in self.db.messages}
+        self._layouts: dict[str, tuple | None] = {m.name: _compile(m) if fast else None for m in self.db.messages}
         self._decoders = {n: _compile_decoder(lay) for n, lay in self._layouts.items() if lay is not None}
         # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed
         self._rx: dict[tuple[int, bool], tuple] = {}
@@ -438,6 +447,11 @@ class Codec:
 
     def has(self, name: str) -> bool:
         return name in self._by_name
+
+    def compiled(self, name: str) -> bool:
+        """Whether frames of ``name`` go through the compiled fast path (else cantools)."""
+        self.message(name)
+        return self._layouts[name] is not None
 
     def names(self) -> list[str]:
         return list(self._by_name)

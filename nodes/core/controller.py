@@ -8,7 +8,8 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -84,7 +85,7 @@ class Controller:
         self.reset([0.0] * self.n)
 
     @classmethod
-    def from_params(cls, params: ControllerParams) -> "Controller":
+    def from_params(cls, params: ControllerParams) -> Controller:
         """Design everything for ``params`` (DesignError names a failing condition).
 
         A model, weights or gains that are finite but numerically unusable (a singular or

@@ -107,7 +107,7 @@ def plot(res: SimResult, path: str | Path) -> Path:
     if fig_id != "fig4":
         for ax in axes:
             ax.grid(alpha=0.3)
-            ax.set_xlabel(f"time after the command (s)")
+            ax.set_xlabel("time after the command (s)")
             ax.axvline(0.0, color="0.8", lw=0.8, zorder=0)
         axes[0].legend(fontsize=8)
     law = {"smc": "SMC", "asmc": "ASMC", "observer": "SMO"}.get(res.law, res.law)

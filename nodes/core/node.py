@@ -48,14 +48,15 @@ The node's step cost is dominated by the controller's update (about 40 us in CPy
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from nodes.calibration import Normalisation, calibration
 from nodes.core.controller import Controller
 from nodes.core.modes import CMD_RESULTS, MODES, CommandGate, CoreParams, dbc_choices
 from nodes.core.params import LAWS, ControllerParams
 from rig.dbc import Codec
-from rig.errors import ConfigError, RigError
+from rig.errors import ConfigError
 from rig.node import Node, Rx, Tx
 
 #: A step that comes this many control periods late or more runs this many updates, each longer.
@@ -160,7 +161,7 @@ class CoreNode(Node):
         self._refresh_law_status()
 
     @classmethod
-    def from_config(cls, name: str, cfg, **args: Any) -> "CoreNode":
+    def from_config(cls, name: str, cfg, **args: Any) -> CoreNode:
         unknown = set(args) - {"dcs_bus"}
         if unknown:
             raise ConfigError(f"nodes.{name}.args: unknown key {sorted(unknown)[0]!r} (known keys: dcs_bus)")

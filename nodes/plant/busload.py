@@ -121,7 +121,7 @@ def harness_load(params: PlantParams, db: Any, bitrate: float, bus: str = "harne
     return out
 
 
-def harness_load_from_config(cfg: "RigConfig") -> HarnessLoad:
+def harness_load_from_config(cfg: RigConfig) -> HarnessLoad:
     """:func:`harness_load` for a loaded configuration (its [plant] and its harness [bus.*])."""
     from rig.dbc import load_dbc
 

@@ -9,7 +9,8 @@ component-level model can replace it by naming another ``module:Class`` in
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import expm
@@ -133,7 +134,7 @@ class LinearEngine:
         self._u = (0.0, 0.0, 0.0)
 
     @classmethod
-    def from_params(cls, p: "EngineParams") -> "LinearEngine":
+    def from_params(cls, p: EngineParams) -> LinearEngine:
         return cls(
             p.a,
             p.b,
@@ -194,7 +195,7 @@ class LinearEngine:
         }
 
 
-def build_engine(p: "EngineParams") -> EngineModel:
+def build_engine(p: EngineParams) -> EngineModel:
     """The engine model named by ``[plant.engine].model``."""
     mod, _, cls = p.model.partition(":")
     try:

@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rig.errors import RigError, UsageError
+from rig.errors import UsageError
 from rig.vcan.initramfs import ensure_initramfs
 from rig.vcan.kernel import Kernel, cache_root, ensure_kernel, ensure_vmlinux
 from rig.vcan.tools import require_tool

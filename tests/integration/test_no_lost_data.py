@@ -22,7 +22,6 @@ Run as a script, this file is a sender: ``python test_no_lost_data.py sender BUS
 from __future__ import annotations
 
 import io
-import os
 import signal
 import subprocess
 import sys
@@ -141,7 +140,7 @@ class Recording:
         self.p = subprocess.Popen(rig_cmd("record", "--wait", "-q", str(out), "dcs", "harness", *extra), cwd=ROOT,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for bus in ("dcs", "harness"):
-            _wait(lambda: any(c["pid"] == self.p.pid for c in _clients(bus)) or self.p.poll() is not None, 60,
+            _wait(lambda bus=bus: any(c["pid"] == self.p.pid for c in _clients(bus)) or self.p.poll() is not None, 60,
                   f"recorder on {bus}")
             assert self.p.poll() is None, self.p.communicate()[1]
 
@@ -217,7 +216,7 @@ def _run_full_load(tmp_path: Path, seconds: float, sig: int, suffix: str) -> dic
         # every frame has left the broker: its counts are final
         on_bus = {}
         for bus in ("dcs", "harness"):
-            _wait(lambda: _stats(bus)["pending_frames"] == 0, 30, f"{bus} drained")
+            _wait(lambda bus=bus: _stats(bus)["pending_frames"] == 0, 30, f"{bus} drained")
             st = _stats(bus)
             on_bus[bus] = st["frames"]
             # nobody was cut off for stalling, nothing dropped by the broker

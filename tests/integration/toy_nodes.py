@@ -11,7 +11,8 @@ seven) and the real harness DBC on the other bus.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from rig.errors import ConfigError
 from rig.node import Node, Rx, Tx
@@ -58,7 +59,7 @@ class Broken(Node):
     """A node whose configuration is refused: the runtime exits 2 with one "error:" line."""
 
     @classmethod
-    def from_config(cls, name: str, cfg: Any, **args: Any) -> "Broken":
+    def from_config(cls, name: str, cfg: Any, **args: Any) -> Broken:
         raise ConfigError(f"nodes.{name}: toy node broken on purpose")
 
 

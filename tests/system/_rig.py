@@ -25,7 +25,8 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
+from collections.abc import Iterable, Sequence
 
 import can
 
@@ -177,7 +178,7 @@ class Rig:
         self._sched: tuple | None = None
 
     # ------------------------------------------------------------------ up / down
-    def __enter__(self) -> "Rig":
+    def __enter__(self) -> Rig:
         t0 = time.monotonic()
         r = rig_cli("up", "--config", str(self.config_path), "--bus", "rigbus", "--name", self.name)
         self.up_s = time.monotonic() - t0

@@ -46,11 +46,11 @@ def test_fig13_hil_matches_lockstep(name, tmp_path):
         band = next(c for c in r.checks if c.kind == "band" and "n_h" in c.name)
         assert settle.passed, f"{r.mode}: {describe(r)}"
         assert band.passed, f"{r.mode}: {describe(r)}"
-    h, l = hil.figures["steady_state_pct"], ls.figures["steady_state_pct"]
+    h, lk = hil.figures["steady_state_pct"], ls.figures["steady_state_pct"]
     for k in ("wf", "a8", "a125"):
-        assert h[k] is not None and l[k] is not None, (k, h, l)
+        assert h[k] is not None and lk[k] is not None, (k, h, lk)
         # within 5 % of each value; a value at zero (the locked A8) within 0.1 % of design
-        assert abs(h[k] - l[k]) <= max(0.05 * abs(l[k]), 0.1), f"{k}: HIL {h[k]:+.3f} vs lockstep {l[k]:+.3f}"
+        assert abs(h[k] - lk[k]) <= max(0.05 * abs(lk[k]), 0.1), f"{k}: HIL {h[k]:+.3f} vs lockstep {lk[k]:+.3f}"
     # the recording holds both buses' traffic, in candump -L format
     text = (tmp_path / "hil.log").read_text()
     assert " dcs 010#" in text and " harness 080#" in text

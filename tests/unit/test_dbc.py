@@ -148,7 +148,7 @@ def test_tracker_counter_hysteresis_and_timeout():
     # good frames bring it back, one success at a time (hysteresis)
     goods = []
     for _ in range(4):
-        d = tr.update(t, enc.encode({"NH_PCT": 100.0}))
+        tr.update(t, enc.encode({"NH_PCT": 100.0}))
         goods.append(tr.valid("DAQ_SPOOL", t))
         t += 0.01
     assert goods[0] is False and goods[-1] is True

@@ -27,9 +27,19 @@ KEY = bytes(range(32))
 
 def _reference_codec(path: Path) -> Codec:
     """A codec with the fast path switched off: every frame goes through cantools."""
-    c = Codec(path)
-    c._layouts = {n: None for n in c._layouts}
-    return c
+    return Codec(path, fast=False)
+
+
+def _mux(m) -> tuple[str, set[int]]:
+    """The multiplexer signal of a message and its defined values: those its branches' signals name
+    and those of its value table (a branch may carry no signal, as TEST_CMD's clear_all)."""
+    sig = next(s for s in m.signals if s.is_multiplexer)
+    mux = sig.name
+    ids = set(sig.choices or {})
+    for s in m.signals:
+        if s.multiplexer_signal == mux and s.multiplexer_ids:
+            ids.update(s.multiplexer_ids)
+    return mux, ids
 
 
 def _cases() -> list[tuple[str, str, int | None]]:
@@ -38,11 +48,10 @@ def _cases() -> list[tuple[str, str, int | None]]:
     for bus, path in PATHS.items():
         c = Codec(path)
         for m in c.db.messages:
-            muxes = m._codecs["multiplexers"]
-            if not muxes:
+            if not any(s.is_multiplexer for s in m.signals):
                 out.append((bus, m.name, None))
-            for branches in muxes.values():
-                out.extend((bus, m.name, mux_id) for mux_id in sorted(branches))
+            else:
+                out.extend((bus, m.name, mux_id) for mux_id in sorted(_mux(m)[1]))
     return out
 
 
@@ -54,9 +63,9 @@ def test_every_message_of_the_rig_is_compiled():
     """The rig's DBCs use only layouts the fast path covers (else it would silently be slow)."""
     for path in PATHS.values():
         c = Codec(path)
-        assert all(layout is not None for layout in c._layouts.values()), c._layouts
+        assert all(c.compiled(n) for n in c.names()), [n for n in c.names() if not c.compiled(n)]
         for m in c.db.messages:
-            assert Encoder(c, m.name)._layout is not None
+            assert Encoder(c, m.name).compiled
 
 
 def _signals_of(codec: Codec, name: str, mux_id: int | None) -> list:
@@ -113,8 +122,7 @@ def _same(a: dict, b: dict) -> bool:
 def test_fast_encode_and_decode_equal_cantools(bus, name, mux_id, data):
     fast_c, ref_c = Codec(PATHS[bus]), _reference_codec(PATHS[bus])
     fast, ref = Encoder(fast_c, name), Encoder(ref_c, name)
-    ref._layout = None
-    assert fast._layout is not None
+    assert fast.compiled and not ref.compiled
     for _ in range(3):  # the alive counters run along
         values = data.draw(_values(fast_c, name, mux_id))
         counter = data.draw(st.none() | st.integers(-20, 40))
@@ -159,14 +167,13 @@ def test_undefined_multiplexer_values():
     c, ref = Codec(PATHS["dcs"]), _reference_codec(PATHS["dcs"])
     for name in ("MON_CMD", "TEST_CMD"):
         m = c.message(name)
-        defined = set(m._codecs["multiplexers"][next(iter(m._codecs["multiplexers"]))])
+        mux_name, defined = _mux(m)
         for mux in range(16):
             frame = can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=bytes([mux]) + bytes(m.length - 1))
             d, r = c.decode(frame), ref.decode(frame)
             assert d.status == r.status == ("length" if mux not in defined else "auth")
             assert d.signals == r.signals
         enc = Encoder(c, name)
-        mux_name = m._codecs["multiplexers"].copy().popitem()[0]
         with pytest.raises(DbcError):
             enc.encode({mux_name: 9}, secoc=SecOC(KEY), freshness=1)
 
@@ -217,7 +224,7 @@ def test_seeded_e2e_crc_equals_e2e_crc(frame_id, payload, data):
 def test_prepare_keeps_unknown_keys_and_counts_non_finite():
     c = Codec(PATHS["dcs"])
     fast, ref = Encoder(c, "CORE_DEMAND"), Encoder(_reference_codec(PATHS["dcs"]), "CORE_DEMAND")
-    ref._layout = None
+    assert fast.compiled and not ref.compiled
     vals = {"MODE": 1.6, "WF_DEMAND": math.nan, "A8_DEMAND": 9.0, "A125_DEMAND": -1.0, "NOT_A_SIGNAL": math.inf}
     assert fast.encode(vals).data == ref.encode(vals).data
     assert fast.clamped == ref.clamped == 4
@@ -232,11 +239,13 @@ def test_generated_decoders_equal_the_layout_interpreter(bus, data):
     from rig.dbc import _fast_unpack
 
     c = Codec(PATHS[bus])
-    name = data.draw(st.sampled_from(sorted(n for n, fn in c._decoders.items() if fn is not None)))
+    name = data.draw(st.sampled_from(sorted(m.name for m in c.db.messages if not m.is_multiplexed())))
     x = data.draw(st.integers(0, (1 << (8 * c.message(name).length)) - 1))
     want: dict = {}
-    assert _fast_unpack(c._layouts[name], x, want)
-    assert _same(c._decoders[name](x), want)
+    assert _fast_unpack(_compile(c.message(name)), x, want)
+    frame = can.Message(arbitration_id=c.message(name).frame_id, data=x.to_bytes(c.message(name).length, "little"),
+                        is_extended_id=False)
+    assert _same(c.decode(frame).signals, want)
 
 
 @pytest.mark.parametrize("bus", list(PATHS))

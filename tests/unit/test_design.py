@@ -31,7 +31,7 @@ C_PI = np.array([[0.0, 1.0]])
 
 
 def check_canonical(A, B, C, cf):
-    n, m, p = cf.n, cf.m, cf.p
+    n, p = cf.n, cf.p
     q = n - p
     # eq. 5: the faulty inputs enter only the measured block, and y = x2
     assert np.allclose(cf.B_t[:q], 0.0, atol=1e-10)

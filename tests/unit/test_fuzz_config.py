@@ -263,7 +263,7 @@ def test_garbage_toml_is_refused_in_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("content", [b"", b"\xff\xfe\x00garbage", b"\x00" * 64, b"[rig]\nname = \"\xe9\"\n",
-                                     "[[bus]]\n".encode(), b"bus = 5\n", b"[bus.dcs]\n", b"[nodes.core]\nimpl = 1\n"])
+                                     b"[[bus]]\n", b"bus = 5\n", b"[bus.dcs]\n", b"[nodes.core]\nimpl = 1\n"])
 def test_odd_files_are_refused_in_one_line(content, tmp_path):
     p = tmp_path / "rig.toml"
     p.write_bytes(content)

@@ -260,7 +260,7 @@ def test_blast_learns_one_message_at_a_time_when_it_rotates():
         def traffic():  # four of the learnable messages, again and again
             encs = {n: DCS.encoder(n) for n in ("REF", "DAQ_SPOOL", "DAQ_GASPATH", "CORE_DEMAND")}
             while not stop.is_set():
-                for n, e in encs.items():
+                for e in encs.values():
                     pair.rx.send(e.encode({}))
                     on_bus[0] += 1
                 time.sleep(0.001)

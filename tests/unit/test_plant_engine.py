@@ -66,7 +66,7 @@ def test_piecewise_constant_input_matches_an_ode_solver():
     xs = [eng.step(h, u) for u in us]
     x = np.zeros(2)
     for k, u in enumerate(us):
-        sol = solve_ivp(lambda t, x: A45 @ x + B45 @ u, (0, h), x, rtol=1e-12, atol=1e-14)
+        sol = solve_ivp(lambda t, x, u=u: A45 @ x + B45 @ u, (0, h), x, rtol=1e-12, atol=1e-14)
         x = sol.y[:, -1]
         assert np.max(np.abs(x - xs[k])) < 1e-9
 
@@ -114,7 +114,7 @@ class QuasiStaticEngine:
         self._x = np.zeros(2)
 
     @classmethod
-    def from_params(cls, p: EngineParams) -> "QuasiStaticEngine":
+    def from_params(cls, p: EngineParams) -> QuasiStaticEngine:
         return cls(p)
 
     def reset(self, x0=None) -> None:
