@@ -50,14 +50,16 @@ class Controller:
         self.outputs = list(params.outputs)
         self.smc = smc_design(A, B, params.s1, params.phi)
         op = params.observer
-        self._obs_idx = [self.inputs.index(a) for a in op.actuators]
-        self._known_idx = [i for i in range(self.m) if i not in self._obs_idx]
-        self._out_idx = [self.outputs.index(o) for o in op.outputs]
-        C_obs = np.eye(self.n)[self._out_idx]
-        self.obs_design = design_observer(A, B[:, self._obs_idx], C_obs, op.a22s, op.q2, op.rho, op.delta)
+        #: Indices into the inputs of the actuators whose effectiveness the observer estimates,
+        #: of the other (known) inputs, and into the outputs of the measured ones it uses.
+        self.obs_idx = [self.inputs.index(a) for a in op.actuators]
+        self.known_idx = [i for i in range(self.m) if i not in self.obs_idx]
+        self.out_idx = [self.outputs.index(o) for o in op.outputs]
+        C_obs = np.eye(self.n)[self.out_idx]
+        self.obs_design = design_observer(A, B[:, self.obs_idx], C_obs, op.a22s, op.q2, op.rho, op.delta)
         self.observer = SlidingModeObserver(
-            self.obs_design, B[:, self._known_idx], excitation_min=op.excitation_min, max_step_s=op.max_step_s,
-            filter_tau_s=op.filter_tau_s, f_prior=[params.fhat[i] for i in self._obs_idx],
+            self.obs_design, B[:, self.known_idx], excitation_min=op.excitation_min, max_step_s=op.max_step_s,
+            filter_tau_s=op.filter_tau_s, f_prior=[params.fhat[i] for i in self.obs_idx],
         )
         kw = dict(eta0=params.eta0, epsilon=params.epsilon, gamma=params.gamma, fhat_min=params.fhat_min)
         self.lqr_K = lqr_design(A, params.lqr.q, params.lqr.r)
@@ -106,7 +108,7 @@ class Controller:
         f = list(self._fhat_fixed)
         if self._fhat_source == "observer":
             lo = self.params.fhat_min
-            for k, i in enumerate(self._obs_idx):
+            for k, i in enumerate(self.obs_idx):
                 f[i] = min(1.0, max(lo, self.observer.f_hat[k]))
         return f
 
@@ -210,9 +212,9 @@ class Controller:
             self.bad_inputs += 1
             return list(self.u)
         u_prev = self.u
-        oi = self._obs_idx
-        self.observer.step(dt, [y[j] for j in self._out_idx], [u_prev[i] for i in oi],
-                           [u_prev[i] for i in self._known_idx])
+        oi = self.obs_idx
+        self.observer.step(dt, [y[j] for j in self.out_idx], [u_prev[i] for i in oi],
+                           [u_prev[i] for i in self.known_idx])
         if self._fhat_source == "observer":
             f = self._fhat_wanted()
             if f != self.alloc.fhat:
@@ -277,7 +279,7 @@ class Controller:
             "fhat": list(alloc.fhat),
             "fhat_source": self._fhat_source,
             "fhat_fixed": list(self._fhat_fixed),
-            "fhat_observer": {self.inputs[i]: obs.f_hat[k] for k, i in enumerate(self._obs_idx)},
+            "fhat_observer": {self.inputs[i]: obs.f_hat[k] for k, i in enumerate(self.obs_idx)},
             "fhat_held": obs.held,
             "observer_sliding": obs.sliding,
             "e_y": list(obs.e_y),

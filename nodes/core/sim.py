@@ -197,9 +197,9 @@ def run_fig4(params: ControllerParams, *, dt: float = 0.001, progress: Callable 
     # the paper's Fig. 4 is the reconstruction itself: a short low-pass only, whatever the rig's
     # closed loop filters the estimate with ([controller.observer].filter_tau_s)
     obs.filter_tau_s = min(obs.filter_tau_s, FIG4_FILTER_TAU_S)
-    ia = ctrl._obs_idx
-    ik = ctrl._known_idx
-    io = ctrl._out_idx
+    ia = ctrl.obs_idx
+    ik = ctrl.known_idx
+    io = ctrl.out_idx
     n, m = ctrl.n, ctrl.m
     Ad, Bd = discretise(ctrl.A, ctrl.B, dt)
     u = np.zeros(m)

@@ -96,7 +96,7 @@ def compute(params, fhat=None, allocation=None) -> dict:
     cf = od.cf
     M = allocation_matrix(params.allocation, ctrl.B, params.fhat, params.weights)
     rep = eq27(ctrl.B, M, params.eta0)
-    ia = ctrl._obs_idx
+    ia = ctrl.obs_idx
     paper_f = [1.0] * ctrl.m
     for i in ia:
         paper_f[i] = PAPER_FHAT_A8

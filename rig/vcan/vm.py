@@ -34,6 +34,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,7 +111,7 @@ class VmSpec:
     rw_dirs: list[str] = field(default_factory=list)
 
 
-def guest_env(environ: dict[str, str] | os._Environ, extra: dict[str, str] | None = None) -> dict[str, str]:
+def guest_env(environ: Mapping[str, str], extra: dict[str, str] | None = None) -> dict[str, str]:
     """The environment the command gets in the guest, taken from the caller's ``environ``.
 
     Variables in :data:`PASSED_ENV` and those starting with ``RIG_`` or ``LC_`` pass through;
