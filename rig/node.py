@@ -57,7 +57,12 @@ class Tx:
 
 
 class Node:
-    """Base class of every node. Subclasses override :meth:`step` and set :attr:`subscriptions`."""
+    """Base class of every node. Subclasses override :meth:`step` and set :attr:`subscriptions`.
+
+    The node protocol: the runtime (or the lockstep harness) calls :meth:`step` with time and
+    the frames received since the last step, asks :meth:`status` for the metrics file, and
+    hands over its own figures through the :meth:`rt_metrics` hook. Nothing else passes between
+    a node and its runtime: neither writes the other's attributes."""
 
     #: Node name (the key of its [nodes.NAME] table).
     name: str = "node"
@@ -72,6 +77,15 @@ class Node:
     def status(self) -> dict[str, Any]:
         """Node-specific live status, merged into the node's metrics (law, mode, faults...)."""
         return {}
+
+    def rt_metrics(self, metrics: Mapping[str, float]) -> None:
+        """Hook: the runtime's own figures for this node, given just before each step.
+
+        ``metrics`` holds ``overruns`` (missed step deadlines and steps longer than a period,
+        since start) and ``tet_max_us`` (the largest step execution time of the last second, in
+        microseconds; 0 outside real time). A node that reports them (the plant's status frame)
+        keeps a copy; the default ignores them. The lockstep harness gives the same figures
+        (``tet_max_us`` is 0 there)."""
 
     @classmethod
     def from_config(cls, name: str, cfg: "RigConfig", **args: Any) -> "Node":

@@ -76,9 +76,7 @@ class PlantFault:
         self.live = t >= self.start_s
         on = self.live
         if on and self.req.intermittent:
-            period = (self.req.on_ms + self.req.off_ms) * 1e-3
-            phase = (t - self.start_s) % period
-            on = phase < self.req.on_ms * 1e-3
+            on = self.req.duty_on(t - self.start_s)
         self.effective = on
         self.edge = on and not was
         if self.req.fault.name == "intermittent" and self.live:

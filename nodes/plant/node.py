@@ -22,7 +22,7 @@ measures the piston itself.
 PLANT_STATUS: ``ACTIVE_FAULTS`` counts the live faults (started and not expired; an intermittent
 fault counts during its off bursts too, a fault with a later start does not), ``FAULT_MASK`` has
 bit ``code`` set for each of their types (:mod:`rig.faults` codes), ``OVERRUNS`` (modulo 256) and
-``TET_MAX_US`` (clipped to 2550) come from :attr:`PlantNode.rt_metrics`, which the runtime sets.
+``TET_MAX_US`` (clipped to 2550) come from the runtime through the node's ``rt_metrics`` hook.
 
 Faults are inserted by TEST_CMD frames (a receiver of the ``plant`` owner: node and bus faults are
 ignored, bad commands refused and counted per reason) or by :meth:`PlantNode.inject` (scenario
@@ -103,9 +103,9 @@ class PlantNode(Node):
         self.h = p.step_s
         self.n_io = p.steps_per(p.io_period_ms)
         self.n_status = p.steps_per(p.status_period_ms)
-        #: Set by the runtime: step overruns and the largest step execution time (us) of the
-        #: last status period.
-        self.rt_metrics: dict[str, float] = {"overruns": 0, "tet_max_us": 0}
+        #: The runtime's figures (its ``rt_metrics`` hook): step overruns and the largest step
+        #: execution time (us) of the last second.
+        self.runtime_figures: dict[str, float] = {"overruns": 0, "tet_max_us": 0}
         self.engine: EngineModel = build_engine(p.engine)
         self.actuators = {a: ServoActuator(a, p.actuators[a]) for a in ACTUATORS}
         s = p.sensors
@@ -390,7 +390,7 @@ class PlantNode(Node):
 
     def _status_frame(self) -> Tx:
         live = self.faults.live()
-        rt = self.rt_metrics or {}
+        rt = self.runtime_figures
         sig = {
             "ACTIVE_FAULTS": min(len(live), 255),
             "FAULT_MASK": self.faults.mask(),
@@ -461,6 +461,10 @@ class PlantNode(Node):
             y[f"{a}_{self.cal.actuator[a].unit.replace('/', '_')}"] = self.cal.actuator[a].eng(self.actuators[a].x_mm)
         return y
 
+    def rt_metrics(self, metrics: Mapping[str, float]) -> None:
+        """The runtime's hook (:meth:`rig.node.Node.rt_metrics`): kept for PLANT_STATUS and status."""
+        self.runtime_figures = dict(metrics)
+
     def status(self) -> dict[str, Any]:
         live = self.faults.live()
         acts = {}
@@ -493,5 +497,5 @@ class PlantNode(Node):
             "rx_ignored": self.rx_ignored,
             "noise": self.noise,
             "seed": self.seed,
-            "rt": dict(self.rt_metrics or {}),
+            "rt": dict(self.runtime_figures),
         }

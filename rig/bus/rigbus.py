@@ -619,6 +619,13 @@ class RigBus(can.BusABC):
         """Whether the bus is attached to a broker right now."""
         return self._connected.is_set()
 
+    def fileno(self) -> int:
+        """The descriptor of the connection to the broker, for ``select`` (as python-can's
+        backends have): readable when the broker has sent something; -1 while disconnected.
+        It changes when the bus reconnects (:attr:`reconnects`): ask again before each wait."""
+        sock = self._sock
+        return sock.fileno() if sock is not None else -1
+
     def stats(self, window_s: float = 1.0) -> dict:
         """The broker's statistics for this bus (see :mod:`rig.bus`)."""
         return control.rigbus_control(self.rig, self.bus_name, {"op": "stats", "window_s": window_s},

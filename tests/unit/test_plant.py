@@ -108,7 +108,7 @@ def test_doctests():
 def test_node_contract():
     plant = PlantNode()
     assert plant.subscriptions == {"harness": ["HS_DRIVE_WF", "HS_DRIVE_A8", "HS_DRIVE_A125", "TEST_CMD"]}
-    assert plant.rt_metrics == {"overruns": 0, "tet_max_us": 0}
+    assert plant.status()["rt"] == {"overruns": 0, "tet_max_us": 0}
     out = plant.step(5.0, [])
     assert [tx.name for tx in out] == list(IO_MESSAGES) + ["PLANT_STATUS"]
 
@@ -382,13 +382,13 @@ def test_refused_drive_frames_are_counted_and_not_used():
 def test_plant_status_frame_reports_runtime_metrics_and_faults():
     plant = PlantNode()
     plant.step(0.0, [])
-    plant.rt_metrics = {"overruns": 300, "tet_max_us": 5000.0}
+    plant.rt_metrics({"overruns": 300, "tet_max_us": 5000.0})
     plant.inject("lock", "a8")
     plant.inject("bias", "nh", 0.5)
     out = run(plant, 0.1, t0=0.001)[-1][1]
     st = [tx for tx in out if tx.name == "PLANT_STATUS"][0].signals
     assert st == {"ACTIVE_FAULTS": 2, "FAULT_MASK": (1 << 2) | (1 << 8), "OVERRUNS": 44, "TET_MAX_US": 2550.0}
-    plant.rt_metrics = {"overruns": 3, "tet_max_us": 87.0}
+    plant.rt_metrics({"overruns": 3, "tet_max_us": 87.0})
     out = run(plant, 0.2, t0=0.101)[-1][1]
     st = [tx for tx in out if tx.name == "PLANT_STATUS"][0].signals
     assert st["OVERRUNS"] == 3 and st["TET_MAX_US"] == 87.0

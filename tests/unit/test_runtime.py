@@ -55,6 +55,11 @@ class Ref:
         return msg
 
 
+def counts(sh: NodeShell, now: float = 0.0) -> dict[str, int]:
+    """The shell's counters, as its metrics (the ``counts`` of the metrics file) give them."""
+    return sh.snapshot(now)["counts"]
+
+
 def synced(sh: NodeShell, start: float = 1.0) -> tuple[Ref, float]:
     """Feed the integration REF and one more: returns the REF maker and the start of the armed cycle."""
     ref = Ref(sh)
@@ -67,10 +72,10 @@ def test_first_ref_only_synchronises_then_slots_are_armed(cfg):
     sh = shell(cfg, "n3")
     ref = Ref(sh)
     sh.on_frame("tt", ref.at(0.99))
-    assert sh.synced and sh._trig == []  # integration cycle
+    assert sh.synced and sh.tx.triggers == []  # integration cycle
     sh.on_frame("tt", ref.at(1.0))
-    (t, planned, w), = sh._trig
-    assert w.name == "T3_DATA" and t == planned == pytest.approx(1.0 + 2300e-6)
+    (trig,) = sh.tx.triggers
+    assert trig.window.name == "T3_DATA" and trig.t == trig.planned == pytest.approx(1.0 + 2300e-6)
 
 
 def test_slot_sends_latest_buffer_value_within_tx_enable(cfg):
@@ -87,8 +92,8 @@ def test_slot_sends_latest_buffer_value_within_tx_enable(cfg):
     data = sh.bus["tt"].codec.decode(o.msg)
     assert data.status == "ok" and data.signals["VALUE"] == sh.node.steps
     sh.record_send(o, trig + 100e-6)
-    assert sh.slot_offset.summary(trig + 1, 1e6)["max"] == pytest.approx(100.0)
     assert sh.run(trig + 200e-6) == []  # the slot is served once
+    assert sh.snapshot(trig + 1)["slot_offset_us"]["max"] == pytest.approx(100.0)
 
 
 def test_missed_trigger_is_lost_not_sent_late(cfg):
@@ -97,7 +102,7 @@ def test_missed_trigger_is_lost_not_sent_late(cfg):
     sh.run(start + 0.0013)
     outs = sh.run(start + 2300e-6 + 401e-6)  # beyond the 400 us Tx enable
     assert [o for o in outs if o.kind == "slot"] == []
-    assert sh.counts["lost_slots"] == 1
+    assert counts(sh)["lost_slots"] == 1
     # the value is not discarded: it goes out in the next cycle's slot
     sh.on_frame("tt", ref.at(start + 0.010))
     outs = sh.run(start + 0.010 + 2300e-6)
@@ -109,7 +114,7 @@ def test_empty_slot_when_the_node_produced_nothing(cfg):
     ref, start = synced(sh)
     sh.step_due = float("inf")  # no step before the window
     assert sh.run(start + 2300e-6) == []
-    assert sh.counts["empty_slots"] == 1 and sh.counts["lost_slots"] == 0
+    assert counts(sh)["empty_slots"] == 1 and counts(sh)["lost_slots"] == 0
 
 
 def test_guardian_refuses_and_counts_messages_without_a_window(tmp_path):
@@ -119,7 +124,7 @@ def test_guardian_refuses_and_counts_messages_without_a_window(tmp_path):
     for k in range(5):
         outs = sh.run(start + 0.002 * k)
         assert all(o.msg.arbitration_id != 0x102 for o in outs)
-    assert sh.counts["guardian_refusals"] == sh.counts["steps"] >= 4
+    assert counts(sh)["guardian_refusals"] == counts(sh)["steps"] >= 4
 
 
 def test_events_wait_for_the_arbitrating_window(cfg):
@@ -138,17 +143,17 @@ def test_event_queue_is_bounded(cfg):
     sh = shell(cfg, "n3", event_every=1)
     for k in range(100):
         sh.run(0.002 * (k + 1))
-    assert sh.counts["steps"] >= 99
-    assert len(sh.events) == 64 and sh.counts["event_overflow"] == sh.counts["steps"] - 64
+    assert counts(sh)["steps"] >= 99
+    assert len(sh.events) == 64 and counts(sh)["event_overflow"] == counts(sh)["steps"] - 64
 
 
 def test_overruns_and_late_steps(cfg):
     sh = shell(cfg, "n3")
     p = sh.period
     sh.run(p)
-    assert sh.counts["steps"] == 1 and sh.counts["overruns"] == 0
+    assert counts(sh)["steps"] == 1 and counts(sh)["overruns"] == 0
     sh.run(2 * p + 3.6 * p)  # three deadlines missed, and the one kept starts 0.6 period late
-    assert sh.counts["steps"] == 2 and sh.counts["overruns"] == 3 and sh.counts["late_steps"] == 1
+    assert counts(sh)["steps"] == 2 and counts(sh)["overruns"] == 3 and counts(sh)["late_steps"] == 1
     assert sh.step_due == pytest.approx(6 * p)
 
 
@@ -162,7 +167,7 @@ def test_a_node_that_raises_is_counted_not_fatal(cfg):
     sh = NodeShell(node, cfg, key=KEY)
     for k in range(3):
         assert sh.run(0.002 * (k + 1)) == []
-    assert sh.counts["step_errors"] == 3 and sh.counts["steps"] == 3
+    assert counts(sh)["step_errors"] == 3 and counts(sh)["steps"] == 3
 
 
 def test_bad_tx_is_counted(cfg):
@@ -176,15 +181,15 @@ def test_bad_tx_is_counted(cfg):
     node.name = "n3"
     sh = NodeShell(node, cfg, key=KEY)
     sh.run(0.002)
-    assert sh.counts["tx_errors"] == 2  # unknown message, not a Tx; the huge value is clamped by the encoder
+    assert counts(sh)["tx_errors"] == 2  # unknown message, not a Tx; the huge value is clamped by the encoder
 
 
 def test_unknown_and_unsubscribed_frames_are_counted_not_passed(cfg):
     sh = shell(cfg, "n3")
     sh.on_frame("tt", can.Message(arbitration_id=0x7EE, data=b"\x01", is_extended_id=False, timestamp=0.1))
     sh.on_frame("tt", can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False, timestamp=0.1))
-    assert sh.counts["unknown_frames"] == 1
-    assert sh.counts["bad_refs"] == 1  # a REF of the wrong length is not followed
+    assert counts(sh)["unknown_frames"] == 1
+    assert counts(sh)["bad_refs"] == 1  # a REF of the wrong length is not followed
     assert sh.inputs == []
     snap = sh.snapshot(0.2)
     assert snap["rx"]["unknown"] == 1 and snap["rx"]["length"] == 1
@@ -221,13 +226,14 @@ def test_master_refines_its_cycle_from_the_echo_of_its_ref(cfg):
     ref = next(o for o in outs if o.kind == "ref")
     sh.record_send(ref, sent)
     assert sh.is_master and sh.cycle_start == sent
-    t1 = sh._trig[0][0]
+    t1 = sh.tx.next_trigger.t
     echo = ref.msg
     echo.timestamp = sent + 150e-6 + frame_time_s(echo, 500_000)  # on the bus 150 us after the send
     sh.on_frame("tt", echo)
     assert sh.cycle_start == pytest.approx(sent + 150e-6)
-    assert sh._trig[0][0] == pytest.approx(t1 + 150e-6)
-    assert sh.inputs == [] and sh.counts["foreign_refs"] == 0
+    assert sh.tx.next_trigger.t == pytest.approx(t1 + 150e-6)
+    assert sh.next_event(sent)[0] == pytest.approx(t1 + 150e-6)
+    assert sh.inputs == [] and counts(sh, sent)["foreign_refs"] == 0
 
 
 def test_ref_jitter_and_membership_from_ref(cfg):
@@ -235,7 +241,7 @@ def test_ref_jitter_and_membership_from_ref(cfg):
     ref = Ref(sh)
     for k, dt in enumerate((0.0, 0.0101, 0.0201, 0.0300)):
         sh.on_frame("tt", ref.at(1.0 + dt, membership=0b01110))
-    s = sh.ref_jitter.summary(2.0, 1e6)
+    s = sh.snapshot(2.0)["ref_jitter_us"]
     assert s["n"] == 3 and s["max"] == pytest.approx(100.0, abs=0.2)
     assert sh.membership() == {"m1": True, "m2": True, "n3": True, "n4": False}
     assert sh.snapshot(1.1)["master"] == "m1"
@@ -251,8 +257,8 @@ def test_test_cmd_silence_for_this_node_only(cfg):
         msg = enc.encode(sig, freshness=int(t * 1000) + i, secoc=secoc, timestamp=t)
         sh3.on_frame("tt", msg)
         sh4.on_frame("tt", msg)
-    assert [f.name for f in sh3.faults] == ["silence"] and sh4.faults == []
-    assert sh3._silenced(t + 0.1) and not sh3._silenced(t + 0.6)
+    assert [f["name"] for f in sh3.snapshot(t)["faults"]] == ["silence"] and sh4.snapshot(t)["faults"] == []
+    assert sh3.faults.silenced(t + 0.1) and not sh3.faults.silenced(t + 0.6)
     f = sh3.snapshot(t + 0.1)["faults"][0]
     assert f["name"] == "silence" and f["code"] == 22 and f["until"] == pytest.approx(t + 0.5) and f["active"]
     assert sh3.snapshot(t + 0.7)["faults"] == []
@@ -418,20 +424,20 @@ def test_a_babbler_sends_a_burst_per_tick_and_backs_off_when_the_bus_refuses(cfg
 
     t = start + 0.008  # in the arbitrating window
     sh.run(t, emit=emit)  # the fault's first frame, then one burst per tick
-    assert len(sent) == 1 and sh._babble_due == pytest.approx(t + BABBLE_TICK_S)
+    assert len(sent) == 1 and sh.faults.babble_due == pytest.approx(t + BABBLE_TICK_S)
     sh.run(t + BABBLE_TICK_S, emit=emit)
     assert len(sent) == 3 and len(refused) == 1  # frame by frame, the burst stops at the first refusal
     # at the next tick it backs off, sending nothing
     t2 = t + 2 * BABBLE_TICK_S
     sh.run(t2, emit=emit)
-    assert len(sent) == 3 and len(refused) == 1 and sh.counts["babble_backoffs"] == 1
-    assert sh._babble_due == pytest.approx(t2 + BABBLE_BACKOFF_FRAMES * worst_frame_s(8, False, 500_000))
+    assert len(sent) == 3 and len(refused) == 1 and counts(sh)["babble_backoffs"] == 1
+    assert sh.faults.babble_due == pytest.approx(t2 + BABBLE_BACKOFF_FRAMES * worst_frame_s(8, False, 500_000))
     # while the bus accepts, each tick's burst carries that tick's frames at the fault's rate
     room[0] = 10**6
-    t3 = sh._babble_due
+    t3 = sh.faults.babble_due
     sh.run(t3, emit=emit)
     n = len(sent)
     sh.run(t3 + BABBLE_TICK_S, emit=emit)
     assert 19 <= len(sent) - n <= 20  # 1 ms at 20 kHz (the last one on the tick boundary)
-    assert sh._babble_due == pytest.approx(t3 + 2 * BABBLE_TICK_S)
-    assert sh.counts["babble_backoffs"] == 1 and len(refused) == 1
+    assert sh.faults.babble_due == pytest.approx(t3 + 2 * BABBLE_TICK_S)
+    assert counts(sh)["babble_backoffs"] == 1 and len(refused) == 1

@@ -1,0 +1,149 @@
+"""The process entry point of a node: ``python -m rig.runtime --config PATH --name RIG --node NODE``."""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import can
+
+from rig.errors import RigError, UsageError
+from rig.metrics import WriterProcess
+from rig.runtime.osrt import drop_realtime, request_cpu_latency, set_realtime, set_timer_slack
+from rig.runtime.realtime import RealTimeRunner
+from rig.runtime.shell import NodeShell
+from rig.schedule import build_schedule
+
+log = logging.getLogger("rig.runtime")
+
+class _PipeLogHandler(logging.Handler):
+    """Log records go to the writer process (a write to a log file on a busy disk can block for
+    milliseconds, and the loop must never wait for one)."""
+
+    def __init__(self, writer: WriterProcess):
+        super().__init__()
+        self.writer = writer
+        self.setFormatter(logging.Formatter(LOG_FORMAT))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.writer.log_line(self.format(record) + "\n")
+        except Exception:  # noqa: BLE001 - logging must never raise into the loop
+            self.handleError(record)
+
+
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m rig.runtime", description="Run one node of the rig.")
+    p.add_argument("--config", help="rig configuration (default: config/rig.toml)")
+    p.add_argument("--name", help="rig name (default: $RIG_NAME or [rig].name)")
+    p.add_argument("--node", required=True, help="node name ([nodes.NAME])")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--log-level", default=os.environ.get("RIG_LOG_LEVEL", "INFO"))
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
+    2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
+    args = _parse(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
+                        format=LOG_FORMAT)
+    writer: WriterProcess | None = None
+    from rig.config import load_config
+    from rig.node import build_node
+    from rig.paths import rig_name, run_dir
+    from rig.secoc import load_or_create_key, next_freshness
+
+    buses: dict[str, can.BusABC] = {}
+    runner: RealTimeRunner | None = None
+    # started under SCHED_FIFO (the supervisor's rt_priority): initialise at normal priority (the
+    # imports, the DBC and the node's set-up take most of a second of CPU, which at a real-time
+    # priority would hold up the running nodes on that CPU), then take the priority back to run
+    rt_prio = drop_realtime()
+    try:
+        cfg = load_config(args.config)
+        rig = rig_name(args.name or os.environ.get("RIG_NAME") or cfg.rig.name)
+        cfg = cfg.with_name(rig)
+        if args.node not in cfg.nodes:
+            raise UsageError(f"node {args.node!r}: not in [nodes] (expected one of {', '.join(sorted(cfg.nodes))})")
+        nc = cfg.nodes[args.node]
+        sched = build_schedule(cfg)
+        rd = run_dir(rig, cfg.rig.run_root)
+        key = load_or_create_key(rd)
+        node = build_node(cfg, args.node)
+        if nc.nice:
+            try:
+                os.nice(nc.nice)
+            except OSError as exc:
+                log.info("%s: nice %+d refused: %s", args.node, nc.nice, exc)
+        set_timer_slack(1)
+        writer = WriterProcess()
+        t0 = time.time()
+        tt = sched.bus if sched is not None and sched.bus in nc.buses else None
+        shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
+                          echo={tt: True} if tt else {}, realtime=True)
+        import rig.bus as rigbus_layer
+
+        def opener(b: str) -> can.BusABC:
+            return rigbus_layer.open_bus(b, cfg.bus[b], rig=rig, receive_own_messages=(b == tt),
+                                         can_filters=shell.filters(b))
+
+        for b in nc.buses:
+            buses[b] = opener(b)
+        root = logging.getLogger()
+        root.handlers[:] = [_PipeLogHandler(writer)]
+        runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
+                                writer=writer)
+        # everything built so far lives as long as the process: keep it out of the collector's
+        # full passes (which would otherwise stall the loop for milliseconds)
+        gc.collect()
+        gc.freeze()
+        runner.manual_gc()
+        if rt_prio:
+            set_realtime(rt_prio)
+            runner.read_priority()
+        rt = runner.rt_priority > 0
+        qos = ""
+        if rt and cfg.supervisor.cpu_latency_us >= 0:
+            qos_fd, why = request_cpu_latency(cfg.supervisor.cpu_latency_us)
+            qos = f", CPU latency request {cfg.supervisor.cpu_latency_us} us" if qos_fd is not None else \
+                f", no CPU latency request ({why})"
+        signal.signal(signal.SIGTERM, runner.request_stop)
+        signal.signal(signal.SIGINT, runner.request_stop)
+        log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
+                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "",
+                 f", SCHED_FIFO {runner.rt_priority}{qos}" if rt else "")
+        runner.run(args.duration)
+        dump = os.environ.get("RIG_RUNTIME_DUMP")
+        if dump:
+            runner.dump_samples(Path(dump) / f"{args.node}.samples.json")
+        return 0
+    except RigError as exc:
+        print(f"error: {str(exc).replace(chr(10), ' ')}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if runner is not None:
+            runner.close()
+            buses = runner.buses
+        for b in buses.values():
+            try:
+                b.shutdown()
+            except Exception:  # best effort at exit
+                pass
+        if writer is not None:
+            logging.getLogger().handlers[:] = [logging.StreamHandler(sys.stderr)]
+            writer.close()
+
+

@@ -1,0 +1,72 @@
+"""Process-level real-time settings of a node process (Linux): SCHED_FIFO, timer slack, and a
+CPU idle-latency request (PM QoS)."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import sys
+
+log = logging.getLogger("rig.runtime")
+
+def set_realtime(priority: int) -> bool:
+    """Run this process with SCHED_FIFO at ``priority`` (1..99); False when not permitted."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (OSError, ValueError) as exc:
+        log.info("SCHED_FIFO priority %d refused (%s): normal scheduling", priority, exc)
+        return False
+
+
+def set_timer_slack(ns: int = 1) -> bool:
+    """Ask Linux for a timer slack of ``ns`` nanoseconds (sleeps end closer to their deadline)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(29, int(ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+def drop_realtime() -> int:
+    """If this process runs under SCHED_FIFO, switch it to normal scheduling and return its
+    priority (0: it was not real-time)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return 0
+        prio = os.sched_getparam(0).sched_priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return prio
+    except (OSError, AttributeError):
+        return 0
+
+
+#: Linux's PM QoS device: while a process holds it open with a value written, no CPU enters an
+#: idle state whose exit latency is above that many microseconds.
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def request_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> tuple[int | None, str]:
+    """Hold a CPU idle-state latency request of ``us`` microseconds (as cyclictest does) for the
+    life of the process; returns ``(fd, "")``, or ``(None, why)`` when it is not available.
+
+    On a virtual machine an idle vCPU halts and its wake-up waits for the host to run it again:
+    a timer there fires 0.1-10 ms late, now and then (measured on the rig's 2-vCPU test machine:
+    sleep lateness p99 146 us without the request, 36 us with it; see docs/bench.md). With 0,
+    an idle CPU polls instead of halting. The request ends when the descriptor is closed (at exit,
+    whatever the exit)."""
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        return None, f"{device}: {exc.strerror or exc}"
+    try:
+        os.write(fd, int(us).to_bytes(4, sys.byteorder, signed=True))
+    except OSError as exc:
+        os.close(fd)
+        return None, f"{device}: {exc.strerror or exc}"
+    return fd, ""
+
+
