@@ -52,6 +52,35 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _renice(node: str, nice: int) -> None:
+    if nice:
+        try:
+            os.nice(nice)
+        except OSError as exc:
+            log.info("%s: nice %+d refused: %s", node, nice, exc)
+
+
+def _settle(runner: RealTimeRunner, rt_prio: int, cpu_latency_us: int) -> str:
+    """Make the process ready to run: the collector off automatic, the SCHED_FIFO priority it
+    was started with taken back, and then a CPU latency request. Returns the log's note on it."""
+    # everything built so far lives as long as the process: keep it out of the collector's
+    # full passes (which would otherwise stall the loop for milliseconds)
+    gc.collect()
+    gc.freeze()
+    runner.manual_gc()
+    if rt_prio:
+        set_realtime(rt_prio)
+        runner.read_priority()
+    if runner.rt_priority <= 0:
+        return ""
+    qos = ""
+    if cpu_latency_us >= 0:
+        qos_fd, why = request_cpu_latency(cpu_latency_us)
+        qos = f", CPU latency request {cpu_latency_us} us" if qos_fd is not None else \
+            f", no CPU latency request ({why})"
+    return f", SCHED_FIFO {runner.rt_priority}{qos}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
@@ -81,11 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rd = run_dir(rig, cfg.rig.run_root)
         key = load_or_create_key(rd)
         node = build_node(cfg, args.node)
-        if nc.nice:
-            try:
-                os.nice(nc.nice)
-            except OSError as exc:
-                log.info("%s: nice %+d refused: %s", args.node, nc.nice, exc)
+        _renice(args.node, nc.nice)
         set_timer_slack(1)
         writer = WriterProcess()
         t0 = time.time()
@@ -104,25 +129,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         root.handlers[:] = [_PipeLogHandler(writer)]
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
                                 writer=writer)
-        # everything built so far lives as long as the process: keep it out of the collector's
-        # full passes (which would otherwise stall the loop for milliseconds)
-        gc.collect()
-        gc.freeze()
-        runner.manual_gc()
-        if rt_prio:
-            set_realtime(rt_prio)
-            runner.read_priority()
-        rt = runner.rt_priority > 0
-        qos = ""
-        if rt and cfg.supervisor.cpu_latency_us >= 0:
-            qos_fd, why = request_cpu_latency(cfg.supervisor.cpu_latency_us)
-            qos = f", CPU latency request {cfg.supervisor.cpu_latency_us} us" if qos_fd is not None else \
-                f", no CPU latency request ({why})"
+        rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
-                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "",
-                 f", SCHED_FIFO {runner.rt_priority}{qos}" if rt else "")
+                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt)
         runner.run(args.duration)
         dump = os.environ.get("RIG_RUNTIME_DUMP")
         if dump:
@@ -145,5 +156,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         if writer is not None:
             logging.getLogger().handlers[:] = [logging.StreamHandler(sys.stderr)]
             writer.close()
-
-

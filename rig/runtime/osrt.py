@@ -68,5 +68,3 @@ def request_cpu_latency(us: int, device: str = CPU_LATENCY_DEVICE) -> tuple[int 
         os.close(fd)
         return None, f"{device}: {exc.strerror or exc}"
     return fd, ""
-
-

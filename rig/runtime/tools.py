@@ -42,5 +42,3 @@ def send_in_arbitrating_window(bus: can.BusABC, sched: Schedule, msgs: Sequence[
             if not pending:
                 break
     return sent
-
-
