@@ -441,3 +441,19 @@ def test_a_babbler_sends_a_burst_per_tick_and_backs_off_when_the_bus_refuses(cfg
     assert 19 <= len(sent) - n <= 20  # 1 ms at 20 kHz (the last one on the tick boundary)
     assert sh.faults.babble_due == pytest.approx(t3 + 2 * BABBLE_TICK_S)
     assert counts(sh)["babble_backoffs"] == 1 and len(refused) == 1
+
+
+def test_an_intermittent_node_fault_follows_the_catalogues_duty_cycle(cfg):
+    """The runtime's node faults share the catalogue's one duty cycle (FaultRequest.in_effect)."""
+    sh = shell(cfg, "n3")
+    cat = catalogue_for_config(cfg)
+    req = cat.request("silence", "n3", duration_ms=1000, on_ms=100, off_ms=300)
+    enc = Encoder(sh.bus["tt"].codec, "TEST_CMD")
+    t = 20.0
+    for i, sig in enumerate(encode_request(req)):
+        sh.on_frame("tt", enc.encode(sig, freshness=int(t * 1000) + i, secoc=SecOC(KEY), timestamp=t))
+    pattern = [(0.05, True), (0.15, False), (0.39, False), (0.45, True), (0.75, False), (0.85, True), (1.05, False)]
+    assert [sh.faults.silenced(t + dt) for dt, _ in pattern] == [on for _, on in pattern]
+    assert [req.in_effect(t + dt, t) for dt, _ in pattern] == [on for _, on in pattern]
+    (f,) = sh.snapshot(t + 0.15)["faults"]
+    assert f["name"] == "silence" and f["on_ms"] == 100 and f["off_ms"] == 300 and f["active"] is False
