@@ -38,11 +38,12 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 import can
 
 from rig.bus import bits
+from rig.bus.arbiter import Arbiter, Pending
 from rig.dbc import Codec, Encoder
 from rig.errors import UsageError
 from rig.node import Node, build_node
 from rig.runtime import NodeShell, Out
-from rig.schedule import Schedule, build_schedule, frame_time_s
+from rig.schedule import Schedule, build_schedule
 from rig.secoc import SecOC
 
 Recorder = Callable[[str, float, can.Message], None]
@@ -52,7 +53,10 @@ _AT, _BUSEND, _SHELL, _KICK = 0, 1, 2, 3
 
 
 class SimBus:
-    """One simulated CAN bus: arbitration by identifier, one frame at a time.
+    """One simulated CAN bus: arbitration by identifier, one frame at a time (:mod:`rig.bus.arbiter`).
+
+    Every frame waiting competes when the bus becomes free (``pending``, frames whose ``meta``
+    is their sender shell, None for an injected frame).
 
     Parameters
     ----------
@@ -69,16 +73,21 @@ class SimBus:
         self.bit_timing = bit_timing
         #: (shell, accepted (id, ext) set or None for all)
         self.members: list[tuple[NodeShell, frozenset | None, bool]] = []
-        self.pending: list[tuple[int, int, can.Message, NodeShell | None]] = []
-        self.busy = False
+        self.pending: list[Pending] = []
+        self.arbiter = Arbiter()
         self.kick_pending = False
         self.frames = 0
         self.busy_s = 0.0
 
+    @property
+    def busy(self) -> bool:
+        """Is a frame on the bus?"""
+        return self.arbiter.busy
+
     def duration(self, msg: can.Message) -> float:
         if not self.bit_timing:
             return 0.0
-        return frame_time_s(msg, self.bitrate, self.data_bitrate)
+        return bits.frame_time_s(msg, self.bitrate, self.data_bitrate)
 
 
 class Lockstep:
@@ -183,7 +192,7 @@ class Lockstep:
             raise UsageError(f"bus {bus!r}: not in [bus] (expected one of {', '.join(self.buses)})")
         key = bits.arbitration_key(msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_remote_frame))
         self._seq += 1
-        sb.pending.append((key, self._seq, msg, sender))
+        sb.pending.append(Pending(self.t, key, self._seq, sb.duration(msg), msg, sender))
         if not sb.busy and not sb.kick_pending:
             sb.kick_pending = True
             self._push(self.t, _KICK, sb)
@@ -192,19 +201,13 @@ class Lockstep:
         sb.kick_pending = False
         if sb.busy or not sb.pending:
             return
-        p = sb.pending
-        if len(p) == 1:
-            _, _, msg, sender = p.pop()
-        else:
-            i = min(range(len(p)), key=lambda j: (p[j][0], p[j][1]))
-            _, _, msg, sender = p.pop(i)
-        d = sb.duration(msg)
-        sb.busy = True
-        sb.busy_s += d
-        self._push(self.t + d, _BUSEND, (sb, msg, sender))
+        p = sb.pending.pop(sb.arbiter.start(sb.pending))
+        sb.busy_s += p.dur_s
+        self._push(sb.arbiter.current.end_s, _BUSEND, sb)
 
-    def _deliver(self, sb: SimBus, msg: can.Message, sender: NodeShell | None) -> None:
-        sb.busy = False
+    def _deliver(self, sb: SimBus) -> None:
+        done = sb.arbiter.finish(self.t)
+        msg, sender = done.pending.frame, done.pending.meta
         sb.frames += 1
         t = self.t
         # the frame object is the sender's own (nobody else holds it): it becomes the received frame
@@ -244,8 +247,7 @@ class Lockstep:
                     self._send_out(sh, o)
                 self._resched(sh)
             elif kind == _BUSEND:
-                sb, msg, sender = obj
-                self._deliver(sb, msg, sender)
+                self._deliver(obj)
             elif kind == _KICK:
                 self._kick(obj)
             else:
@@ -313,7 +315,7 @@ class Lockstep:
         self._due[node] = None  # type: ignore[assignment]
         for sb in self.buses.values():
             sb.members = [m for m in sb.members if m[0] is not sh]
-            sb.pending = [p for p in sb.pending if p[3] is not sh]
+            sb.pending = [p for p in sb.pending if p.meta is not sh]
         self.dead[node] = sh
 
     def restart(self, node: str, node_obj: Node | None = None) -> NodeShell:

@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import can
 
+from rig.bus.bits import frame_time_s
 from rig.errors import UsageError
 
 # --------------------------------------------------------------------------- SocketCAN id word
@@ -643,26 +644,6 @@ class ScheduleAnnotator:
                 kind = "" if not w.exclusive else " unplanned"
                 return f" :: cycle={cyc} window={w.name} offset_us={off_us:.0f}{kind}"
         return f" :: cycle={cyc} window=none offset_us={off_us:.0f}"
-
-
-# --------------------------------------------------------------------------- bus time
-
-
-def frame_time_s(msg: can.Message, bitrate: float, data_bitrate: float | None = None) -> float:
-    """Seconds a frame occupies the bus (stuff bits and intermission included), via :mod:`rig.bus.bits`.
-
-    Classic frames are exact (this frame's own stuff bits); CAN FD frames switch to
-    ``data_bitrate`` in the data phase when BRS is set.
-    """
-    from rig.bus import bits
-
-    if msg.is_error_frame:
-        return bits.frame_time_s(0, error=True, bitrate=bitrate)
-    return bits.frame_time_s(
-        msg.arbitration_id, extended=bool(msg.is_extended_id), remote=bool(msg.is_remote_frame),
-        fd=bool(msg.is_fd), brs=bool(msg.bitrate_switch), esi=bool(msg.error_state_indicator),
-        dlc=_length(msg), data=b"" if msg.is_remote_frame else bytes(msg.data or b""),
-        bitrate=bitrate, data_bitrate=data_bitrate or 2_000_000.0)
 
 
 # --------------------------------------------------------------------------- statistics

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, Sequence
 
 from rig.bus import bits
+from rig.bus.bits import frame_time_s
 from rig.config import NON_NEGATIVE, POSITIVE, num
 from rig.errors import ScheduleError
 
@@ -313,33 +314,8 @@ class Schedule:
 
 # --------------------------------------------------------------------------- frame timing
 
-
-_FT_CACHE: dict[tuple, float] = {}
-
-
-def frame_time_s(msg: "can.Message", bitrate: float, data_bitrate: float = 2_000_000.0) -> float:
-    """Seconds ``msg`` occupies the bus (its own stuff bits, intermission included).
-
-    Memoised on the frame's bits: the sender's bus and every receiver ask for the same frame.
-    """
-    if msg.is_error_frame:
-        return bits.frame_time_s(0, error=True, bitrate=bitrate)
-    key = (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_fd, msg.bitrate_switch, msg.dlc,
-           bytes(msg.data), bitrate, data_bitrate)
-    t = _FT_CACHE.get(key)
-    if t is None:
-        if len(_FT_CACHE) > 4096:
-            _FT_CACHE.clear()
-        t = _FT_CACHE[key] = _frame_time_s(msg, bitrate, data_bitrate)
-    return t
-
-
-def _frame_time_s(msg: "can.Message", bitrate: float, data_bitrate: float) -> float:
-    return bits.frame_time_s(
-        msg.arbitration_id, extended=bool(msg.is_extended_id), remote=bool(msg.is_remote_frame),
-        fd=bool(msg.is_fd), brs=bool(msg.bitrate_switch), esi=bool(msg.error_state_indicator),
-        dlc=msg.dlc if msg.is_remote_frame else None, data=b"" if msg.is_remote_frame else bytes(msg.data),
-        bitrate=bitrate, data_bitrate=data_bitrate)
+# A frame's exact time on the bus is :func:`rig.bus.bits.frame_time_s` (imported above, and
+# importable from here as ``rig.schedule.frame_time_s``); the static checks use the worst case.
 
 
 def worst_frame_s(length: int, extended: bool, bitrate: float) -> float:

@@ -341,7 +341,8 @@ def throughput(rig: str, bus: str, n: int, bit_timing: bool, prog: Progress, rec
     }
     if bit_timing:
         # the frames differ in their counters, so their stuffing differs: use the exact mean
-        frame_s = sum(bits.frame_time_s(TP_ID, data=struct.pack("<II", i, ~i & 0xFFFFFFFF), bitrate=BITRATE)
+        frame_s = sum(bits.bits_time_s(*bits.frame_bits(TP_ID, data=struct.pack("<II", i, ~i & 0xFFFFFFFF)), False,
+                                       BITRATE, BITRATE)
                       for i in range(0, n, max(1, n // 2000))) / len(range(0, n, max(1, n // 2000)))
         out["bus_capacity_fps"] = 1.0 / frame_s
         out["pct_of_capacity"] = 100.0 * out["frames_per_s"] / out["bus_capacity_fps"]

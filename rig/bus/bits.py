@@ -1,7 +1,8 @@
 """CAN frame length on the wire, bit stuffing included, and arbitration order.
 
-Used by the embedded bus (:mod:`rig.bus.broker`) to emulate bit timing, and by the schedule
-checks to know how long a frame occupies the bus.
+The one home of a frame's time on the bus: :func:`frame_time_s` (a ``can.Message``) and
+:func:`frame_bits` (the fields of one) serve the embedded bus (:mod:`rig.bus.broker`, through
+:mod:`rig.bus.arbiter`), the lockstep's simulated bus, the schedule, the runtime and the monitor.
 
 Classical CAN (ISO 11898-1) data and remote frames: the length is computed from the frame's
 actual bits. The stuffed region runs from SOF to the end of the 15-bit CRC; the CRC is computed
@@ -27,6 +28,11 @@ or ``54`` (extended).
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pragma: no cover
+    import can
 
 #: Bits after the CRC: CRC delimiter, ACK slot, ACK delimiter, 7 EOF bits, 3 intermission.
 TAIL_BITS = 13
@@ -213,20 +219,73 @@ def fd_bits(can_id: int, extended: bool, brs: bool, esi: bool, data: bytes) -> t
     return nominal, data_phase
 
 
-def frame_time_s(can_id: int, *, extended: bool = False, remote: bool = False, error: bool = False,
-                 fd: bool = False, brs: bool = False, esi: bool = False, dlc: int | None = None,
-                 data: bytes = b"", bitrate: float = 500_000.0, data_bitrate: float = 2_000_000.0) -> float:
-    """Seconds a frame occupies the bus, intermission included.
+def frame_bits(can_id: int, *, extended: bool = False, remote: bool = False, error: bool = False,
+               fd: bool = False, brs: bool = False, esi: bool = False, dlc: int | None = None,
+               data: bytes = b"") -> tuple[int, int]:
+    """``(nominal_bits, data_bits)`` a frame occupies on the bus, intermission included.
 
-    >>> round(frame_time_s(0x123, data=bytes(8), bitrate=500_000) * 1e6) >= 222
-    True
+    ``data_bits`` is non-zero only for CAN FD (sent at the data bit rate when ``brs`` is set).
+    A classical frame's DLC field is ``dlc`` (``len(data)`` when None) and its data field the
+    first 8 bytes of ``data`` (none for a remote frame); a CAN FD frame's DLC follows from its
+    padded data length. An error frame is :data:`ERROR_FRAME_BITS`.
+
+    >>> frame_bits(0, error=True)
+    (17, 0)
     """
     if error:
-        return ERROR_FRAME_BITS / bitrate
+        return ERROR_FRAME_BITS, 0
     if fd:
-        nom, dat = fd_bits(can_id, extended, brs, esi, data)
-        return nom / bitrate + dat / (data_bitrate if brs else bitrate)
-    return classic_bits(can_id, extended, remote, dlc, data) / bitrate
+        return fd_bits(can_id, extended, brs, esi, data)
+    return _classic_bits(can_id, extended, remote, len(data) if dlc is None else dlc, data), 0
+
+
+def bits_time_s(nominal_bits: int, data_bits: int, brs: bool, bitrate: float, data_bitrate: float) -> float:
+    """Seconds on the bus of :func:`frame_bits`' result at the given bit rates."""
+    if not data_bits:
+        return nominal_bits / bitrate
+    return nominal_bits / bitrate + data_bits / (data_bitrate if brs else bitrate)
+
+
+_FT_CACHE: dict[tuple, float] = {}
+
+
+def frame_time_s(msg: "can.Message", bitrate: float = 500_000.0, data_bitrate: float | None = None) -> float:
+    """Seconds the frame ``msg`` occupies the bus (its own stuff bits, intermission included).
+
+    The one frame length of the rig: the broker stamps a frame at the end of this time, and the
+    schedule, the runtime, the lockstep and the monitor subtract it to find the frame's start.
+    What counts, as the embedded bus charges it:
+
+    - classical data frame: the DLC field is ``msg.dlc`` (python-can sets it to the data
+      length), the data field the frame's bytes (at most 8);
+    - classical remote frame: the DLC field is ``msg.dlc`` (the length asked for, 0..15), no
+      data field;
+    - CAN FD: the data length (padded up to a valid FD length) sets the DLC; ``data_bitrate``
+      (default 2 Mbit/s) applies to the data phase when ``bitrate_switch`` is set;
+    - error frame: 17 bit times.
+
+    Memoised on the frame's bits: the sender and every receiver ask for the same frame.
+
+    >>> import can
+    >>> round(frame_time_s(can.Message(arbitration_id=0x123, is_extended_id=False, data=bytes(8))) * 1e6)
+    250
+    """
+    if msg.is_error_frame:
+        return ERROR_FRAME_BITS / bitrate
+    drate = 2_000_000.0 if data_bitrate is None else data_bitrate
+    data = b"" if msg.is_remote_frame else bytes(msg.data or b"")
+    key = (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_fd, msg.bitrate_switch,
+           msg.error_state_indicator, msg.dlc, data, bitrate, drate)
+    t = _FT_CACHE.get(key)
+    if t is None:
+        if len(_FT_CACHE) > 4096:
+            _FT_CACHE.clear()
+        brs = bool(msg.bitrate_switch)
+        nom, dat = frame_bits(msg.arbitration_id, extended=bool(msg.is_extended_id),
+                              remote=bool(msg.is_remote_frame), fd=bool(msg.is_fd), brs=brs,
+                              esi=bool(msg.error_state_indicator), dlc=msg.dlc, data=data)
+        t = _FT_CACHE[key] = bits_time_s(nom, dat, brs, bitrate, drate)
+    return t
 
 
 def worst_case_bits(n_bytes: int, extended: bool = False) -> int:

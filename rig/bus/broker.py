@@ -22,8 +22,8 @@ What the broker guarantees
   counted (``disconnects.stalled``); the rest of the bus goes on.
 - **Bit timing** (``--bit-timing on``, the default): each client is a CAN controller with a
   transmit FIFO of ``TXQ_FRAMES`` frames; when the bus is free, the heads of all FIFOs that are
-  pending arbitrate by identifier (:func:`rig.bus.bits.arbitration_key`), and the winner
-  occupies the bus for its length with its actual bit stuffing (:mod:`rig.bus.bits`). A full
+  pending arbitrate by identifier (:mod:`rig.bus.arbiter`), and the winner occupies the bus
+  for its length with its actual bit stuffing (:mod:`rig.bus.bits`). A full
   FIFO stops the broker reading that client, so a sender cannot outrun the bus. Frames still
   in a FIFO when its client disconnects are sent all the same, as a controller's queue is.
 - **Statistics** and **fault injection** through control requests (:mod:`rig.bus.control`).
@@ -50,6 +50,7 @@ from collections import deque
 from pathlib import Path
 
 from rig.bus import bits, wire
+from rig.bus.arbiter import Arbiter, Pending, record_bits, record_key
 from rig.bus.control import BusPaths, unix_address
 
 RECORD = wire.RECORD
@@ -174,10 +175,9 @@ class Broker:
         self.metas: list[int] = []
         self.round_srcs: set[int] = set()
         self.round_flags = 0
-        # bus emulation
-        self.cur = None
-        self.cur_end = 0.0
-        self.bus_free = 0.0
+        # bus emulation: the arbiter decides order and times, the queues hold Pending frames
+        self.arbiter = Arbiter()
+        self.tx_seq = 0
         self.broker_q: deque = deque()
         self.orphans: list[deque] = []
         #: clients with frames in their transmit FIFO
@@ -325,13 +325,14 @@ class Broker:
                     self._write_stats(time.time())
                     next_stats = mono + self.stats_period_s
                 timeout = next_stats - mono
-                if self.cur is not None or self.delayq:
+                on_bus = self.arbiter.current
+                if on_bus is not None or self.delayq:
                     now = time.time()
-                    if self.cur is not None:
-                        timeout = min(timeout, self.cur_end - now)
+                    if on_bus is not None:
+                        timeout = min(timeout, on_bus.end_s - now)
                     if self.delayq:
                         timeout = min(timeout, self.delayq[0][0] - now)
-                if not self.conns and self.cur is None and not self.delayq and not any(self.orphans):
+                if not self.conns and on_bus is None and not self.delayq and not any(self.orphans):
                     left = self.idle_s - (mono - self.idle_since)
                     if left <= 0:
                         if self._idle_exit():
@@ -583,16 +584,9 @@ class Broker:
 
     def _duration(self, flags: int, cid: int, dlc: int, payload: bytes) -> float:
         """Seconds the frame occupies the bus (and count its bits)."""
-        if flags & ERR:
-            self.nbits += bits.ERROR_FRAME_BITS
-            return bits.ERROR_FRAME_BITS / self.bitrate
-        if flags & FD:
-            nom, dat = bits.fd_bits(cid, bool(flags & EXT), bool(flags & BRS), bool(flags & ESI), payload)
-            self.nbits += nom + dat
-            return nom / self.bitrate + dat / (self.data_bitrate if flags & BRS else self.bitrate)
-        nb = bits._classic_bits(cid, bool(flags & EXT), bool(flags & RTR), dlc, payload)
-        self.nbits += nb
-        return nb / self.bitrate
+        nom, dat = record_bits(flags, cid, dlc, payload)
+        self.nbits += nom + dat
+        return bits.bits_time_s(nom, dat, bool(flags & BRS), self.bitrate, self.data_bitrate)
 
     def _frames_direct(self, c: Conn, data, n: int, now: float) -> None:
         """No bit timing: the frames of one read are transmitted at once, in order.
@@ -681,8 +675,9 @@ class Broker:
             return
         c.tx_frames += 1
         dur = self._duration(flags, cid, dlc, bytes(data[off + 24 : off + 24 + ln]))
-        key = -1 if flags & ERR else bits.arbitration_key(cid, bool(flags & EXT), bool(flags & RTR))
-        c.txq.append((now, key, dur, bytes(data[off : off + RECORD]), c.id << 40 | flags << 32 | cid))
+        self.tx_seq += 1
+        c.txq.append(Pending(now, record_key(flags, cid), self.tx_seq, dur, bytes(data[off : off + RECORD]),
+                             c.id << 40 | flags << 32 | cid))
         self.tx_active.add(c)
         if not c.txfull and len(c.txq) >= TXQ_FRAMES:
             c.txfull = True
@@ -697,32 +692,19 @@ class Broker:
     def _advance(self, now: float) -> None:
         """Run the emulated bus and the delay line up to ``now``."""
         if self.bit_timing:
+            arb = self.arbiter
             while True:
-                if self.cur is not None:
-                    if self.cur_end > now:
+                if arb.busy:
+                    done = arb.finish(now)
+                    if done is None:
                         break
-                    rec, meta, dur = self.cur
-                    self.cur = None
-                    self.bus_free = self.cur_end
-                    self._transmit(rec, 0, meta, dur, self.cur_end)
-                cands = [(c, c.txq) for c in self.tx_active]
-                if self.broker_q:
-                    cands.append((None, self.broker_q))
-                if self.orphans:
-                    self.orphans = [q for q in self.orphans if q]
-                    cands += [(None, q) for q in self.orphans]
-                if not cands:
+                    p = done.pending
+                    self._transmit(p.frame, 0, p.meta, p.dur_s, done.end_s)
+                queues = self._tx_queues()
+                if not queues:
                     break
-                t_first = min(q[0][0] for _, q in cands)
-                t0 = max(self.bus_free, t_first)
-                best = None
-                for owner, q in cands:
-                    head = q[0]
-                    # lowest identifier wins; equal identifiers (a design error on a real bus)
-                    # go in arrival order
-                    if head[0] <= t0 and (best is None or (head[1], head[0]) < (best[2][1], best[2][0])):
-                        best = (owner, q, head)
-                owner, q, head = best
+                i = arb.start([q[0] for _, q in queues])
+                owner, q = queues[i]
                 q.popleft()
                 if owner is not None:
                     if not q:
@@ -730,11 +712,20 @@ class Broker:
                     if owner.txfull and len(q) <= TXQ_FRAMES // 2:
                         owner.txfull = False
                         self.rl_dirty = True
-                self.cur = (head[3], head[4], head[2])
-                self.cur_end = t0 + head[2]
         while self.delayq and self.delayq[0][0] <= now:
             due, rec, meta = self.delayq.popleft()
             self._emit(rec, 0, meta, due)
+
+    def _tx_queues(self) -> list:
+        """``(owner, queue)`` of every transmit queue with a frame waiting: the clients' FIFOs,
+        the broker's own (injected error frames), and those of clients that have left."""
+        queues = [(c, c.txq) for c in self.tx_active]
+        if self.broker_q:
+            queues.append((None, self.broker_q))
+        if self.orphans:
+            self.orphans = [q for q in self.orphans if q]
+            queues += [(None, q) for q in self.orphans]
+        return queues
 
     def _transmit(self, data, off: int, meta: int, dur: float, t_end: float) -> None:
         """A frame has been sent on the bus, ending at ``t_end``: count it, apply faults, emit."""
@@ -1024,7 +1015,8 @@ class Broker:
         self.n_injected += n
         for _ in range(n):
             if self.bit_timing:
-                self.broker_q.append((now, -1, dur, rec, meta))
+                self.tx_seq += 1
+                self.broker_q.append(Pending(now, -1, self.tx_seq, dur, rec, meta))
             else:
                 self._transmit(rec, 0, meta, dur, now)
 
@@ -1103,7 +1095,7 @@ class Broker:
             "disconnects": {"closed": self.disc_closed, "stalled": self.disc_stalled, "refused": self.disc_bad},
             "backpressure": {"events": self.bp_events, "held_s": bp, "active": self.blocked},
             "pending_frames": sum(len(c.txq) for c in self.conns.values()) + sum(len(q) for q in self.orphans)
-            + (1 if self.cur else 0) + len(self.delayq),
+            + (1 if self.arbiter.busy else 0) + len(self.delayq),
             "faults": self.faults(),
         }
 

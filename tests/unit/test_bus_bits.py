@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import random
 
+import can
+
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -101,17 +103,62 @@ def test_fd_bits_equal_the_reference(ext, can_id, brs, esi, data):
     assert bits.fd_bits(can_id, ext, brs, esi, data) == _naive_fd(can_id, ext, brs, esi, data)
 
 
+def _fd(data, brs):
+    return can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, bitrate_switch=brs, data=data)
+
+
 def test_fd_time_uses_the_data_bit_rate_only_with_brs():
     data = bytes(range(64))
-    slow = bits.frame_time_s(0x123, fd=True, brs=False, data=data, bitrate=500_000, data_bitrate=2_000_000)
-    fast = bits.frame_time_s(0x123, fd=True, brs=True, data=data, bitrate=500_000, data_bitrate=2_000_000)
+    slow = bits.frame_time_s(_fd(data, False), 500_000, 2_000_000)
+    fast = bits.frame_time_s(_fd(data, True), 500_000, 2_000_000)
     nom, dat = bits.fd_bits(0x123, False, True, False, data)
     assert fast == nom / 500_000 + dat / 2_000_000
     assert slow > fast
 
 
 def test_error_frame_time():
-    assert bits.frame_time_s(0, error=True, bitrate=500_000) == 17 / 500_000
+    assert bits.frame_time_s(can.Message(is_error_frame=True), 500_000) == 17 / 500_000
+    assert bits.frame_bits(0, error=True) == (17, 0)
+
+
+def test_classic_dlc_field_is_the_messages_dlc():
+    """The DLC field counts as sent: a remote frame's dlc (up to 15), a data frame's dlc."""
+    key = dict(arbitration_id=0x7E0, is_extended_id=False)
+    for dlc in range(16):
+        rtr = can.Message(is_remote_frame=True, dlc=dlc, **key)
+        assert bits.frame_time_s(rtr, 500_000) == bits.reference_classic_bits(0x7E0, False, True, dlc, b"") / 500_000
+    # DLC 12 on a classical frame still carries 8 bytes; its DLC bits differ from DLC 8
+    data = bytes.fromhex("0102030405060708")
+    d8 = can.Message(data=data, **key)
+    d12 = can.Message(data=data, dlc=12, check=False, **key)
+    assert bits.frame_time_s(d8, 500_000) == bits.reference_classic_bits(0x7E0, False, False, 8, data) / 500_000
+    assert bits.frame_time_s(d12, 500_000) == bits.reference_classic_bits(0x7E0, False, False, 12, data) / 500_000
+    # the data of a remote frame does not count, and an FD frame's DLC follows its length
+    assert bits.frame_time_s(can.Message(is_remote_frame=True, dlc=3, data=b"xyz", check=False, **key), 500_000) == \
+        bits.frame_time_s(can.Message(is_remote_frame=True, dlc=3, **key), 500_000)
+    assert bits.frame_time_s(can.Message(is_fd=True, dlc=7, data=bytes(12), check=False, **key), 500_000) == \
+        bits.frame_time_s(can.Message(is_fd=True, data=bytes(12), **key), 500_000)
+
+
+def test_frame_time_is_what_the_broker_charges_for_the_record():
+    """frame_time_s(msg) equals the time of the wire record the embedded bus transmits."""
+    from rig.bus import wire
+    from rig.bus.arbiter import record_bits
+
+    msgs = [can.Message(arbitration_id=0x123, is_extended_id=False, data=bytes.fromhex("1122334455667788")),
+            can.Message(arbitration_id=0x18DAF110, is_extended_id=True, data=b"\x00" * 3),
+            can.Message(arbitration_id=0x7DF, is_extended_id=False, is_remote_frame=True, dlc=8),
+            can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True, bitrate_switch=True,
+                        error_state_indicator=True, data=bytes(range(20))),
+            can.Message(arbitration_id=0x80, is_error_frame=True, data=bytes(8))]
+    for m in msgs:
+        flags = (wire.EXT if m.is_extended_id else 0) | (wire.RTR if m.is_remote_frame else 0) | \
+            (wire.ERR if m.is_error_frame else 0) | (wire.FD if m.is_fd else 0) | \
+            (wire.BRS if m.bitrate_switch else 0) | (wire.ESI if m.error_state_indicator else 0)
+        payload = b"" if m.is_remote_frame else bytes(m.data)
+        nom, dat = record_bits(flags, m.arbitration_id, m.dlc, payload)
+        assert bits.bits_time_s(nom, dat, bool(flags & wire.BRS), 500_000, 2_000_000) == \
+            bits.frame_time_s(m, 500_000, 2_000_000)
 
 
 def test_arbitration_order_follows_the_bits_on_the_wire():
