@@ -39,8 +39,6 @@ from rig.config import NON_NEGATIVE, POSITIVE, num
 from rig.errors import ScheduleError
 
 if TYPE_CHECKING:  # pragma: no cover
-    import can
-
     from rig.config import RigConfig, Where
 
 #: Largest matrix: REF.CYCLE_COUNT has 6 bits.

@@ -40,17 +40,18 @@ import errno
 import fcntl
 import json
 import os
-import random
 import select
 import signal
 import socket
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
-from rig.bus import bits, wire
-from rig.bus.arbiter import Arbiter, Pending, record_bits, record_key
+from rig.bus import wire
+from rig.bus.busfaults import local_error_record
+from rig.bus.busload import MAX_WINDOW_S
+from rig.bus.clients import Conn, match_clients, parse_filters
+from rig.bus.emulation import TXQ_FRAMES, EmulatedBus
 from rig.bus.control import BusPaths, unix_address
 
 RECORD = wire.RECORD
@@ -61,8 +62,6 @@ EXT, RTR, ERR, FD, BRS, ESI = wire.EXT, wire.RTR, wire.ERR, wire.FD, wire.BRS, w
 
 #: A receiver's backlog in the broker above which senders are held back.
 HWM_BYTES = 256 * 1024
-#: Frames a client's emulated CAN controller holds in its transmit FIFO.
-TXQ_FRAMES = 64
 #: Largest single read from a client.
 READ_BYTES = 256 * 1024
 #: Socket send buffer towards each client.
@@ -70,78 +69,6 @@ SNDBUF_BYTES = 256 * 1024
 HELLO_TIMEOUT_S = 5.0
 DEFAULT_IDLE_S = 3.0
 DEFAULT_STALL_S = 2.0
-#: Bins of the bus-load history: 10 ms each, 2 s kept.
-BIN_S = 0.01
-NBINS = 200
-
-_FD_LEN_OK = frozenset(bits.FD_LENGTHS)
-
-
-class Conn:
-    """One connection to the broker (a data client or a control client)."""
-
-    __slots__ = (
-        "sock", "fd", "id", "name", "pid", "role", "hello", "own", "fdok", "err", "receive",
-        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "txfull", "last_progress", "full_since",
-        "connected_at", "tx_frames", "rx_frames", "bad",
-    )
-
-    def __init__(self, sock: socket.socket, now: float):
-        self.sock = sock
-        self.fd = sock.fileno()
-        self.id = 0
-        self.name = ""
-        self.pid = 0
-        self.role = ""
-        self.hello = False
-        self.own = False
-        self.fdok = False
-        self.err = True
-        self.receive = False
-        self.filters: list[tuple[int, int, int]] | None = None
-        self.cache: dict[int, bool] = {}
-        self.partial = b""
-        self.out = bytearray()
-        self.asm = wire.CtrlAssembler()
-        self.bus_off = False
-        self.txq: deque = deque()
-        self.txfull = False
-        self.last_progress = time.monotonic()
-        self.full_since = None
-        self.connected_at = now
-        self.tx_frames = 0
-        self.rx_frames = 0
-        self.bad = 0
-
-    def accepts(self, key: int) -> bool:
-        """Whether the identifier filters pass ``key`` (= can_id | EXT << 29)."""
-        r = self.cache.get(key)
-        if r is None:
-            can_id = key & 0x1FFFFFFF
-            ext = 1 if key >> 29 else 0
-            r = False
-            for fid, mask, fext in self.filters or ():
-                if fext >= 0 and fext != ext:
-                    continue
-                if (fid ^ can_id) & mask == 0:
-                    r = True
-                    break
-            if len(self.cache) > 4096:
-                self.cache.clear()
-            self.cache[key] = r
-        return r
-
-
-def _parse_filters(raw) -> list[tuple[int, int, int]] | None:
-    """Filters from a hello or set_filters request: [[can_id, can_mask, extended(-1/0/1)], ...]."""
-    if not raw:
-        return None
-    out = []
-    for f in raw:
-        if not (isinstance(f, list) and len(f) == 3 and all(isinstance(x, int) for x in f)):
-            raise ValueError(f"filter {f!r}: expected [can_id, can_mask, extended]")
-        out.append((f[0] & 0x1FFFFFFF, f[1] & 0x1FFFFFFF, f[2]))
-    return out
 
 
 class Broker:
@@ -165,43 +92,14 @@ class Broker:
         self.waiting: set[Conn] = set()
         self.rl_dirty = True
         self.next_id = 1
-        self.seq = 0
         self.started = time.time()
         self.stopping = False
         self.listener: socket.socket | None = None
         self.sock_ino = None
-        # round buffer: records emitted in this loop iteration, and their meta words
-        self.R = bytearray()
-        self.metas: list[int] = []
-        self.round_srcs: set[int] = set()
-        self.round_flags = 0
-        # bus emulation: the arbiter decides order and times, the queues hold Pending frames
-        self.arbiter = Arbiter()
-        self.tx_seq = 0
-        self.broker_q: deque = deque()
-        self.orphans: list[deque] = []
-        #: clients with frames in their transmit FIFO
-        self.tx_active: set[Conn] = set()
-        # faults
-        self.drop_pct = 0.0
-        self.corrupt_pct = 0.0
-        self.delay_s = 0.0
-        self.seed = None
-        self.rng = random.Random()
-        self.delayq: deque = deque()
-        self.last_due = 0.0
-        self.unaccounted: list = []
-        # statistics
-        self.frames = 0
-        self.frames_in = 0
-        self.bytes = 0
-        self.nbits = 0
-        self.busy_s = 0.0
-        self.per_id: dict[int, int] = {}
-        self.n_error_frames = 0
-        self.n_injected = 0
-        self.n_corrupted = 0
-        self.n_dropped = 0
+        #: the bus itself: FIFOs, arbitration, bit timing, faults, bus time (no sockets)
+        self.bus = EmulatedBus(self.bitrate, self.data_bitrate, self.bit_timing,
+                               on_bad=self._bad_frame, on_fifo=self._fifo_changed)
+        # statistics of the connections
         self.n_bad = 0
         self.n_bus_off_dropped = 0
         self.disc_closed = 0
@@ -212,8 +110,6 @@ class Broker:
         self.bp_s = 0.0
         self.bp_since = None
         self.blocked = False
-        self.bins = [0.0] * NBINS
-        self.bin_ids = [-1] * NBINS
         self.last_log = {}
         self.idle_since = time.monotonic()
 
@@ -315,99 +211,112 @@ class Broker:
         if self.bit_timing:
             _low_timer_slack()
         self.log(f"serving {self.paths.sock} at {self.bitrate} bit/s, bit timing {'on' if self.bit_timing else 'off'}")
-        next_stats = time.monotonic()
-        lfd = self.listener.fileno()
-        rl: list[int] = []
         try:
-            while not self.stopping:
-                mono = time.monotonic()
-                if mono >= next_stats:
-                    self._write_stats(time.time())
-                    next_stats = mono + self.stats_period_s
-                timeout = next_stats - mono
-                on_bus = self.arbiter.current
-                if on_bus is not None or self.delayq:
-                    now = time.time()
-                    if on_bus is not None:
-                        timeout = min(timeout, on_bus.end_s - now)
-                    if self.delayq:
-                        timeout = min(timeout, self.delayq[0][0] - now)
-                if not self.conns and on_bus is None and not self.delayq and not any(self.orphans):
-                    left = self.idle_s - (mono - self.idle_since)
-                    if left <= 0:
-                        if self._idle_exit():
-                            break
-                        left = 0.2
-                    timeout = min(timeout, left)
-                if self.blocked:
-                    timeout = min(timeout, 0.1)
-                if self.unaccounted:
-                    timeout = min(timeout, 0.002)
-                if self.rl_dirty:
-                    # who may be read: everyone, except senders while the bus holds them back and
-                    # (bit timing) clients whose transmit FIFO is full (until it is half empty)
-                    rl = [lfd, rpipe]
-                    blocked = self.blocked
-                    for c in self.conns.values():
-                        if c.role == "data" and c.hello:
-                            if not blocked and not c.txfull:
-                                rl.append(c.fd)
-                        else:
-                            rl.append(c.fd)
-                    self.rl_dirty = False
-                wl = [c.fd for c in self.waiting] if self.waiting else []
-                if timeout < 0:
-                    timeout = 0
-                try:
-                    r, w, _ = select.select(rl, wl, [], timeout)
-                except InterruptedError:
-                    continue
-                now = time.time()
-                for fd in r:
-                    if fd == rpipe:
-                        try:
-                            os.read(rpipe, 512)
-                        except BlockingIOError:
-                            pass
-                    elif fd == lfd:
-                        self._accept(now)
-                    else:
-                        c = self.conns.get(fd)
-                        if c is not None:
-                            self._read(c, now)
-                if self.bit_timing or self.delayq:
-                    self._advance(now)
-                if self.metas:
-                    self._flush()
-                if self.touched or w:
-                    touched = self.touched
-                    for fd in w:
-                        c = self.conns.get(fd)
-                        if c is not None:
-                            touched.add(c)
-                    waiting = self.waiting
-                    conns = self.conns
-                    for c in touched:
-                        if c.out and conns.get(c.fd) is c:
-                            self._write(c)
-                            if c.out and conns.get(c.fd) is c:
-                                waiting.add(c)
-                            else:
-                                waiting.discard(c)
-                        else:
-                            waiting.discard(c)
-                    touched.clear()
-                # bus time of frames sent without bit timing: in idle time, or in batches, so that
-                # it never competes with the clients for the CPU while a frame is on its way
-                if self.unaccounted and (not r or len(self.unaccounted) >= 256):
-                    self._account()
-                if self.waiting or self.blocked:
-                    self._check_pressure(time.monotonic())
+            self._serve(rpipe)
         finally:
             self._shutdown()
             os.close(rpipe)
             os.close(wpipe)
         return 0
+
+    def _serve(self, rpipe: int) -> None:
+        """The select loop: read clients, run the bus, hand out and write frames, until stopped."""
+        next_stats = time.monotonic()
+        lfd = self.listener.fileno()
+        rl: list[int] = []
+        bus = self.bus
+        while not self.stopping:
+            mono = time.monotonic()
+            if mono >= next_stats:
+                self._write_stats(time.time())
+                next_stats = mono + self.stats_period_s
+            timeout = self._timeout(mono, next_stats - mono)
+            if timeout is None:
+                break
+            if self.rl_dirty:
+                rl = self._read_list(lfd, rpipe)
+            wl = [c.fd for c in self.waiting] if self.waiting else []
+            try:
+                r, w, _ = select.select(rl, wl, [], timeout)
+            except InterruptedError:
+                continue
+            now = time.time()
+            for fd in r:
+                if fd == rpipe:
+                    try:
+                        os.read(rpipe, 512)
+                    except BlockingIOError:
+                        pass
+                elif fd == lfd:
+                    self._accept(now)
+                else:
+                    c = self.conns.get(fd)
+                    if c is not None:
+                        self._read(c, now)
+            if self.bit_timing or bus.faults.delayq:
+                bus.advance(now)
+            if bus.round.metas:
+                self._flush()
+            if self.touched or w:
+                self._write_out(w)
+            # bus time of frames sent without bit timing: in idle time, or in batches, so that
+            # it never competes with the clients for the CPU while a frame is on its way
+            if bus.unaccounted and (not r or len(bus.unaccounted) >= 256):
+                bus.account()
+            if self.waiting or self.blocked:
+                self._check_pressure(time.monotonic())
+
+    def _timeout(self, mono: float, timeout: float) -> float | None:
+        """How long select may wait (at most ``timeout``); None: idle long enough, exit now."""
+        t_next = self.bus.next_event_s()
+        if t_next is not None:
+            timeout = min(timeout, t_next - time.time())
+        if not self.conns and self.bus.idle:
+            left = self.idle_s - (mono - self.idle_since)
+            if left <= 0:
+                if self._idle_exit():
+                    return None
+                left = 0.2
+            timeout = min(timeout, left)
+        if self.blocked:
+            timeout = min(timeout, 0.1)
+        if self.bus.unaccounted:
+            timeout = min(timeout, 0.002)
+        return timeout if timeout >= 0 else 0
+
+    def _read_list(self, lfd: int, rpipe: int) -> list[int]:
+        """Who may be read: everyone, except senders while the bus holds them back and (bit
+        timing) clients whose transmit FIFO is full (until it is half empty)."""
+        rl = [lfd, rpipe]
+        blocked = self.blocked
+        for c in self.conns.values():
+            if c.role == "data" and c.hello:
+                if not blocked and not c.txfull:
+                    rl.append(c.fd)
+            else:
+                rl.append(c.fd)
+        self.rl_dirty = False
+        return rl
+
+    def _write_out(self, w: list[int]) -> None:
+        """Write to the clients given output this round and those select found writable."""
+        touched = self.touched
+        for fd in w:
+            c = self.conns.get(fd)
+            if c is not None:
+                touched.add(c)
+        waiting = self.waiting
+        conns = self.conns
+        for c in touched:
+            if c.out and conns.get(c.fd) is c:
+                self._write(c)
+                if c.out and conns.get(c.fd) is c:
+                    waiting.add(c)
+                else:
+                    waiting.discard(c)
+            else:
+                waiting.discard(c)
+        touched.clear()
 
     def _on_signal(self, signum, frame) -> None:
         self.stopping = True
@@ -450,7 +359,7 @@ class Broker:
                     fcntl.flock(lk, fcntl.LOCK_UN)
                     lk.close()
         self._write_stats(time.time(), running=False)
-        self.log(f"stopped after {self.frames} frames")
+        self.log(f"stopped after {self.bus.frames} frames")
 
     # ------------------------------------------------------------------ connections
     def _accept(self, now: float) -> None:
@@ -478,10 +387,7 @@ class Broker:
         self.waiting.discard(c)
         if c in self.receivers:
             self.receivers.remove(c)
-        self.tx_active.discard(c)
-        if c.role == "data" and c.txq:
-            # frames a controller has queued still go out after its socket closed
-            self.orphans.append(c.txq)
+        self.bus.leave(c)
         if why == "stalled":
             self.disc_stalled += 1
         elif why == "closed" or why.startswith("error"):
@@ -525,13 +431,13 @@ class Broker:
             if c.bus_off:
                 k = n // RECORD
                 self.n_bus_off_dropped += k
-                self.frames_in += k
+                self.bus.frames_in += k
                 return
             if self.bit_timing:
                 for off in range(0, n, RECORD):
-                    self._frame_in(c, data, off, now)
+                    self.bus.frame_in(c, data, off, now)
             else:
-                self._frames_direct(c, data, n, now)
+                self.bus.frames_direct(c, data, n, now)
             return
         for off in range(0, n, RECORD):
             if self.conns.get(c.fd) is not c:
@@ -544,11 +450,11 @@ class Broker:
             elif kind == FRAME and c.role == "data" and c.hello:
                 if c.bus_off:
                     self.n_bus_off_dropped += 1
-                    self.frames_in += 1
+                    self.bus.frames_in += 1
                 elif self.bit_timing:
-                    self._frame_in(c, data, off, now)
+                    self.bus.frame_in(c, data, off, now)
                 else:
-                    self._frames_direct(c, data[off:off + RECORD], RECORD, now)
+                    self.bus.frames_direct(c, data[off:off + RECORD], RECORD, now)
             else:
                 self.n_bad += 1
                 c.bad += 1
@@ -557,276 +463,19 @@ class Broker:
                     self._drop(c, "protocol error before hello")
                     return
 
-    def _check(self, c: Conn, flags: int, ln: int, dlc: int, cid: int) -> str | None:
-        """Why a frame record is malformed (None: it is fine)."""
-        if flags & ~0x3F:
-            return f"unknown flags 0x{flags:02X}"
-        if flags & (EXT | ERR):
-            if cid > 0x1FFFFFFF:
-                return f"identifier 0x{cid:X} > 0x1FFFFFFF"
-        elif cid > 0x7FF:
-            return f"standard identifier 0x{cid:X} > 0x7FF"
-        if flags & FD:
-            if not c.fdok:
-                return "CAN FD frame from a client that did not enable fd"
-            if flags & RTR:
-                return "CAN FD has no remote frames"
-            if ln > 64:
-                return f"FD data length {ln} > 64"
-        else:
-            if flags & (BRS | ESI):
-                return "BRS/ESI set on a classical frame"
-            if ln > 8:
-                return f"data length {ln} > 8"
-            if dlc > 15:
-                return f"DLC {dlc} > 15"
-        return None
-
-    def _duration(self, flags: int, cid: int, dlc: int, payload: bytes) -> float:
-        """Seconds the frame occupies the bus (and count its bits)."""
-        nom, dat = record_bits(flags, cid, dlc, payload)
-        self.nbits += nom + dat
-        return bits.bits_time_s(nom, dat, bool(flags & BRS), self.bitrate, self.data_bitrate)
-
-    def _frames_direct(self, c: Conn, data, n: int, now: float) -> None:
-        """No bit timing: the frames of one read are transmitted at once, in order.
-
-        Their bus time (bit stuffing) only feeds the statistics, so it is computed later, off
-        the latency path (:meth:`_account`). Plain classical frames with no fault active take
-        an inlined path; everything else goes through :meth:`_transmit`.
-        """
-        unpack = HEAD.unpack_from
-        src = c.id
-        later = self.unaccounted
-        fast = not (self.drop_pct or self.corrupt_pct or self.delay_s)
-        R = self.R
-        metas = self.metas
-        per_id = self.per_id
-        pack = STAMP.pack_into
-        seq = self.seq
-        k = 0
-        nbytes = 0
-        for off in range(0, n, RECORD):
-            kind, flags, ln, dlc, cid = unpack(data, off)
-            if fast and (flags == 0 and cid <= 0x7FF or flags == EXT and cid <= 0x1FFFFFFF) and ln <= 8 and dlc <= 15:
-                meta = src << 40 | flags << 32 | cid
-                later.append((flags, cid, dlc, data[off + 24 : off + 24 + ln], now))
-                key = cid | flags << 29
-                per_id[key] = per_id.get(key, 0) + 1
-                nbytes += ln
-                o = len(R)
-                R += data[off : off + RECORD]
-                seq = (seq + 1) & 0xFFFFFFFF
-                pack(R, o + 8, now, src, 0, seq)
-                metas.append(meta)
-                k += 1
-                continue
-            if k:
-                self._fast_done(src, k, nbytes, seq, c)
-                k = nbytes = 0
-            self.frames_in += 1
-            why = self._check(c, flags, ln, dlc, cid)
-            if why is not None:
-                self._bad_frame(c, why)
-                seq = self.seq
-                continue
-            c.tx_frames += 1
-            later.append((flags, cid, dlc, data[off + 24 : off + 24 + ln], now))
-            self._transmit(data, off, src << 40 | flags << 32 | cid, 0.0, now)
-            seq = self.seq
-        if k:
-            self._fast_done(src, k, nbytes, seq, c)
-
-    def _fast_done(self, src: int, k: int, nbytes: int, seq: int, c: Conn) -> None:
-        """Book ``k`` frames that took the inlined path of :meth:`_frames_direct`."""
-        self.seq = seq
-        self.frames += k
-        self.frames_in += k
-        self.bytes += nbytes
-        c.tx_frames += k
-        self.round_srcs.add(src)
-
-    def _account(self) -> None:
-        """Add the bus time of frames sent without bit timing to the statistics."""
-        later = self.unaccounted
-        if not later:
-            return
-        bins, ids = self.bins, self.bin_ids
-        busy = 0.0
-        for flags, cid, dlc, payload, t_end in later:
-            dur = self._duration(flags, cid, dlc, payload)
-            busy += dur
-            b = int(t_end / BIN_S)
-            j = b % NBINS
-            if ids[j] != b:
-                ids[j] = b
-                bins[j] = 0.0
-            bins[j] += dur
-        self.busy_s += busy
-        later.clear()
-
-    def _frame_in(self, c: Conn, data, off: int, now: float) -> None:
-        """Bit timing: queue a frame in the client's transmit FIFO."""
-        kind, flags, ln, dlc, cid = HEAD.unpack_from(data, off)
-        self.frames_in += 1
-        why = self._check(c, flags, ln, dlc, cid)
-        if why is not None:
-            self._bad_frame(c, why)
-            return
-        c.tx_frames += 1
-        dur = self._duration(flags, cid, dlc, bytes(data[off + 24 : off + 24 + ln]))
-        self.tx_seq += 1
-        c.txq.append(Pending(now, record_key(flags, cid), self.tx_seq, dur, bytes(data[off : off + RECORD]),
-                             c.id << 40 | flags << 32 | cid))
-        self.tx_active.add(c)
-        if not c.txfull and len(c.txq) >= TXQ_FRAMES:
-            c.txfull = True
-            self.rl_dirty = True
+    def _fifo_changed(self) -> None:
+        """A transmit FIFO filled up or drained to half: who may be read changes."""
+        self.rl_dirty = True
 
     def _bad_frame(self, c: Conn, why: str) -> None:
         self.n_bad += 1
         c.bad += 1
         self.log(f"client {c.id} ({c.name}, pid {c.pid}): bad frame record: {why}", key="bad")
 
-    # ------------------------------------------------------------------ the bus
-    def _advance(self, now: float) -> None:
-        """Run the emulated bus and the delay line up to ``now``."""
-        if self.bit_timing:
-            arb = self.arbiter
-            while True:
-                if arb.busy:
-                    done = arb.finish(now)
-                    if done is None:
-                        break
-                    p = done.pending
-                    self._transmit(p.frame, 0, p.meta, p.dur_s, done.end_s)
-                queues = self._tx_queues()
-                if not queues:
-                    break
-                i = arb.start([q[0] for _, q in queues])
-                owner, q = queues[i]
-                q.popleft()
-                if owner is not None:
-                    if not q:
-                        self.tx_active.discard(owner)
-                    if owner.txfull and len(q) <= TXQ_FRAMES // 2:
-                        owner.txfull = False
-                        self.rl_dirty = True
-        while self.delayq and self.delayq[0][0] <= now:
-            due, rec, meta = self.delayq.popleft()
-            self._emit(rec, 0, meta, due)
-
-    def _tx_queues(self) -> list:
-        """``(owner, queue)`` of every transmit queue with a frame waiting: the clients' FIFOs,
-        the broker's own (injected error frames), and those of clients that have left."""
-        queues = [(c, c.txq) for c in self.tx_active]
-        if self.broker_q:
-            queues.append((None, self.broker_q))
-        if self.orphans:
-            self.orphans = [q for q in self.orphans if q]
-            queues += [(None, q) for q in self.orphans]
-        return queues
-
-    def _transmit(self, data, off: int, meta: int, dur: float, t_end: float) -> None:
-        """A frame has been sent on the bus, ending at ``t_end``: count it, apply faults, emit."""
-        self.frames += 1
-        if dur:
-            self.busy_s += dur
-            b = int(t_end / BIN_S)
-            j = b % NBINS
-            if self.bin_ids[j] != b:
-                self.bin_ids[j] = b
-                self.bins[j] = 0.0
-            self.bins[j] += dur
-        flags = (meta >> 32) & 0xFF
-        if flags & ERR:
-            self.n_error_frames += 1
-        else:
-            k = (meta & 0x1FFFFFFF) | (flags & EXT) << 29
-            self.per_id[k] = self.per_id.get(k, 0) + 1
-            self.bytes += data[off + 2]
-        if self.drop_pct and self.rng.random() * 100.0 < self.drop_pct:
-            self.n_dropped += 1
-            return
-        corrupt = bool(self.corrupt_pct) and not flags & ERR and data[off + 2] > 0 and \
-            self.rng.random() * 100.0 < self.corrupt_pct
-        if self.delay_s:
-            rec = bytearray(data[off : off + RECORD])
-            if corrupt:
-                self._flip(rec, 0)
-            due = max(t_end + self.delay_s, self.last_due)
-            self.last_due = due
-            self.delayq.append((due, rec, meta))
-            return
-        o = self._emit(data, off, meta, t_end)
-        if corrupt:
-            self._flip(self.R, o)
-
-    def _flip(self, buf: bytearray, off: int) -> None:
-        n = buf[off + 2]
-        bit = self.rng.randrange(n * 8)
-        buf[off + 24 + (bit >> 3)] ^= 1 << (bit & 7)
-        self.n_corrupted += 1
-
-    def _emit(self, data, off: int, meta: int, ts: float) -> int:
-        """Append one frame to this round's output, stamped; return its offset in the round."""
-        R = self.R
-        o = len(R)
-        R += data[off : off + RECORD] if (off or len(data) != RECORD) else data
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
-        STAMP.pack_into(R, o + 8, ts, meta >> 40, 0, self.seq)
-        self.metas.append(meta)
-        self.round_srcs.add(meta >> 40)
-        self.round_flags |= (meta >> 32) & 0xFF
-        return o
-
+    # ------------------------------------------------------------------ output
     def _flush(self) -> None:
         """Hand this round's frames to every receiver whose rules and filters pass them."""
-        metas = self.metas
-        if not metas:
-            return
-        R = self.R
-        srcs = self.round_srcs
-        rflags = self.round_flags
-        with memoryview(R) as mv:
-            for c in self.receivers:
-                if c.bus_off:
-                    continue
-                if (c.filters is None and (c.own or c.id not in srcs) and (c.fdok or not rflags & FD)
-                        and (c.err or not rflags & ERR)):
-                    c.out += mv
-                    c.rx_frames += len(metas)
-                    self.touched.add(c)
-                    continue
-                cid_self = c.id
-                own = c.own
-                fdok = c.fdok
-                err = c.err
-                filt = c.filters
-                out = c.out
-                k = 0
-                o = 0
-                for m in metas:
-                    src = m >> 40
-                    flags = (m >> 32) & 0xFF
-                    if (src != cid_self or own) and (fdok or not flags & FD):
-                        if flags & ERR:
-                            ok = err
-                        elif filt is None:
-                            ok = True
-                        else:
-                            ok = c.accepts((m & 0x1FFFFFFF) | (flags & EXT) << 29)
-                        if ok:
-                            out += mv[o : o + RECORD]
-                            k += 1
-                    o += RECORD
-                c.rx_frames += k
-                if k:
-                    self.touched.add(c)
-        R.clear()
-        metas.clear()
-        srcs.clear()
-        self.round_flags = 0
+        self.bus.round.deliver(self.receivers, self.touched)
 
     def _write(self, c: Conn) -> None:
         try:
@@ -909,7 +558,7 @@ class Broker:
             if want is not None and want != have:
                 return refuse(f"{key} {want!r} asked, the bus runs with {have!r} (broker pid {os.getpid()})")
         try:
-            filters = _parse_filters(msg.get("filters"))
+            filters = parse_filters(msg.get("filters"))
         except ValueError as exc:
             return refuse(str(exc))
         c.role = role
@@ -943,15 +592,14 @@ class Broker:
     def _request(self, c: Conn, msg: dict, now: float) -> dict | None:
         op = msg.get("op")
         if op == "set_filters":
-            c.filters = _parse_filters(msg.get("filters"))
-            c.cache = {}
+            c.set_filters(msg.get("filters"))
             return None
         if op == "ping":
             return {"ok": True}
         if op == "stats":
             w = msg.get("window_s", 1.0)
-            if not isinstance(w, (int, float)) or not 0.01 <= w <= BIN_S * (NBINS - 1):
-                raise ValueError(f"window_s: expected a number in [0.01, {BIN_S * (NBINS - 1):g}], got {w!r}")
+            if not isinstance(w, (int, float)) or not 0.01 <= w <= MAX_WINDOW_S:
+                raise ValueError(f"window_s: expected a number in [0.01, {MAX_WINDOW_S:g}], got {w!r}")
             return {"ok": True, "stats": self.stats(now, float(w))}
         if op == "clients":
             return {"ok": True, "clients": self.clients(now)}
@@ -961,7 +609,7 @@ class Broker:
             n = msg.get("count", 1)
             if not isinstance(n, int) or not 1 <= n <= 10000:
                 raise ValueError(f"count: expected an integer 1..10000, got {n!r}")
-            self._inject_errors(n, now)
+            self.bus.inject_errors(n, now)
             return {"ok": True, "injected": n}
         if op == "bus_off":
             return self._bus_off(msg, now)
@@ -972,59 +620,14 @@ class Broker:
         raise ValueError(f"unknown op {op!r} (expected stats, clients, fault, error_frames, bus_off, stop or ping)")
 
     def _set_faults(self, msg: dict) -> dict:
-        if msg.get("clear"):
-            self.drop_pct = self.corrupt_pct = self.delay_s = 0.0
-        new = {}
-        for key in ("drop_pct", "corrupt_pct"):
-            if key in msg:
-                v = msg[key]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 100:
-                    raise ValueError(f"{key}: expected a number in [0, 100], got {v!r}")
-                new[key] = float(v)
-        if "delay_ms" in msg:
-            v = msg["delay_ms"]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 10000:
-                raise ValueError(f"delay_ms: expected a number in [0, 10000], got {v!r}")
-            new["delay_ms"] = float(v)
-        if "seed" in msg:
-            v = msg["seed"]
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-                raise ValueError(f"seed: expected an integer or null, got {v!r}")
-            self.seed = v
-            self.rng.seed(v)
-        self.drop_pct = new.get("drop_pct", self.drop_pct)
-        self.corrupt_pct = new.get("corrupt_pct", self.corrupt_pct)
-        if "delay_ms" in new:
-            self.delay_s = new["delay_ms"] / 1000.0
-        if new or msg.get("clear"):
-            self.log(f"faults: {self.faults()}")
-        return self.faults()
-
-    def faults(self) -> dict:
-        return {"drop_pct": self.drop_pct, "corrupt_pct": self.corrupt_pct,
-                "delay_ms": self.delay_s * 1000.0, "seed": self.seed}
-
-    def _error_record(self, can_id: int, data: bytes) -> bytes:
-        return wire.frame_record(can_id, ERR, len(data), data)
-
-    def _inject_errors(self, n: int, now: float) -> None:
-        rec = self._error_record(wire.CAN_ERR_PROT | wire.CAN_ERR_BUSERROR,
-                                 bytes([0, 0, wire.CAN_ERR_PROT_STUFF, 0, 0, 0, 0, 0]))
-        meta = ERR << 32 | (wire.CAN_ERR_PROT | wire.CAN_ERR_BUSERROR)
-        dur = bits.ERROR_FRAME_BITS / self.bitrate
-        self.n_injected += n
-        for _ in range(n):
-            if self.bit_timing:
-                self.tx_seq += 1
-                self.broker_q.append(Pending(now, -1, self.tx_seq, dur, rec, meta))
-            else:
-                self._transmit(rec, 0, meta, dur, now)
+        faults = self.bus.faults
+        if faults.configure(msg):
+            self.log(f"faults: {faults.as_dict()}")
+        return faults.as_dict()
 
     def _local_error(self, c: Conn, can_id: int, now: float) -> None:
         """An error frame for one client only (its controller's own state), sequence 0."""
-        rec = bytearray(self._error_record(can_id, bytes(8)))
-        STAMP.pack_into(rec, 8, now, 0, 0, 0)
-        c.out += rec
+        c.out += local_error_record(can_id, now)
         self.touched.add(c)
 
     def _bus_off(self, msg: dict, now: float) -> dict:
@@ -1032,25 +635,13 @@ class Broker:
         on = msg.get("on", True)
         if not isinstance(on, bool):
             raise ValueError(f"on: expected true or false, got {on!r}")
-        if isinstance(target, bool) or not isinstance(target, (int, str)) or target == "":
-            raise ValueError(f"target: expected a client id, a pid or a client name, got {target!r}")
-        hit = [c for c in self.conns.values() if c.role == "data" and (
-            (isinstance(target, int) and target in (c.id, c.pid)) or (isinstance(target, str) and target == c.name))]
-        if not hit:
-            names = ", ".join(f"{c.id}:{c.name}" for c in self.conns.values() if c.role == "data") or "none"
-            raise ValueError(f"no client matches {target!r} (clients: {names})")
+        hit = match_clients(self.conns.values(), target)
         for c in hit:
             if c.bus_off == on:
                 continue
             c.bus_off = on
             if on:
-                if c.txq:
-                    self.n_bus_off_dropped += len(c.txq)
-                    c.txq.clear()
-                self.tx_active.discard(c)
-                if c.txfull:
-                    c.txfull = False
-                    self.rl_dirty = True
+                self.n_bus_off_dropped += self.bus.bus_off(c)
                 self._local_error(c, wire.CAN_ERR_BUSOFF, now)
             else:
                 self._local_error(c, wire.CAN_ERR_RESTARTED, now)
@@ -1061,58 +652,38 @@ class Broker:
     # ------------------------------------------------------------------ statistics
     def bus_load(self, now: float, window_s: float = 1.0) -> float:
         """Per cent of the last ``window_s`` seconds the bus was busy (10 ms resolution)."""
-        b_now = int(now / BIN_S)
-        nb = max(1, int(round(window_s / BIN_S)))
-        first = b_now - nb + 1
-        busy = 0.0
-        for j in range(NBINS):
-            if first <= self.bin_ids[j] <= b_now:
-                busy += self.bins[j]
-        span = now - first * BIN_S
-        return 100.0 * busy / span if span > 0 else 0.0
+        return self.bus.load.load_pct(now, window_s)
 
     def stats(self, now: float, window_s: float = 1.0) -> dict:
         """The statistics: see ``rig.bus`` for the keys."""
-        self._account()
-        per_id = {("0x%08X" if k >> 29 else "0x%03X") % (k & 0x1FFFFFFF): v for k, v in sorted(self.per_id.items())}
+        bus = self.bus
+        bus.account()
+        per_id = {("0x%08X" if k >> 29 else "0x%03X") % (k & 0x1FFFFFFF): v for k, v in sorted(bus.per_id.items())}
         up = now - self.started
         bp = self.bp_s + (time.monotonic() - self.bp_since if self.bp_since is not None else 0.0)
         return {
             "rig": self.paths.rig, "bus": self.paths.bus, "pid": os.getpid(), "running": True,
             "t": now, "started": self.started, "uptime_s": up,
             "bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "bit_timing": self.bit_timing,
-            "frames": self.frames, "frames_in": self.frames_in, "bytes": self.bytes, "bits": self.nbits,
-            "busy_s": self.busy_s, "bus_load_pct": self.bus_load(now, window_s), "load_window_s": window_s,
-            "bus_load_avg_pct": 100.0 * self.busy_s / up if up > 0 else 0.0,
+            "frames": bus.frames, "frames_in": bus.frames_in, "bytes": bus.bytes, "bits": bus.nbits,
+            "busy_s": bus.busy_s, "bus_load_pct": self.bus_load(now, window_s), "load_window_s": window_s,
+            "bus_load_avg_pct": 100.0 * bus.busy_s / up if up > 0 else 0.0,
             "per_id": per_id,
             "errors": {
-                "error_frames": self.n_error_frames, "injected_error_frames": self.n_injected,
-                "corrupted": self.n_corrupted, "dropped": self.n_dropped, "bad_records": self.n_bad,
+                "error_frames": bus.n_error_frames, "injected_error_frames": bus.n_injected,
+                "corrupted": bus.faults.n_corrupted, "dropped": bus.faults.n_dropped, "bad_records": self.n_bad,
                 "bus_off_dropped": self.n_bus_off_dropped,
             },
             "clients": sum(1 for c in self.conns.values() if c.role == "data"),
             "clients_total": self.clients_total,
             "disconnects": {"closed": self.disc_closed, "stalled": self.disc_stalled, "refused": self.disc_bad},
             "backpressure": {"events": self.bp_events, "held_s": bp, "active": self.blocked},
-            "pending_frames": sum(len(c.txq) for c in self.conns.values()) + sum(len(q) for q in self.orphans)
-            + (1 if self.arbiter.busy else 0) + len(self.delayq),
-            "faults": self.faults(),
+            "pending_frames": bus.pending_frames(self.conns.values()),
+            "faults": bus.faults.as_dict(),
         }
 
     def clients(self, now: float) -> list[dict]:
-        out = []
-        for c in self.conns.values():
-            if c.role != "data":
-                continue
-            out.append({
-                "id": c.id, "name": c.name, "pid": c.pid, "receive_own_messages": c.own, "fd": c.fdok,
-                "error_frames": c.err, "receive": c.receive,
-                "filters": [list(f) for f in c.filters] if c.filters else None,
-                "bus_off": c.bus_off, "tx_frames": c.tx_frames, "rx_frames": c.rx_frames,
-                "bad_records": c.bad, "backlog_frames": len(c.out) // RECORD, "txq_frames": len(c.txq),
-                "connected_s": now - c.connected_at,
-            })
-        return out
+        return [c.info(now) for c in self.conns.values() if c.role == "data"]
 
     def _write_stats(self, now: float, running: bool = True) -> None:
         st = self.stats(now)
