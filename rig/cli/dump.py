@@ -113,7 +113,7 @@ class _Sink:
         self.out.write(line + "\n")
 
 
-def schedule_windows(cfg, bus: str) -> list[monitor.Window]:
+def schedule_windows(cfg, bus: str) -> list[monitor.WindowPlan]:
     """The schedule matrix of ``bus`` as monitor windows ([] when ``bus`` is not the scheduled bus)."""
     if cfg is None or getattr(getattr(cfg, "schedule", None), "bus", "") != bus:
         return []
@@ -126,7 +126,7 @@ def schedule_windows(cfg, bus: str) -> list[monitor.Window]:
     for w in sched.windows:
         if w.kind == "reference":
             continue
-        out.append(monitor.Window(
+        out.append(monitor.WindowPlan(
             name=w.name, offset_us=w.offset_s * 1e6, length_us=w.width_s * 1e6, exclusive=w.kind == "exclusive",
             messages={s.frame_id: (s.repeat, s.cycle_offset) for s in w.slots}, tx_enable_us=w.tx_enable_s * 1e6))
     return out

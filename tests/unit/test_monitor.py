@@ -325,9 +325,9 @@ def test_stats_rate_jitter_and_load():
 # --------------------------------------------------------------------------- schedule annotation
 
 def test_schedule_annotation_cycle_window_and_offset_error():
-    windows = [monitor.Window("daq1", 500.0, 900.0, True, {0x100: (1, 0)}, tx_enable_us=400.0),
-               monitor.Window("CORE", 6000.0, 1600.0, True, {0x140: (2, 1)}, tx_enable_us=400.0),
-               monitor.Window("ARB", 7600.0, 1800.0, False, {})]
+    windows = [monitor.WindowPlan("daq1", 500.0, 900.0, True, {0x100: (1, 0)}, tx_enable_us=400.0),
+               monitor.WindowPlan("CORE", 6000.0, 1600.0, True, {0x140: (2, 1)}, tx_enable_us=400.0),
+               monitor.WindowPlan("ARB", 7600.0, 1800.0, False, {})]
     ann = monitor.ScheduleAnnotator(0x10, windows, lambda d: d[2] & 0x3F)
     t = 50.0
     assert ann.annotate(msg(0x100, b"", timestamp=t)) == " :: cycle=? window=? (no REF yet)"
@@ -348,7 +348,7 @@ def test_schedule_annotation_cycle_window_and_offset_error():
 
 def test_schedule_offsets_are_start_of_frame_with_bit_timing():
     ft = lambda m: monitor.frame_time_s(m, 500_000)  # noqa: E731
-    ann = monitor.ScheduleAnnotator(0x10, [monitor.Window("daq1", 500.0, 900.0, True, {0x100: (1, 0)})],
+    ann = monitor.ScheduleAnnotator(0x10, [monitor.WindowPlan("daq1", 500.0, 900.0, True, {0x100: (1, 0)})],
                                     lambda d: 0, ft)
     ref = msg(0x10, bytes(5), timestamp=10.0)
     ann.annotate(ref)
