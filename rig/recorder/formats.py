@@ -1,0 +1,28 @@
+"""Recording formats by file suffix: ``.log``, ``.asc``, ``.blf`` and ``.mf4``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rig.errors import UsageError
+
+SUFFIXES = (".log", ".asc", ".blf", ".mf4")
+
+
+def suffix(path: Path) -> str:
+    """The lower-case suffix of ``path`` (``.log``, ``.asc``, ...)."""
+    return path.suffix.lower()
+
+
+def check_suffix(path: str | Path) -> str:
+    """The recording format of ``path`` by suffix; UsageError for an unknown or unavailable one."""
+    p = Path(path)
+    s = suffix(p)
+    if s not in SUFFIXES:
+        raise UsageError(f"{p}: unknown recording format {s or '(no suffix)'!r}; expected one of {', '.join(SUFFIXES)}")
+    if s == ".mf4":
+        try:
+            import asammdf  # noqa: F401
+        except ImportError:
+            raise UsageError(f"{p}: .mf4 needs the asammdf package (pip install asammdf); use .log, .asc or .blf") from None
+    return s
