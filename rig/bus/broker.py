@@ -31,6 +31,14 @@ What the broker guarantees
   was sent, the broker removes its
   socket and pid file (under the bus lock, so that a client starting at that moment either
   reaches this broker or starts a new one) and exits.
+
+Rooms
+-----
+This module is the sockets and the control requests. The bus itself (transmit FIFOs, bit
+timing, faults, bus time) is :mod:`rig.bus.emulation`, which runs the pure arbiter of
+:mod:`rig.bus.arbiter` (equal identifiers go in arrival order); the clients' book is
+:mod:`rig.bus.clients`, the bus-level faults :mod:`rig.bus.busfaults`, the load history
+:mod:`rig.bus.busload` and the hand-out of each round's frames :mod:`rig.bus.fanout`.
 """
 
 from __future__ import annotations
@@ -55,10 +63,7 @@ from rig.bus.emulation import TXQ_FRAMES, EmulatedBus
 from rig.bus.control import BusPaths, unix_address
 
 RECORD = wire.RECORD
-HEAD = wire.HEAD
-STAMP = wire.STAMP
 FRAME, CTRL = wire.FRAME, wire.CTRL
-EXT, RTR, ERR, FD, BRS, ESI = wire.EXT, wire.RTR, wire.ERR, wire.FD, wire.BRS, wire.ESI
 
 #: A receiver's backlog in the broker above which senders are held back.
 HWM_BYTES = 256 * 1024

@@ -194,6 +194,22 @@ def test_test_cmd_without_key_is_stamped_unchecked(tmp_path):
     assert inj.fields["auth"] == "unchecked" and inj.fields["fault"] == "lock"
 
 
+def test_test_cmd_stamper_alone_time_as_input():
+    """The stamper without a file: a repeat within 2 s (another bus) is stamped once, later again."""
+    from rig.recorder import TestCmdStamper
+
+    dcs = Codec(DCS, "dcs")
+    st = TestCmdStamper({"dcs": dcs, "harness": Codec(HARNESS, "harness")})
+    req = faults.CATALOGUE.request("lock", "a8")
+    (m,) = _test_cmds(dcs, secoc.SecOC(b"k" * 32), 1000, faults.encode_request(req), T0)
+    assert st.watches("dcs", m) and st.watches("harness", m) and not st.watches("nobus", m)
+    assert not st.watches("dcs", can.Message(arbitration_id=m.arbitration_id, is_error_frame=True))
+    (ev,) = st.events("dcs", m, T0)
+    assert (ev.t, ev.kind, ev.fields["fault"], ev.fields["auth"]) == (T0, "fault-inject", "lock", "unchecked")
+    assert st.events("harness", m, T0 + 0.5) == []
+    assert [e.kind for e in st.events("dcs", m, T0 + 2.6)] == ["fault-inject"]
+
+
 # --------------------------------------------------------------------------- fault intervals
 
 
