@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from nodes.plant.faults import PLANT_FAULTS, PLANT_TARGETS
 from rig.profile import FaultStatus, LatencyProbe, Profile, SignalRef
 
 
@@ -15,6 +16,11 @@ def design_values(cfg: Any) -> dict[str, float]:
     e = cfg.plant.engine
     return {"nh": e.nh_design_pct, "pi_t": e.pi_t_design, "wf": e.wf_design_kg_s, "a8": e.a8_design_m2,
             "a125": e.a125_design_m2}
+
+
+def plant_test_bus(cfg: Any) -> str | None:
+    """The bus the plant takes TEST_CMD on: ``[plant].harness_bus``."""
+    return getattr(getattr(cfg, "plant", None), "harness_bus", None)
 
 
 SIGNALS: dict[str, SignalRef] = {
@@ -36,7 +42,10 @@ SIGNALS: dict[str, SignalRef] = {
 
 PROFILE = Profile(
     name="vce",
+    plant_faults=PLANT_FAULTS,
+    plant_targets=PLANT_TARGETS,
     plant_impls=("nodes.plant.node:PlantNode",),
+    plant_test_bus=plant_test_bus,
     fault_status=FaultStatus("PLANT_STATUS", mask="FAULT_MASK", active="ACTIVE_FAULTS"),
     signals=SIGNALS,
     steady_keys=("wf", "a8", "a125", "nh", "pi_t"),

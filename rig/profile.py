@@ -85,6 +85,11 @@ class Profile:
     plant_impls : tuple of str
         ``module:Class`` of the node implementations that run the plant (the fault router sends
         plant faults to the node running one of them).
+    plant_test_bus : callable
+        ``plant_test_bus(cfg) -> str or None``: the bus on which the plant takes its TEST_CMD
+        frames, from the plant's own configuration (the router checks that the plant node is on
+        it; None, or a bus the node is not on: the first bus of the plant node that carries
+        TEST_CMD).
     fault_status : FaultStatus or None
         Where the plant reports its faults.
     signals : mapping of str to SignalRef
@@ -109,6 +114,7 @@ class Profile:
     plant_faults: tuple = ()
     plant_targets: tuple = ()
     plant_impls: tuple[str, ...] = ()
+    plant_test_bus: Callable[[Any], str | None] = field(default=lambda cfg: None)
     fault_status: FaultStatus | None = None
     signals: Mapping[str, SignalRef] = field(default_factory=dict)
     steady_keys: tuple[str, ...] = ()

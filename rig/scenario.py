@@ -442,6 +442,23 @@ def _split_clear(cat, what: str):
     return cat.resolve(fault, target)
 
 
+def _fault_router(cfg, codecs: dict[str, Codec], scheduled_bus: str | None):
+    """The fault router of a scenario's rig (:class:`rig.faults.route.Router`)."""
+    from rig.faults.route import Router
+
+    return Router(cfg, lambda bus: bus in codecs and codecs[bus].has("TEST_CMD"), scheduled_bus)
+
+
+def _frame_route(router, req):
+    """The route of a request carried by TEST_CMD frames, with its bus (None for the others)."""
+    r = router.route(req)
+    if not r.by_frame:
+        return None
+    if r.bus is None:
+        router.check(req, backend=lambda bus: "rigbus")  # raises: names what is missing
+    return r
+
+
 class LockstepDriver(Driver):
     """The scenario in simulated time (:class:`rig.lockstep.Lockstep`)."""
 
@@ -458,6 +475,7 @@ class LockstepDriver(Driver):
         self._writer = None
         self._rec_path = record
         self._pending_restarts: list[tuple[float, str]] = []
+        self.router = _fault_router(cfg, self.codecs, self.ls.sched.bus if self.ls.sched is not None else None)
 
     def start(self) -> None:
         if self._rec_path is not None:
@@ -489,11 +507,9 @@ class LockstepDriver(Driver):
         from rig import faults
 
         cat, req = _fault_request(self.cfg, fa)
-        owner = req.fault.owner
-        if owner == "plant":
-            self._send_test_cmds("harness", faults.encode_request(req))
-        elif req.fault.name in ("silence", "babble", "slot_slip"):
-            self._send_test_cmds("dcs", faults.encode_request(req))
+        route = _frame_route(self.router, req)
+        if route is not None:
+            self._send_test_cmds(route.bus, faults.encode_request(req))
         elif req.fault.name == "kill":
             node = req.target.name
             self.ls.kill(node)
@@ -513,11 +529,13 @@ class LockstepDriver(Driver):
 
         cat = faults.catalogue_for_config(self.cfg)
         if what == "all":
-            self._send_test_cmds("harness", [faults.encode_clear_all()])
-            self._send_test_cmds("dcs", [faults.encode_clear_all()])
+            for bus in self.router.clear_all_buses():
+                self._send_test_cmds(bus, [faults.encode_clear_all()])
             return "all faults cleared"
         spec, target = _split_clear(cat, what)
-        bus = "harness" if spec.owner == "plant" else "dcs"
+        route = self.router.route_of(spec, target)
+        # a clear of a fault lockstep cannot apply goes on the scheduled bus, where nothing takes it
+        bus = route.bus if route.by_frame and route.bus is not None else self.router.scheduled_bus
         self._send_test_cmds(bus, [faults.encode_clear(spec, target)])
         return f"{spec.name} on {target.name} cleared"
 
@@ -571,6 +589,13 @@ class LiveDriver(Driver):
         self._sched: tuple | None = None
         self.answers: list[dict] = []
         self.progress = progress or (lambda s: None)
+        from rig.schedule import build_schedule
+
+        try:
+            scheduled_bus = build_schedule(cfg).bus
+        except RigError:
+            scheduled_bus = None
+        self.router = _fault_router(cfg, self.codecs, scheduled_bus)
 
     def _rig_cli(self, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
         argv = [sys.executable, "-m", "rig.cli.main", *args]
@@ -693,13 +718,10 @@ class LiveDriver(Driver):
         from rig import faults
 
         cat, req = _fault_request(self.cfg, fa)
-        spec = req.fault
-        if spec.owner == "plant":
+        route = _frame_route(self.router, req)
+        if route is not None:
             for f in faults.encode_request(req):
-                self._send("harness", "TEST_CMD", f)
-        elif spec.name in ("silence", "babble", "slot_slip"):
-            for f in faults.encode_request(req):
-                self._send("dcs", "TEST_CMD", f)
+                self._send(route.bus, "TEST_CMD", f)
         else:
             # kill, stop and bus faults: the injector announces them as TEST_CMD on the dcs bus,
             # which the recorder stamps like any other injection
@@ -708,7 +730,7 @@ class LiveDriver(Driver):
 
     def _live_injector(self):
         if self._injector is None:
-            from rig.inject import LiveInjector
+            from rig.faults.injector import LiveInjector
 
             self._injector = LiveInjector(self.cfg, self.rig)
         return self._injector
@@ -718,14 +740,13 @@ class LiveDriver(Driver):
 
         cat = faults.catalogue_for_config(self.cfg)
         if what == "all":
-            self._send("harness", "TEST_CMD", faults.encode_clear_all())
-            self._send("dcs", "TEST_CMD", faults.encode_clear_all())
+            for bus in self.router.clear_all_buses():
+                self._send(bus, "TEST_CMD", faults.encode_clear_all())
             return "all faults cleared"
         spec, target = _split_clear(cat, what)
-        if spec.owner == "plant":
-            self._send("harness", "TEST_CMD", faults.encode_clear(spec, target))
-        elif spec.name in ("silence", "babble", "slot_slip"):
-            self._send("dcs", "TEST_CMD", faults.encode_clear(spec, target))
+        route = self.router.route_of(spec, target)
+        if route.by_frame and route.bus is not None:
+            self._send(route.bus, "TEST_CMD", faults.encode_clear(spec, target))
         else:
             self._live_injector().clear(spec, target)
         return f"{spec.name} on {target.name} cleared"

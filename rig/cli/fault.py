@@ -41,6 +41,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rig import profile
 from rig.errors import RigError, UsageError
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -273,7 +274,7 @@ class StatusLine:
 
 
 def _range_text(p, t=None) -> str:
-    from rig.faults import _fmt
+    from rig.faults import fmt_number as _fmt
 
     if p.choices is not None:
         return "one of " + ", ".join(f"{c:+g}" if c else "0" for c in p.choices)
@@ -290,7 +291,7 @@ def _range_text(p, t=None) -> str:
 
 
 def _param_text(p) -> str:
-    from rig.faults import _fmt
+    from rig.faults import fmt_number as _fmt
 
     extra = "required" if p.required else (f"default {_fmt(p.default)}" if p.default is not None else "optional")
     return f"{p.name}: {p.doc}, {_range_text(p)} ({extra})"
@@ -299,10 +300,9 @@ def _param_text(p) -> str:
 def fault_targets(cat, spec) -> list:
     """The targets a fault applies to in this rig (a runtime fault: scheduled nodes only)."""
     from rig.faults import UNSCHEDULED_NODE_CODE0
-    from rig.inject import route_of
 
     out = [t for t in cat.targets() if t.kind in spec.kinds]
-    if route_of(spec) == "runtime":
+    if spec.route == "runtime":
         out = [t for t in out if t.code < UNSCHEDULED_NODE_CODE0]
     return out
 
@@ -321,7 +321,8 @@ def catalogue_rows(cat) -> list[tuple[str, str, str, str, str]]:
 
 def format_list(cat, verbose: bool = False) -> str:
     """The text of ``rig fault list``."""
-    from rig.faults import BURST_MAX_MS, BURST_MIN_MS, DURATION_MAX_MS, _fmt
+    from rig.faults import BURST_MAX_MS, BURST_MIN_MS, DURATION_MAX_MS
+    from rig.faults import fmt_number as _fmt
 
     rows = catalogue_rows(cat)
     w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(("FAULT", "CODE", "OWNER", "TARGETS"))]
@@ -412,33 +413,34 @@ def _hold(inj, req, line: StatusLine) -> tuple[int, str]:
     if not held:
         return 0, ""
     h = held[0]
-    t0 = h.t_start
+    t0 = h.state().t_start
     fault, target = req.fault.name, req.target.name
     print(f"holding it in the foreground: Ctrl-C or `rig fault clear {fault} {target}` clears it", flush=True)
     while not inj.wait_held(req.fault, req.target, 0.2):
+        st = h.state()
         el = time.monotonic() - t0
-        parts = [f"{fault} on {target}: {'on' if h.applied else 'off'}", f"{el:.1f} s"]
+        parts = [f"{fault} on {target}: {'on' if st.on else 'off'}", f"{el:.1f} s"]
         if req.duration_ms:
             parts[-1] += f" of {req.duration_ms / 1000.0:g} s"
         if req.intermittent:
-            parts.append(f"{h.toggles} switches")
-        acc = getattr(h.apply, "acc", None)
-        if isinstance(acc, dict):
-            parts.append(f"{acc.get('sent', 0)} error frames")
+            parts.append(f"{st.toggles} switches")
+        if st.error_frames is not None:
+            parts.append(f"{st.error_frames} error frames")
         line.show(", ".join(parts))
     line.done()
     el = time.monotonic() - t0
-    if h.error:
-        return 1, f"ended by an error after {el:.1f} s: {h.error}"
+    st = h.state()
+    if st.error:
+        return 1, f"ended by an error after {el:.1f} s: {st.error}"
     why = {"time": f"cleared after {el:.1f} s", "elsewhere": f"cleared by another command after {el:.1f} s",
            "replaced": f"injected again by another command after {el:.1f} s; that one holds it now"}
-    return 0, f"{fault} on {target}: {why.get(h.ended, f'ended after {el:.1f} s')}"
+    return 0, f"{fault} on {target}: {why.get(st.ended, f'ended after {el:.1f} s')}"
 
 
 @_command("inject")
 def run_inject(args) -> int:
     from rig.faults import catalogue_for_config
-    from rig.inject import LiveInjector
+    from rig.faults.injector import LiveInjector
 
     timeout = _timeout(args)
     cfg, rig, _run_dir, _up = context(args, need_rig=False)
@@ -490,7 +492,7 @@ def run_inject(args) -> int:
 @_command("clear")
 def run_clear(args) -> int:
     from rig.faults import FaultRequest, catalogue_for_config
-    from rig.inject import LiveInjector
+    from rig.faults.injector import LiveInjector
 
     timeout = _timeout(args)
     if args.all and (args.fault or args.target):
@@ -542,7 +544,7 @@ def _until(t: Any, now: float) -> str:
 
 def format_status(rows: list[dict[str, Any]], plant: dict[str, Any] | None, rig: str, cat, now: float) -> str:
     """The text of ``rig fault status``."""
-    from rig.faults import _fmt
+    from rig.faults import fmt_number as _fmt
 
     lines = []
     if not rows:
@@ -578,16 +580,17 @@ def format_status(rows: list[dict[str, Any]], plant: dict[str, Any] | None, rig:
         lines.append("  ".join(f"{h:<{w[i]}}" for i, h in enumerate(heads)).rstrip())
         for x in table:
             lines.append("  ".join(f"{v:<{w[i]}}" for i, v in enumerate(x)).rstrip())
-    if plant is not None:
+    fs = profile.load().fault_status
+    if plant is not None and fs is not None:
         names = ", ".join(plant["faults"]) or "none"
-        lines.append(f"PLANT_STATUS: FAULT_MASK 0x{plant['fault_mask']:08X} ({names}), "
-                     f"ACTIVE_FAULTS {plant['active_faults']}")
+        lines.append(f"{fs.message}: {fs.mask} 0x{plant['fault_mask']:08X} ({names}), "
+                     f"{fs.active} {plant['active_faults']}")
     return "\n".join(lines)
 
 
 @_command("status")
 def run_status(args) -> int:
-    from rig.inject import LiveInjector
+    from rig.faults.injector import LiveInjector
 
     cfg, rig, _run_dir, _up = context(args, need_rig=True)
     inj = LiveInjector(cfg, rig)

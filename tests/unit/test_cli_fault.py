@@ -17,7 +17,9 @@ from rig.cli.main import main
 from rig.config import load_config
 from rig.errors import UsageError
 from rig.faults import CATALOGUE, catalogue_for_config
-from rig.inject import Registry, _Held, route_of
+from rig.faults.actions import Once
+from rig.faults.held import Held
+from rig.faults.registry import Registry
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -211,7 +213,7 @@ def test_seconds_and_intermittent_timing():
 
 
 def test_routes():
-    assert {f.name: route_of(f) for f in CATALOGUE.faults()} == {
+    assert {f.name: f.route for f in CATALOGUE.faults()} == {
         **{f.name: "plant" for f in CATALOGUE.faults("plant")},
         "kill": "supervisor", "stop": "supervisor", "silence": "runtime", "babble": "runtime", "slot_slip": "runtime",
         **{f.name: "broker" for f in CATALOGUE.faults("bus")},
@@ -221,7 +223,7 @@ def test_routes():
 def test_held_timing_of_an_intermittent_fault():
     cat = CATALOGUE
     req = cat.request("drop", "dcs", 5.0, on_ms=100, off_ms=300, duration_ms=1000)
-    h = _Held("drop/dcs", req, 10.0, 11.0, lambda: "", lambda: None, next_check=99.0)
+    h = Held("drop/dcs", req, 10.0, 11.0, Once(lambda: ""), next_check=99.0)
     h.started = True
     assert h.wanted(10.0) and h.wanted(10.099) and not h.wanted(10.101) and not h.wanted(10.399) and h.wanted(10.401)
     assert h.next_event(9.0) == 10.0  # not started yet: its start

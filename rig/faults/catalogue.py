@@ -1,57 +1,39 @@
-"""The fault catalogue shared by the CLI, the plant and the nodes.
+"""The fault catalogue: fault types, their targets, requests and the one duty cycle of the rig.
 
 A HIL rig's failure-insertion unit (FIU) knows a fixed list of faults, each with a code, the kind
 of object it applies to, its parameters and their ranges, and a timing (start, duration, and an
-intermittent option with contact bursts from 20 ms to 60 s). This module is that list and the
-machinery around it:
+intermittent option with contact bursts from 20 ms to 60 s). This module is that list:
 
 - :class:`FaultSpec` and :class:`Target` (name, code, kind, unit, range), collected in a
-  :class:`FaultCatalogue`; :data:`CATALOGUE` is the rig's catalogue.
+  :class:`FaultCatalogue`. The bench's own node and bus faults and bus targets are here
+  (:data:`NODE_FAULTS`, :data:`BUS_FAULTS`, :data:`BUS_TARGETS`); the plant's faults and targets
+  come from the installed profile (:attr:`rig.profile.Profile.plant_faults`), so
+  :func:`catalogue` builds the rig's catalogue when it is first asked for, not at import.
 - :class:`FaultRequest`: one fault on one target with its parameters and timing, checked by
   :meth:`FaultCatalogue.request` (raises :class:`FaultRejected`, a :class:`~rig.errors.UsageError`
-  with a machine-readable ``reason`` and a "did you mean").
-- The TEST_CMD frame (``dbc/dcs.dbc`` and ``dbc/harness.dbc``): :func:`encode_request`,
-  :func:`encode_clear`, :func:`encode_clear_all` give signal dictionaries (without FRESHNESS and
-  MAC, which the sender's codec fills), and :class:`TestCmdDecoder` is the receive side, which
-  never raises per frame.
+  with a machine-readable ``reason`` and a "did you mean"), and its duty cycle
+  (:meth:`FaultRequest.in_effect`).
 
-The TEST_CMD layout is multiplexed on ``OP``:
-
-======== ======================================= ==============================================
-OP       signals                                 meaning
-======== ======================================= ==============================================
-1 param  PARAM, PARAM_EXP, PARAM_MANT            set one parameter of the next INJECT;
-                                                 value = PARAM_MANT * 10^(PARAM_EXP - 8)
-2 inject FAULT, TARGET                           insert fault code FAULT on target code TARGET
-                                                 with the parameters set since the last INJECT
-3 clear  CLR_FAULT, CLR_TARGET                   remove that fault from that target
-4 clear_all                                      remove every fault of the receiver
-======== ======================================= ==============================================
-
-PARAM ids: 0 value, 1 duration_ms, 2 on_ms, 3 off_ms, 4 value2. The start of a fault commanded by
-frame is the moment its INJECT is processed; scenario files and the Python API may give a start.
-
-Codes are stable: fault codes are below 32 so that a 32-bit mask (PLANT_STATUS.FAULT_MASK) has
+Codes are stable: fault codes are below 32 so that a 32-bit mask (the plant's fault mask) has
 one bit per fault type. Target codes: 1..15 are node ids (see :meth:`FaultCatalogue.with_nodes`),
 16.. actuators, 32.. sensors, 64.. buses, 96.. nodes off the schedule.
 
-Owners: ``plant`` faults are applied by the plant (``nodes.plant``); ``node`` faults by the
-supervisor or a node's runtime; ``bus`` faults by the bus backends. A receiver acts only on the
-faults it owns and ignores the others.
+Owners: ``plant`` faults are applied by the plant; ``node`` faults by the supervisor or a node's
+runtime; ``bus`` faults by the bus backends. A receiver acts only on the faults it owns and
+ignores the others. :attr:`FaultSpec.route` says which path applies a fault.
 
->>> req = CATALOGUE.request("loe", "a8", value=0.4, duration_ms=2000)
->>> req.describe()
-'loe on a8: value=0.4, for 2000 ms'
->>> [f["OP"] for f in encode_request(req)]
-[1, 1, 2]
+>>> cat = FaultCatalogue(NODE_FAULTS + BUS_FAULTS, BUS_TARGETS).with_nodes({"core": 1})
+>>> cat.request("drop", "dcs", 5.0, duration_ms=2000).describe()
+'drop on dcs: value=5, for 2000 ms'
+>>> cat.fault("kill").route, cat.fault("silence").route, cat.fault("drop").route
+('supervisor', 'runtime', 'broker')
 """
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
 from rig.errors import UsageError
@@ -77,17 +59,6 @@ UNSCHEDULED_NODE_CODE0 = 96
 UNSCHEDULED_NODE_CODE_MAX = 127
 #: Longest duration a fault may be given (one day); 0 means "until cleared".
 DURATION_MAX_MS = 86_400_000.0
-
-#: TEST_CMD OP values (VAL_ table of the DBC).
-OP_PARAM, OP_INJECT, OP_CLEAR, OP_CLEAR_ALL = 1, 2, 3, 4
-OP_NAMES = {OP_PARAM: "param", OP_INJECT: "inject", OP_CLEAR: "clear", OP_CLEAR_ALL: "clear_all"}
-#: TEST_CMD PARAM ids (VAL_ table of the DBC).
-PARAM_IDS = {"value": 0, "duration_ms": 1, "on_ms": 2, "off_ms": 3, "value2": 4}
-PARAM_NAMES = {v: k for k, v in PARAM_IDS.items()}
-#: PARAM_MANT is a signed 12-bit integer, PARAM_EXP 4 bits: value = MANT * 10^(EXP - 8).
-MANT_MAX = 2047
-EXP_BIAS = 8
-EXP_MAX = 15
 
 #: Reasons a fault command is refused (``FaultRejected.reason``; counters in node status).
 REASONS = (
@@ -126,8 +97,12 @@ def _did_you_mean(name: str, choices: Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _fmt(x: float) -> str:
+def fmt_number(x: float) -> str:
+    """A number as the fault texts print it (six significant digits): ``fmt_number(0.4) == "0.4"``."""
     return f"{x:.6g}"
+
+
+_fmt = fmt_number
 
 
 # --------------------------------------------------------------------------- catalogue entries
@@ -285,7 +260,8 @@ class FaultRequest:
         counted from its start. This is the one duty cycle of the rig: the runtime, the plant's
         fault insertion and the live injector all ask it.
 
-        >>> req = CATALOGUE.request("loe", "a8", value=0.5, duration_ms=1000, on_ms=100, off_ms=300)
+        >>> cat = FaultCatalogue(BUS_FAULTS, BUS_TARGETS)
+        >>> req = cat.request("drop", "dcs", 50.0, duration_ms=1000, on_ms=100, off_ms=300)
         >>> [req.in_effect(t, 2.0) for t in (1.9, 2.05, 2.2, 2.45, 3.0)]
         [False, True, False, True, False]
         """
@@ -501,10 +477,10 @@ class FaultCatalogue:
 
         Examples
         --------
-        >>> CATALOGUE.request("lok", "a8")
+        >>> FaultCatalogue(NODE_FAULTS, BUS_TARGETS).request("kil", "dcs")
         Traceback (most recent call last):
         ...
-        rig.faults.FaultRejected: unknown fault 'lok' (did you mean 'lock'?)
+        rig.faults.catalogue.FaultRejected: unknown fault 'kil' (did you mean 'kill'?)
         """
         t = target if isinstance(target, Target) else self.target(target)
         spec = fault if isinstance(fault, FaultSpec) else self.fault(fault, t)
@@ -603,51 +579,20 @@ def check_timing(spec: FaultSpec, target: Target, duration_ms: float | None, on_
             )
 
 
-# --------------------------------------------------------------------------- the rig's catalogue
+# --------------------------------------------------------------------------- the bench's own faults
 
 
-def _p(name: str, doc: str, unit: str = "", lo: float = -math.inf, hi: float = math.inf, **kw) -> ParamSpec:
+def param(name: str, doc: str, unit: str = "", lo: float = -math.inf, hi: float = math.inf, **kw: Any) -> ParamSpec:
+    """A :class:`ParamSpec` with its range given positionally (the catalogue's tables use it)."""
     return ParamSpec(name, doc, unit, lo, hi, **kw)
 
 
-_PLANT_FAULTS = [
-    # actuator faults: the piston (lock, hardover, stuck) or what the engine sees of it (loe, drift)
-    FaultSpec("loe", 1, "plant", ("actuator",),
-              "loss of effectiveness: the engine sees f times the actuator's deviation from design (B F u)",
-              (_p("value", "effectiveness f", "", 0.0, 1.0, required=True),)),
-    FaultSpec("lock", 2, "plant", ("actuator",),
-              "lock-in-place: the piston holds its position at onset; the drive current has no effect"),
-    FaultSpec("hardover", 3, "plant", ("actuator",),
-              "hard-over: the servo valve opens fully and the piston runs at its rate limit to a stop",
-              (_p("value", "direction: +1 max stop, -1 min stop", "", choices=(-1.0, 1.0), default=1.0),)),
-    FaultSpec("stuck", 4, "plant", ("actuator",),
-              "stuck at a position: the piston runs at its rate limit to the position and stays there",
-              (_p("value", "position", "{unit}", scale="target", required=True),)),
-    FaultSpec("drift", 5, "plant", ("actuator",),
-              "slow drift: what the engine sees creeps away from the piston (linkage), value per second",
-              (_p("value", "drift rate", "{unit}/s", -0.1, 0.1, scale="span", required=True),)),
-    # sensor faults, on the measured quantity or on the ADC input
-    FaultSpec("bias", 8, "plant", ("sensor", "lvdt"), "bias: a constant offset of the measured quantity",
-              (_p("value", "offset", "{unit}", -1.0, 1.0, scale="span", required=True),)),
-    FaultSpec("drift", 9, "plant", ("sensor", "lvdt"), "drift: an offset growing from the fault's start",
-              (_p("value", "drift rate", "{unit}/s", -0.1, 0.1, scale="span", required=True),)),
-    FaultSpec("stuck", 10, "plant", ("sensor", "lvdt"),
-              "stuck: the sensor output freezes at its value at onset, or at the given value (wire noise stays)",
-              (_p("value", "stuck value (default: the value at onset)", "{unit}", scale="target"),)),
-    FaultSpec("noise", 11, "plant", ("sensor", "lvdt"), "extra noise: Gaussian noise on the measured quantity",
-              (_p("value", "standard deviation", "{unit}", 0.0, 0.1, scale="span", required=True),)),
-    FaultSpec("open", 12, "plant", ("sensor", "lvdt"), "open circuit: the ADC input floats to its rail (full scale)"),
-    FaultSpec("short", 13, "plant", ("sensor", "lvdt"), "short to ground: the ADC input reads 0 V"),
-    FaultSpec("intermittent", 14, "plant", ("sensor", "lvdt"),
-              "intermittent contact: the line opens (ADC rail) in random bursts",
-              (_p("value", "longest burst", "ms", BURST_MIN_MS, BURST_MAX_MS, default=200.0),
-               _p("value2", "shortest burst", "ms", BURST_MIN_MS, BURST_MAX_MS, default=BURST_MIN_MS))),
-    # wire faults
-    FaultSpec("open_sec_a", 15, "plant", ("lvdt",), "open LVDT secondary A: its demodulated amplitude drops to 0 V"),
-    FaultSpec("open_sec_b", 16, "plant", ("lvdt",), "open LVDT secondary B: its demodulated amplitude drops to 0 V"),
-]
+_p = param
 
-_NODE_FAULTS = [
+
+
+#: Node faults: the supervisor's (kill, stop) and a node runtime's (:data:`RUNTIME_FAULTS`).
+NODE_FAULTS = (
     FaultSpec("kill", 20, "node", ("node",), "kill the node's process (SIGKILL); the supervisor may restart it",
               timed=False),
     FaultSpec("stop", 21, "node", ("node",), "stop the node's process (SIGSTOP); clearing it continues (SIGCONT)"),
@@ -657,9 +602,10 @@ _NODE_FAULTS = [
                _p("value2", "CAN identifier", "", 0.0, 2047.0, default=0.0))),
     FaultSpec("slot_slip", 24, "node", ("node",), "the node's slot timing slips by an offset",
               (_p("value", "offset", "ms", -10.0, 10.0, required=True),)),
-]
+)
 
-_BUS_FAULTS = [
+#: Bus faults, applied by the embedded bus's broker.
+BUS_FAULTS = (
     FaultSpec("drop", 26, "bus", ("bus",), "frames are lost", (_p("value", "probability", "%", 0.0, 100.0, required=True),)),
     FaultSpec("corrupt", 27, "bus", ("bus",), "frames are corrupted (a receiver sees a CRC error)",
               (_p("value", "probability", "%", 0.0, 100.0, required=True),)),
@@ -669,277 +615,50 @@ _BUS_FAULTS = [
     FaultSpec("bus_off", 30, "bus", ("bus", "node"),
               "bus-off: on a bus, every controller (the bus carries nothing); on a node, its controller "
               "on the scheduled bus"),
-]
+)
 
-_TARGETS = [
-    Target("wf", 16, "actuator", "kg/s", 0.0, 3.27675, "fuel metering valve (fuel flow)"),
-    Target("a8", 17, "actuator", "m2", 0.0, 0.13107, "nozzle throat area actuator"),
-    Target("a125", 18, "actuator", "m2", 0.0, 0.0327675, "front VABI area actuator"),
-    Target("nh", 32, "sensor", "%", 0.0, 131.07, "high-pressure spool speed pickup"),
-    Target("tc", 33, "sensor", "K", 273.15, 1645.15, "gas temperature thermocouple (type K)"),
-    Target("p_hi", 34, "sensor", "kPa", 0.0, 2047.5, "turbine inlet pressure transducer"),
-    Target("p_lo", 35, "sensor", "kPa", 0.0, 2047.5, "turbine outlet pressure transducer"),
-    Target("lvdt_wf", 36, "lvdt", "mm", -100.0, 100.0, "LVDT of the fuel metering valve"),
-    Target("lvdt_a8", 37, "lvdt", "mm", -100.0, 100.0, "LVDT of the A8 actuator"),
-    Target("lvdt_a125", 38, "lvdt", "mm", -100.0, 100.0, "LVDT of the A125 actuator"),
+#: The bench's bus targets.
+BUS_TARGETS = (
     Target("dcs", 64, "bus", "", doc="distributed control network"),
     Target("harness", 65, "bus", "", doc="harness bus (interface simulator wires)"),
-]
+)
 
-#: The rig's catalogue (plant, node and bus faults). Node targets: :func:`catalogue_for_config`.
-CATALOGUE = FaultCatalogue(_PLANT_FAULTS + _NODE_FAULTS + _BUS_FAULTS, _TARGETS)
+_BUILT: dict[int, tuple[Any, FaultCatalogue]] = {}
 
 
-def catalogue_for_config(cfg: Any) -> FaultCatalogue:
-    """:data:`CATALOGUE` with a node target for each node of a RigConfig.
+def catalogue(profile: Any = None) -> FaultCatalogue:
+    """The rig's catalogue: the profile's plant faults and targets, the bench's node and bus faults
+    and bus targets (node targets: :func:`catalogue_for_config`).
+
+    ``profile`` defaults to :func:`rig.profile.load` (the installed system under test); the
+    generic profile gives node and bus faults only. Built once per profile, when first asked for
+    (the profile's own module imports this one). Treat it as read-only: :meth:`FaultCatalogue.copy`
+    gives one to extend.
+    """
+    if profile is None:
+        from rig import profile as profiles
+
+        profile = profiles.load()
+    built = _BUILT.get(id(profile))
+    if built is None or built[0] is not profile:
+        cat = FaultCatalogue(tuple(profile.plant_faults) + NODE_FAULTS + BUS_FAULTS,
+                             tuple(profile.plant_targets) + BUS_TARGETS)
+        built = _BUILT[id(profile)] = (profile, cat)
+    return built[1]
+
+
+def catalogue_for_config(cfg: Any, profile: Any = None) -> FaultCatalogue:
+    """:func:`catalogue` with a node target for each node of a RigConfig.
 
     Scheduled nodes have their node id as target code; nodes off the schedule (node id 0, the
     plant) get codes from :data:`UNSCHEDULED_NODE_CODE0` on, in file order.
     """
-    return CATALOGUE.with_nodes({name: n.node_id for name, n in cfg.nodes.items()}, unscheduled=True)
-
-
-# --------------------------------------------------------------------------- TEST_CMD codec
-
-
-def encode_param_value(x: float) -> tuple[int, int]:
-    """``(PARAM_EXP, PARAM_MANT)`` with MANT * 10^(EXP - 8) closest to ``x`` (finest exponent).
-
-    >>> encode_param_value(0.4)
-    (5, 400)
-    >>> decode_param_value(*encode_param_value(-1.5e-6))
-    -1.5e-06
-    """
-    if not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise FaultRejected("out_of_range", f"TEST_CMD value: expected a finite number, got {x!r}")
-    if x == 0:
-        return EXP_BIAS, 0
-    for exp in range(EXP_MAX + 1):
-        mant = round(x / 10.0 ** (exp - EXP_BIAS))
-        if abs(mant) <= MANT_MAX:
-            return exp, int(mant)
-    raise FaultRejected(
-        "out_of_range", f"TEST_CMD value: expected |value| <= {MANT_MAX}e{EXP_MAX - EXP_BIAS}, got {_fmt(x)}"
-    )
-
-
-def decode_param_value(exp: int, mant: int) -> float:
-    """MANT * 10^(EXP - 8), rounded to the exponent's decimal places."""
-    e = int(exp) - EXP_BIAS
-    v = int(mant) * 10.0 ** e
-    return round(v, -e) if e < 0 else v
-
-
-def quantise_param_value(x: float) -> float:
-    """The value a receiver gets when ``x`` is sent in a PARAM frame."""
-    return decode_param_value(*encode_param_value(x))
-
-
-def encode_request(req: FaultRequest) -> list[dict[str, int]]:
-    """TEST_CMD signal dictionaries for ``req``: one PARAM frame per set parameter, then INJECT.
-
-    ``start_s`` is not carried by frames (a frame-commanded fault starts when it is received).
-    """
-    frames: list[dict[str, int]] = []
-    items = [("value", req.value), ("value2", req.value2), ("duration_ms", req.duration_ms or None),
-             ("on_ms", req.on_ms), ("off_ms", req.off_ms)]
-    for name, v in items:
-        if v is None:
-            continue
-        exp, mant = encode_param_value(v)
-        frames.append({"OP": OP_PARAM, "PARAM": PARAM_IDS[name], "PARAM_EXP": exp, "PARAM_MANT": mant})
-    frames.append({"OP": OP_INJECT, "FAULT": req.fault.code, "TARGET": req.target.code})
-    return frames
-
-
-def encode_clear(fault: FaultSpec, target: Target) -> dict[str, int]:
-    """TEST_CMD signals that clear ``fault`` on ``target``."""
-    return {"OP": OP_CLEAR, "CLR_FAULT": fault.code, "CLR_TARGET": target.code}
-
-
-def encode_clear_all() -> dict[str, int]:
-    """TEST_CMD signals that clear every fault of the receiver."""
-    return {"OP": OP_CLEAR_ALL}
-
-
-def _as_int(v: Any) -> int | None:
-    """A decoded signal as an int (cantools may give a NamedSignalValue, a str or a float)."""
-    if v is None:
-        return None
-    if hasattr(v, "value") and not isinstance(v, (int, float)):
-        v = v.value
-    if isinstance(v, str):
-        return None
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    if not math.isfinite(f) or f != int(f):
-        return None
-    return int(f)
-
-
-def _op_of(v: Any) -> int | None:
-    if isinstance(v, str):
-        for code, name in OP_NAMES.items():
-            if name == v:
-                return code
-        return None
-    if hasattr(v, "name") and hasattr(v, "value") and not isinstance(v, (int, float)):
-        return _as_int(v.value)
-    return _as_int(v)
-
-
-@dataclass
-class TestCmdResult:
-    """What one TEST_CMD frame meant to the receiver.
-
-    ``op`` is "param", "inject", "clear", "clear_all" or "" (not understood). ``ok`` is False
-    with ``reason`` and ``message`` set when the frame is refused. For "inject", ``request``;
-    for "clear", ``fault`` and ``target``. ``foreign`` is True for a fault another owner applies
-    (the receiver ignores it; its target and parameters are not checked).
-    """
-
-    op: str
-    ok: bool = True
-    request: FaultRequest | None = None
-    fault: FaultSpec | None = None
-    target: Target | None = None
-    reason: str = ""
-    message: str = ""
-    foreign: bool = False
-
-    @property
-    def owner(self) -> str:
-        spec = self.request.fault if self.request is not None else self.fault
-        return spec.owner if spec is not None else ""
-
-
-class TestCmdDecoder:
-    """Receive side of TEST_CMD: PARAM frames collect, INJECT takes them. Never raises.
-
-    Parameters
-    ----------
-    catalogue : FaultCatalogue
-    param_timeout_s : float
-        Parameters older than this at INJECT time are discarded (a sender that died between its
-        PARAM frames and its INJECT must not leave them for the next command).
-    owners : iterable of str, optional
-        The owners whose faults this receiver applies (``{"plant"}``); a known fault of another
-        owner gives ``foreign=True`` without checking its target. None: check everything.
-    """
-
-    __test__ = False  # not a pytest test class
-
-    def __init__(self, catalogue: FaultCatalogue = CATALOGUE, param_timeout_s: float = 1.0,
-                 owners: Iterable[str] | None = None):
-        self.catalogue = catalogue
-        self.param_timeout_s = param_timeout_s
-        self.owners = None if owners is None else frozenset(owners)
-        self.pending: dict[str, float] = {}
-        self._pending_t: float | None = None
-        self.stale_params = 0
-
-    def reset(self) -> None:
-        self.pending.clear()
-        self._pending_t = None
-
-    def _refuse(self, op: str, reason: str, message: str) -> TestCmdResult:
-        return TestCmdResult(op, ok=False, reason=reason, message=message)
-
-    def feed(self, t: float, signals: Mapping[str, Any], status: str = "ok") -> TestCmdResult:
-        """Interpret one decoded TEST_CMD at time ``t`` (seconds)."""
-        op = _op_of(signals.get("OP"))
-        op_name = OP_NAMES.get(op, "") if op is not None else ""
-        if status != "ok":
-            if op == OP_INJECT:
-                self.reset()
-            return self._refuse(op_name, "bad_status", f"TEST_CMD refused: frame status {status!r}")
-        if op not in OP_NAMES:
-            return self._refuse("", "bad_op", f"TEST_CMD: unknown OP {signals.get('OP')!r}, expected 1..4")
-        if op == OP_PARAM:
-            pid = _as_int(signals.get("PARAM"))
-            exp = _as_int(signals.get("PARAM_EXP"))
-            mant = _as_int(signals.get("PARAM_MANT"))
-            if pid not in PARAM_NAMES:
-                return self._refuse("param", "bad_param", f"TEST_CMD: unknown PARAM id {signals.get('PARAM')!r}, expected 0..4")
-            if exp is None or mant is None or not 0 <= exp <= EXP_MAX or abs(mant) > MANT_MAX + 1:
-                return self._refuse("param", "bad_param", "TEST_CMD: PARAM frame without a valid PARAM_EXP/PARAM_MANT")
-            if self._pending_t is not None and t - self._pending_t > self.param_timeout_s:
-                self.pending.clear()
-                self.stale_params += 1
-            self.pending[PARAM_NAMES[pid]] = decode_param_value(exp, mant)
-            self._pending_t = t
-            return TestCmdResult("param")
-        if op == OP_CLEAR_ALL:
-            self.reset()
-            return TestCmdResult("clear_all")
-        if op == OP_CLEAR:
-            try:
-                fault = self.catalogue.fault_by_code(_as_int(signals.get("CLR_FAULT")))
-                if self.owners is not None and fault.owner not in self.owners:
-                    return TestCmdResult("clear", fault=fault, foreign=True)
-                target = self.catalogue.target(_as_int(signals.get("CLR_TARGET")) or 0)
-            except FaultRejected as exc:
-                return self._refuse("clear", exc.reason, exc.message)
-            if not fault.applies_to(target):
-                return self._refuse("clear", "wrong_target", f"clear {fault.name}: not applicable to {target.name}")
-            return TestCmdResult("clear", fault=fault, target=target)
-        # OP_INJECT
-        params = dict(self.pending)
-        if self._pending_t is not None and t - self._pending_t > self.param_timeout_s:
-            params = {}
-            self.stale_params += 1
-        self.reset()
-        try:
-            spec = self.catalogue.fault_by_code(_as_int(signals.get("FAULT")))
-            if self.owners is not None and spec.owner not in self.owners:
-                return TestCmdResult("inject", fault=spec, foreign=True)
-            target = self.catalogue.target(_as_int(signals.get("TARGET")) or 0)
-            req = self.catalogue.request(
-                spec,
-                target,
-                params.get("value"),
-                params.get("value2"),
-                duration_ms=params.get("duration_ms", 0.0),
-                on_ms=params.get("on_ms"),
-                off_ms=params.get("off_ms"),
-            )
-        except FaultRejected as exc:
-            return self._refuse("inject", exc.reason, exc.message)
-        return TestCmdResult("inject", request=req)
+    return catalogue(profile).with_nodes({name: n.node_id for name, n in cfg.nodes.items()}, unscheduled=True)
 
 
 __all__ = [
-    "ROUTES",
-    "RUNTIME_FAULTS",
-    "SUPERVISOR_FAULTS",
-    "BURST_MAX_MS",
-    "BURST_MIN_MS",
-    "CATALOGUE",
-    "DURATION_MAX_MS",
-    "FaultCatalogue",
-    "FaultRejected",
-    "FaultRequest",
-    "FaultSpec",
-    "OP_CLEAR",
-    "OP_CLEAR_ALL",
-    "OP_INJECT",
-    "OP_PARAM",
-    "PARAM_IDS",
-    "ParamSpec",
-    "REASONS",
-    "TARGET_KINDS",
-    "Target",
-    "TestCmdDecoder",
-    "TestCmdResult",
-    "UNSCHEDULED_NODE_CODE0",
-    "catalogue_for_config",
-    "check_timing",
-    "decode_param_value",
-    "encode_clear",
-    "encode_clear_all",
-    "encode_param_value",
-    "encode_request",
-    "quantise_param_value",
+    "BURST_MAX_MS", "BURST_MIN_MS", "BUS_FAULTS", "BUS_TARGETS", "DURATION_MAX_MS", "FaultCatalogue", "FaultRejected",
+    "FaultRequest", "FaultSpec", "NODE_FAULTS", "OWNERS", "ParamSpec", "REASONS", "ROUTES", "RUNTIME_FAULTS",
+    "SUPERVISOR_FAULTS", "TARGET_KINDS", "Target", "UNSCHEDULED_NODE_CODE0", "UNSCHEDULED_NODE_CODE_MAX", "catalogue",
+    "catalogue_for_config", "check_timing", "fmt_number", "param",
 ]
