@@ -486,48 +486,7 @@ class FaultCatalogue:
         spec = fault if isinstance(fault, FaultSpec) else self.fault(fault, t)
         if not spec.applies_to(t):
             raise self._wrong_target(spec, t)
-        vals = {"value": value, "value2": value2}
-        out: dict[str, float | None] = {}
-        for pname, v in vals.items():
-            p = spec.param(pname)
-            if p is None:
-                if v is not None:
-                    raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: takes no {pname}, got {_fmt(v)}")
-                out[pname] = None
-                continue
-            if v is None:
-                if p.required:
-                    lo, hi = p.bounds(t)
-                    raise FaultRejected(
-                        "missing_value",
-                        f"{spec.name} on {t.name}: {pname} ({p.doc}) is required, "
-                        f"expected {_fmt(lo)} .. {_fmt(hi)} {p.unit_for(t)}".rstrip(),
-                    )
-                out[pname] = p.default
-                continue
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: {pname}: expected a number, got {v!r}") from None
-            if not math.isfinite(v):
-                raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: {pname}: expected a finite number, got {v}")
-            if p.choices is not None:
-                if v not in p.choices:
-                    raise FaultRejected(
-                        "out_of_range",
-                        f"{spec.name} on {t.name}: {pname} ({p.doc}): expected one of "
-                        f"{', '.join(_fmt(c) for c in p.choices)}, got {_fmt(v)}",
-                    )
-            else:
-                lo, hi = p.bounds(t)
-                tol = 1e-12 * max(1.0, abs(lo), abs(hi))
-                if not lo - tol <= v <= hi + tol:
-                    raise FaultRejected(
-                        "out_of_range",
-                        f"{spec.name} on {t.name}: {pname} ({p.doc}): expected {_fmt(lo)} .. {_fmt(hi)}"
-                        f"{' ' + p.unit_for(t) if p.unit else ''}, got {_fmt(v)}",
-                    )
-            out[pname] = v
+        out = {pname: _checked_param(spec, t, pname, v) for pname, v in (("value", value), ("value2", value2))}
         check_timing(spec, t, duration_ms, on_ms, off_ms)
         if start_s is not None and (not math.isfinite(start_s) or start_s < 0):
             raise FaultRejected("bad_timing", f"{spec.name} on {t.name}: start: expected a time >= 0 s, got {start_s}")
@@ -557,6 +516,47 @@ class FaultCatalogue:
             rng = f"{_fmt(t.lo)} .. {_fmt(t.hi)}" if t.span else "-"
             lines.append(f"{t.code:>4}  {t.name:<12}  {t.kind:<8}  {t.unit or '-':<4}  {rng}")
         return "\n".join(lines)
+
+
+def _checked_param(spec: FaultSpec, t: Target, pname: str, v: Any) -> float | None:
+    """A parameter of a request, checked against its spec and the target (default filled in)."""
+    p = spec.param(pname)
+    if p is None:
+        if v is not None:
+            raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: takes no {pname}, got {_fmt(v)}")
+        return None
+    if v is None:
+        if p.required:
+            lo, hi = p.bounds(t)
+            raise FaultRejected(
+                "missing_value",
+                f"{spec.name} on {t.name}: {pname} ({p.doc}) is required, "
+                f"expected {_fmt(lo)} .. {_fmt(hi)} {p.unit_for(t)}".rstrip(),
+            )
+        return p.default
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: {pname}: expected a number, got {v!r}") from None
+    if not math.isfinite(v):
+        raise FaultRejected("out_of_range", f"{spec.name} on {t.name}: {pname}: expected a finite number, got {v}")
+    if p.choices is not None:
+        if v not in p.choices:
+            raise FaultRejected(
+                "out_of_range",
+                f"{spec.name} on {t.name}: {pname} ({p.doc}): expected one of "
+                f"{', '.join(_fmt(c) for c in p.choices)}, got {_fmt(v)}",
+            )
+        return v
+    lo, hi = p.bounds(t)
+    tol = 1e-12 * max(1.0, abs(lo), abs(hi))
+    if not lo - tol <= v <= hi + tol:
+        raise FaultRejected(
+            "out_of_range",
+            f"{spec.name} on {t.name}: {pname} ({p.doc}): expected {_fmt(lo)} .. {_fmt(hi)}"
+            f"{' ' + p.unit_for(t) if p.unit else ''}, got {_fmt(v)}",
+        )
+    return v
 
 
 def check_timing(spec: FaultSpec, target: Target, duration_ms: float | None, on_ms: float | None, off_ms: float | None) -> None:

@@ -46,8 +46,9 @@ Examples
 ::
 
     inj = LiveInjector(cfg, "default")
-    inj.inject(cat.request("lock", "a8"))            # 'lock on a8: sent to the plant on harness'
-    inj.confirm_inject(req)                          # Confirmation(ok=True, text='PLANT_STATUS ...')
+    req = cat.request("silence", "daq1", duration_ms=500)
+    inj.inject(req)                                  # 'silence on daq1: ...: sent to daq1 on dcs (2 TEST_CMD frames)'
+    inj.confirm_inject(req)                          # Confirmation(ok=True, text='daq1 lists it in its metrics ...')
     inj.inject(cat.request("drop", "dcs", 5.0, duration_ms=2000))   # held for 2 s
     inj.clear_all()
     inj.close()

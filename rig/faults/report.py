@@ -20,7 +20,7 @@ from rig.faults.registry import fault_key
 from rig.faults.state import proc_state
 
 #: How long to wait for one plant fault-status frame (sent every 100 ms) before a command.
-PLANT_STATUS_WAIT_S = 0.25
+FAULT_STATUS_WAIT_S = 0.25
 #: Metrics older than this are stale (a node writes them at 4 Hz).
 METRICS_STALE_S = 2.0
 
@@ -324,7 +324,7 @@ class Confirmer:
             except RigError:
                 lst = None
             if lst is not None:
-                st = lst.recent_status(PLANT_STATUS_WAIT_S) if self.read_back else lst.latest_status()
+                st = lst.recent_status(FAULT_STATUS_WAIT_S) if self.read_back else lst.latest_status()
                 mask = st.mask if st is not None else None
         return Before(time.time(), test_cmd, refused, mask)
 
@@ -543,4 +543,4 @@ class Confirmer:
         return ""
 
 
-__all__ = ["ActiveFaults", "Before", "Confirmation", "Confirmer", "METRICS_STALE_S", "PLANT_STATUS_WAIT_S", "SendLog"]
+__all__ = ["ActiveFaults", "Before", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]
