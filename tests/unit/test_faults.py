@@ -283,3 +283,60 @@ def test_foreign_faults_are_flagged_without_target_checks():
     assert r.ok and r.foreign
     r = TestCmdDecoder().feed(0.0, {"OP": 2, "FAULT": 20, "TARGET": 3})
     assert r.reason == "unknown_target"  # a receiver that checks everything
+
+
+# --------------------------------------------------------------------------- profile and router
+
+
+def test_the_generic_profile_gives_node_and_bus_faults_only():
+    from rig import profile
+
+    cat = faults.catalogue(profile.GENERIC)
+    assert {f.owner for f in cat.faults()} == {"node", "bus"}
+    assert [t.name for t in cat.targets()] == ["dcs", "harness"]
+    with pytest.raises(FaultRejected, match="unknown target 'a8'"):
+        cat.request("lock", "a8")
+
+
+def test_the_installed_profile_brings_the_plant_faults_and_targets():
+    cat = faults.catalogue()
+    assert cat is CATALOGUE
+    assert [(f.name, f.code) for f in cat.faults("plant")][:3] == [("loe", 1), ("lock", 2), ("hardover", 3)]
+    assert [t.name for t in cat.targets("actuator")] == ["wf", "a8", "a125"]
+    assert [f.code for f in cat.faults()] == sorted(f.code for f in cat.faults())
+
+
+class _Node:
+    def __init__(self, node_id, buses, impl="toy:Toy"):
+        self.node_id, self.buses, self.impl = node_id, buses, impl
+
+
+def _router(named_bus):
+    from rig.faults.route import Router
+    from rig.profile import Profile
+
+    prof = Profile(name="t", plant_impls=("toy:Plant",), plant_test_bus=lambda cfg: named_bus)
+    cfg = type("Cfg", (), {"path": "rig.toml", "bus": {"net": None, "wires": None, "spare": None},
+                           "nodes": {"ctl": _Node(1, ["net", "wires"]), "sim": _Node(0, ["spare", "wires"], "toy:Plant")}})()
+    return Router(cfg, has_test_cmd=lambda bus: bus != "spare" or named_bus == "spare", scheduled_bus="net", profile=prof)
+
+
+def test_the_plant_bus_comes_from_the_plant_node():
+    r = _router("wires")
+    assert r.plant_node() == "sim" and r.plant_bus() == "wires"
+    assert _router("elsewhere").plant_bus() == "wires"  # not on the named bus: the first with TEST_CMD
+    assert _router("spare").plant_bus() == "spare"
+    assert r.clear_all_buses() == ["wires", "net"]
+
+
+def test_routes_on_a_rig():
+    r = _router("wires")
+    cat = FaultCatalogue(faults.NODE_FAULTS + faults.BUS_FAULTS, [Target("net", 64, "bus")]).with_nodes(
+        {"ctl": 1, "sim": 0}, unscheduled=True)
+    assert (r.route(cat.request("silence", "ctl")).path, r.route(cat.request("silence", "ctl")).bus) == ("runtime", "net")
+    assert r.route(cat.request("bus_off", "ctl")).bus == "net"
+    assert r.route(cat.request("kill", "sim")).bus is None
+    with pytest.raises(UsageError, match="only on the schedule"):
+        r.check(cat.request("silence", "sim"), backend=lambda bus: "rigbus")
+    with pytest.raises(UsageError, match="bus net is udp: not available there"):
+        r.check(cat.request("drop", "net", 5.0), backend=lambda bus: "udp")
