@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from nodes.plant.faults import PLANT_FAULTS, PLANT_TARGETS
-from rig.profile import FaultStatus, LatencyProbe, Profile, SignalRef
+from rig.profile import Commands, FaultStatus, LatencyProbe, Profile, SignalRef
 
 
 def design_values(cfg: Any) -> dict[str, float]:
@@ -21,6 +21,32 @@ def design_values(cfg: Any) -> dict[str, float]:
 def plant_test_bus(cfg: Any) -> str | None:
     """The bus the plant takes TEST_CMD on: ``[plant].harness_bus``."""
     return getattr(getattr(cfg, "plant", None), "harness_bus", None)
+
+
+#: Actuators in the order of the controller's F-hat vector (MON_CMD.FHAT_ACT).
+ACTUATORS = ("wf", "a8", "a125")
+#: Control laws in the order of MON_CMD.LAW.
+LAWS = ("lqr", "smc", "ca", "asmc")
+
+
+def mon_cmd(kind: str, value: Any) -> list[dict[str, float]]:
+    """The MON_CMD frames of a scenario action: a setpoint (``{nh_pct, pi_t_pct}``, % change from
+    design), a control law, or the F-hat vector (``"observer"`` or ``{actuator: value}``).
+
+    >>> mon_cmd("law", "asmc")
+    [{'CMD': 2, 'LAW': 3}]
+    >>> mon_cmd("fhat", {"a8": 0.4})
+    [{'CMD': 3, 'FHAT_ACT': 1, 'FHAT_OBSERVER': 0, 'FHAT_VALUE': 0.4}]
+    """
+    if kind == "setpoint":
+        return [{"CMD": 1, "SP_NH_DPCT": value.get("nh_pct", 0.0), "SP_PI_T_DPCT": value.get("pi_t_pct", 0.0)}]
+    if kind == "law":
+        return [{"CMD": 2, "LAW": LAWS.index(value)}]
+    if kind == "fhat" and value == "observer":
+        return [{"CMD": 3, "FHAT_ACT": 1, "FHAT_OBSERVER": 1, "FHAT_VALUE": 0.0}]
+    if kind == "fhat" and isinstance(value, dict):
+        return [{"CMD": 3, "FHAT_ACT": ACTUATORS.index(k), "FHAT_OBSERVER": 0, "FHAT_VALUE": v} for k, v in value.items()]
+    return []
 
 
 SIGNALS: dict[str, SignalRef] = {
@@ -51,7 +77,7 @@ PROFILE = Profile(
     steady_keys=("wf", "a8", "a125", "nh", "pi_t"),
     plot_panels=(("nh", "Δn_h (% of design)"), ("pi_t", "Δπ_t (% of design)"), ("wf", "ΔWf (% of design)"),
                  ("a8", "ΔA8 (% of design)"), ("a125", "ΔA125 (% of design)")),
-    actuators=("wf", "a8", "a125"),
+    actuators=ACTUATORS,
     design_values=design_values,
     config_sections={
         "controller": "nodes.core.params:ControllerParams",
@@ -62,4 +88,5 @@ PROFILE = Profile(
     },
     status_order=("core",),
     latency_probe=LatencyProbe("HS_PRESS", "COUNTER", "DAQ_GASPATH", "SAMPLE_SEQ", "CORE_DEMAND"),
+    commands=Commands("MON_CMD", setpoint_keys=("nh_pct", "pi_t_pct"), laws=LAWS, encode=mon_cmd),
 )

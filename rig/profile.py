@@ -71,6 +71,29 @@ class LatencyProbe:
 
 
 @dataclass(frozen=True)
+class Commands:
+    """The operator commands that a scenario's ``setpoint``, ``law`` and ``fhat`` actions send.
+
+    Attributes
+    ----------
+    message : str
+        The command message (sent on the bus that carries it in the DBCs).
+    setpoint_keys : tuple of str
+        The keys a ``setpoint`` action may give.
+    laws : tuple of str
+        The control laws a ``law`` action may name.
+    encode : callable
+        ``encode(kind, value) -> [signals, ...]``: the frames of an action (``kind`` one of
+        ``setpoint``, ``law``, ``fhat``; ``value`` as in the scenario file).
+    """
+
+    message: str
+    setpoint_keys: tuple[str, ...]
+    laws: tuple[str, ...]
+    encode: Callable[[str, Any], list[dict[str, float]]]
+
+
+@dataclass(frozen=True)
 class Profile:
     """What a system under test tells the bench about itself.
 
@@ -108,6 +131,9 @@ class Profile:
         Nodes listed first in status tables (the others follow in name order).
     latency_probe : LatencyProbe or None
         The chain ``rig bench`` measures.
+    commands : Commands or None
+        The operator commands of scenario actions (None: a scenario has only fault, clear and
+        mark actions).
     """
 
     name: str
@@ -124,6 +150,7 @@ class Profile:
     config_sections: Mapping[str, str] = field(default_factory=dict)
     status_order: tuple[str, ...] = ()
     latency_probe: LatencyProbe | None = None
+    commands: Commands | None = None
 
     def is_plant(self, impl: str) -> bool:
         """Whether a node's ``impl`` (``module:Class``) runs the plant."""
@@ -174,5 +201,5 @@ def cli_modules() -> list[Any]:
     return [ep.load() for ep in sorted(entry_points(group=CLI_GROUP), key=lambda e: e.name)]
 
 
-__all__ = ["CLI_GROUP", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_modules",
+__all__ = ["CLI_GROUP", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_modules",
            "load"]

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from rig import paths
+from rig import paths, profile
 from rig import scenario as scn
 from rig.config import BACKENDS
 
@@ -93,7 +93,7 @@ def print_result(res: scn.Result, out=sys.stdout) -> None:
         print(f"  {'pass' if c.passed else 'FAIL'}  {c.name}: measured {c.value}; expected {c.limit}", file=out)
     ss = res.figures.get("steady_state_pct", {})
     print("  steady-state change, % of design: " +
-          ", ".join(f"{k} {'n/a' if ss.get(k) is None else format(ss[k], '+.2f')}" for k in scn.STEADY_KEYS), file=out)
+          ", ".join(f"{k} {'n/a' if ss.get(k) is None else format(ss[k], '+.2f')}" for k in profile.load().steady_keys), file=out)
 
 
 def main(args) -> int:

@@ -9,7 +9,6 @@ frames and metrics, a node's metrics, the process state, the broker's answer.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping

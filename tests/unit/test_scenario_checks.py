@@ -86,3 +86,36 @@ def test_shipped_fig13_scenarios_use_the_bounded_checks():
         assert kinds["no_lost_slots"].max_frac == 0.02 and kinds["full_membership"].max_frac == 0.05
         assert not math.isinf(kinds["no_lost_slots"].max_frac)
     assert np.isclose(next(c for c in SC.checks if c.kind == "span").from_s, 0.55)
+
+
+def test_figures_of_a_step_and_the_action_frames():
+    """The steady-state table and the settling time of pi_t (smoothed like the scenario's settle
+    check), on a made-up first-order step of +1.85 % at the scenario's setpoint."""
+    t_sp = scn.first_setpoint_s(SC)
+    tr = trace(refs=0)
+    ts = [0.01 * k for k in range(int(SC.scenario.duration_s * 100) + 1)]
+    pi = [4.0 * (1.0 + (0.0185 * (1.0 - math.exp(-(t - t_sp) / 0.3)) if t >= t_sp else 0.0)) for t in ts]
+    tr.series["DAQ_GASPATH"] = (ts, [{"PI_T": v, "PI_T_VALID": 1} for v in pi])
+    fig = scn.compute_figures(tr, SC)
+    assert fig["steady_state_pct"]["pi_t"] == pytest.approx(1.85, abs=1e-3)
+    assert fig["steady_state_pct"]["a8"] is None  # no samples
+    assert 0.3 < fig["pi_t_settling_time_s"] < 1.5
+    # a sample its DAQ node flagged invalid is not a measurement
+    tr.series["DAQ_GASPATH"][1][-1]["PI_T_VALID"] = 0
+    assert len(tr.signal("pi_t")[0]) == len(ts) - 1
+    setpoint = next(a for a in SC.actions if a.setpoint is not None)
+    assert scn.action_signals(setpoint) == [{"CMD": 1, "SP_NH_DPCT": setpoint.setpoint.get("nh_pct", 0.0),
+                                             "SP_PI_T_DPCT": setpoint.setpoint["pi_t_pct"]}]
+
+
+def test_scenario_commands_are_checked_against_the_profile():
+    from rig.scenario.spec import Action
+
+    with pytest.raises(ConfigError, match=r'law: expected one of "lqr", "smc", "ca", "asmc", got "smcc" \(did you mean "smc"\?\)'):
+        load_dataclass(Action, {"at_s": 1.0, "law": "smcc"}, Where("t.toml"))
+    with pytest.raises(ConfigError, match=r"fhat\.a9: unknown actuator \(expected wf, a8 or a125\)"):
+        load_dataclass(Action, {"at_s": 1.0, "fhat": {"a9": 0.5}}, Where("t.toml"))
+    with pytest.raises(ConfigError, match=r"setpoint\.nh: unknown key \(expected nh_pct or pi_t_pct\)"):
+        load_dataclass(Action, {"at_s": 1.0, "setpoint": {"nh": 1.0}}, Where("t.toml"))
+    with pytest.raises(ConfigError, match=r'fhat: expected "observer" or a table like \{ a8 = 0.4 \}'):
+        load_dataclass(Action, {"at_s": 1.0, "fhat": "obs"}, Where("t.toml"))
