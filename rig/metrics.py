@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from rig.rundir import write_json_atomic  # the one writer of the run directory's JSON files
+
 
 class Rolling:
     """Samples over a sliding time window, with percentiles.
@@ -140,11 +142,6 @@ def _r(x: float) -> float | None:
 def metrics_path(run_dir: Path, node: str) -> Path:
     """``RUN_DIR/metrics/NODE.json``."""
     return Path(run_dir) / "metrics" / f"{node}.json"
-
-
-def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` as JSON to ``path`` through ``.NAME.tmp`` and a rename (atomic on POSIX)."""
-    write_text_atomic(path, dumps(data))
 
 
 def dumps(data: dict[str, Any]) -> str:

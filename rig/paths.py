@@ -14,6 +14,7 @@ import os
 import re
 import stat
 from pathlib import Path
+from typing import Mapping
 
 from rig.errors import RigError
 
@@ -21,21 +22,25 @@ DEFAULT_RIG = "default"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
-def rig_name(name: str | None = None) -> str:
-    """The rig's name: ``name`` if given, else ``$RIG_NAME``, else ``default``; checked."""
-    n = name or os.environ.get("RIG_NAME") or DEFAULT_RIG
+def rig_name(name: str | None = None, *, environ: Mapping[str, str] | None = None) -> str:
+    """The rig's name: ``name`` if given, else ``$RIG_NAME``, else ``default``; checked.
+
+    ``environ`` is read instead of ``os.environ`` when given (here and below).
+    """
+    env = os.environ if environ is None else environ
+    n = name or env.get("RIG_NAME") or DEFAULT_RIG
     if not _NAME_RE.match(n):
         raise RigError(f"rig name {n!r}: expected letters, digits, '_', '.' or '-' (at most 64), starting with a letter or digit")
     return n
 
 
-def run_root(configured: str = "") -> Path:
-    env = os.environ.get("RIG_RUN_ROOT")
-    if env:
-        return Path(env)
+def run_root(configured: str = "", *, environ: Mapping[str, str] | None = None) -> Path:
+    env = os.environ if environ is None else environ
+    if env.get("RIG_RUN_ROOT"):
+        return Path(env["RIG_RUN_ROOT"])
     if configured:
         return Path(configured).expanduser()
-    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    xdg = env.get("XDG_RUNTIME_DIR")
     if xdg and os.path.isdir(xdg):
         return Path(xdg) / "vce-hil-rig"
     return Path(f"/tmp/vce-hil-rig-{os.getuid()}")
@@ -51,10 +56,11 @@ def _private_dir(path: Path) -> Path:
     return path
 
 
-def run_dir(name: str | None = None, configured_root: str = "", *, create: bool = True) -> Path:
+def run_dir(name: str | None = None, configured_root: str = "", *, create: bool = True,
+            environ: Mapping[str, str] | None = None) -> Path:
     """The private run directory of rig ``name`` (created 0700 unless ``create`` is false)."""
-    root = run_root(configured_root)
-    d = root / rig_name(name)
+    root = run_root(configured_root, environ=environ)
+    d = root / rig_name(name, environ=environ)
     if create:
         _private_dir(root)
         _private_dir(d)

@@ -9,7 +9,7 @@ and ``--start`` starts it again (also a node that ``rig up --only`` left out).
 
 from __future__ import annotations
 
-from rig.supervisor import Control, locate
+from rig import rigctl
 
 
 def add_subparser(sub) -> None:
@@ -27,18 +27,18 @@ def add_subparser(sub) -> None:
 
 
 def run_kill(args) -> int:
-    rig, run_dir = locate(args.name, args.config)
-    c = Control(run_dir, rig)
+    rd = rigctl.locate(args.name, args.config)
+    rig = rd.rig
     if args.restart:
-        r = c.restart(args.node)
+        rigctl.control(rd, "restart", args.node)
         print(f'{args.node}: restarting (rig "{rig}")')
     elif args.stop:
-        c.stop(args.node)
+        rigctl.control(rd, "stop", args.node)
         print(f'{args.node}: stopping (rig "{rig}")')
     elif args.start:
-        r = c.start(args.node)
+        r = rigctl.control(rd, "start", args.node)
         print(f'{args.node}: started, pid {r.get("pid")} (rig "{rig}")')
     else:
-        r = c.signal(args.node, args.signal or "KILL")
+        r = rigctl.control(rd, "signal", args.node, signal=args.signal or "KILL")
         print(f'{args.node}: {r.get("signal")} sent to pid {r.get("pid")} (rig "{rig}")')
     return 0

@@ -7,15 +7,11 @@ the node, which append to it) until Ctrl-C.
 
 from __future__ import annotations
 
-import difflib
-import os
 import sys
-import time
 from collections import deque
-from pathlib import Path
 
+from rig import rigctl
 from rig.errors import UsageError
-from rig.supervisor import STATE_FILE, SUPERVISOR_LOG, locate, read_json
 
 
 def add_subparser(sub) -> None:
@@ -29,44 +25,11 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run_logs)
 
 
-def known_names(run_dir: Path, config: str | None) -> list[str]:
-    """Processes that have or may have a log: in the state file, in the logs dir, in the config."""
-    names: list[str] = []
-    state = read_json(run_dir / STATE_FILE) or {}
-    names += list((state.get("processes") or {}).keys())
-    logs = run_dir / "logs"
-    if logs.is_dir():
-        names += sorted(p.name[:-4] for p in logs.glob("*.log"))
-    try:
-        import tomllib
-
-        from rig.config import default_config_path
-
-        path = Path(config) if config else default_config_path()
-        names += list(tomllib.loads(path.read_text(encoding="utf-8")).get("nodes", {}))
-    except (OSError, ValueError, AttributeError):
-        pass
-    names.append(SUPERVISOR_LOG[:-4])
-    seen: dict[str, None] = {}
-    for n in names:
-        seen.setdefault(n, None)
-    return list(seen)
-
-
 def run_logs(args) -> int:
-    rig, run_dir = locate(args.name, args.config)
+    rd = rigctl.locate(args.name, args.config)
     if args.lines < 0:
         raise UsageError(f"rig logs -n: expected a number of lines >= 0, got {args.lines}")
-    names = known_names(run_dir, args.config)
-    if args.node not in names:
-        have = [n for n in names if (run_dir / "logs" / f"{n}.log").is_file()]
-        close = difflib.get_close_matches(args.node, have, n=1, cutoff=0.5) or \
-            difflib.get_close_matches(args.node, names, n=1, cutoff=0.5)
-        hint = f' (did you mean "{close[0]}"?)' if close else f" (known: {', '.join(names)})"
-        raise UsageError(f'rig logs: no node "{args.node}"{hint}')
-    path = run_dir / "logs" / f"{args.node}.log{'.1' if args.previous else ''}"
-    if not path.is_file():
-        raise UsageError(f'rig logs: node "{args.node}" of rig "{rig}" has no log yet ({path} does not exist)')
+    path = rigctl.log_path(rd, args.node, previous=args.previous, config=args.config)
     with open(path, "rb") as f:
         tail = deque(f, maxlen=args.lines) if args.lines else list(f)
         pos = f.tell()
@@ -74,27 +37,7 @@ def run_logs(args) -> int:
     out.writelines(tail)
     out.flush()
     if args.follow:
-        _follow(path, pos, out)
-    return 0
-
-
-def _follow(path: Path, pos: int, out) -> None:
-    """Print what is appended to ``path``; start again from 0 when it is replaced or truncated."""
-    ino = os.stat(path).st_ino
-    while True:
-        try:
-            st = os.stat(path)
-        except FileNotFoundError:
-            time.sleep(0.2)
-            continue
-        if st.st_ino != ino or st.st_size < pos:
-            ino, pos = st.st_ino, 0
-        if st.st_size > pos:
-            with open(path, "rb") as f:
-                f.seek(pos)
-                data = f.read()
-                pos = f.tell()
+        for data in rigctl.follow(path, pos):
             out.write(data)
             out.flush()
-        else:
-            time.sleep(0.2)
+    return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from rig.supervisor import collect_status, locate
+from rig import rigctl
 
 
 def add_subparser(sub) -> None:
@@ -24,8 +24,7 @@ def add_subparser(sub) -> None:
 
 
 def run_status(args) -> int:
-    rig, run_dir = locate(args.name, args.config)
-    st = collect_status(rig, run_dir)
+    st = rigctl.status(args.name, config=args.config)
     if args.json:
         print(json.dumps(st, indent=1, default=str))
     else:

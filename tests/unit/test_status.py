@@ -11,7 +11,8 @@ import pytest
 from rig import paths
 from rig.cli.main import main
 from rig.cli.status import render
-from rig.supervisor import NotUp, _acquire_pid_file, collect_status, write_json_atomic
+from rig.rundir import NotUp, RunDir, write_json_atomic
+from rig.supervisor import collect_status
 
 
 def metrics(node: str, pid: int, **kw) -> dict:
@@ -36,7 +37,7 @@ def rig_dir():
     name = paths.rig_name()
     d = paths.run_dir(name)
     (d / "metrics").mkdir()
-    fd = _acquire_pid_file(d / "supervisor.pid", name)
+    fd = RunDir(name, d).lock_pid_file()
     procs = {
         "core": {"kind": "node", "pid": 1001, "state": "running", "suspended": False, "restarts": 0,
                  "node_id": 1, "scheduled": True, "last_exit": None, "reason": None},

@@ -20,11 +20,11 @@ from rig.processes import (
     rig_processes,
     write_effective_config,
 )
+from rig.rundir import RunDir, acquire_pid_file
 from rig.supervisor import (
     AlreadyUp,
     Proc,
     Supervisor,
-    _acquire_pid_file,
     last_log_line,
     parse_signal,
     supervisor_pid,
@@ -97,13 +97,13 @@ def test_crash_restarts_follow_the_backoff_then_fail(tmp_path):
     t = 100.0
     delays = []
     for _ in range(4):
-        sup._on_exit(p, -signal.SIGKILL, t)
+        sup.process_exited(p, -signal.SIGKILL, t)
         assert p.state == "restarting"
         delays.append(round(p.next_start - t, 3))
         t += 1.0
     assert delays == [0.1, 0.5, 2.0, 2.0]  # the last delay repeats
     assert p.last_exit["signal"] == "SIGKILL" and p.last_exit["code"] is None
-    sup._on_exit(p, 1, t)
+    sup.process_exited(p, 1, t)
     assert p.state == "failed"
     assert "4 restarts within 10 s" in p.reason and "exited with code 1" in p.reason
 
@@ -114,7 +114,7 @@ def test_crashes_outside_the_window_are_forgotten(tmp_path):
     p = proc_for(sup)
     p.ever_ran = True
     for t in (0.0, 10.0, 20.0, 30.0):  # one crash every 10 s: never two within 5 s
-        sup._on_exit(p, -signal.SIGSEGV, t)
+        sup.process_exited(p, -signal.SIGSEGV, t)
         assert p.state == "restarting"
         assert p.next_start - t == pytest.approx(0.1)
 
@@ -125,13 +125,13 @@ def test_config_error_at_start_fails_at_once_and_names_the_log_line(tmp_path):
     p = proc_for(sup)
     p.log_path.parent.mkdir(exist_ok=True)
     p.log_path.write_text("--- rig supervisor: start core\nerror: config/rig.toml: schedule.x: expected y, got z\n")
-    sup._on_exit(p, 2, 1.0)
+    sup.process_exited(p, 2, 1.0)
     assert p.state == "failed"
     assert p.reason == "exited with code 2 (last log line: error: config/rig.toml: schedule.x: expected y, got z)"
     # the same exit code after the node has run is a crash like any other
     q = proc_for(sup)
     q.ever_ran = True
-    sup._on_exit(q, 2, 1.0)
+    sup.process_exited(q, 2, 1.0)
     assert q.state == "restarting"
 
 
@@ -141,21 +141,21 @@ def test_no_restart_when_the_node_says_so_and_requested_stops_are_not_crashes(tm
     spec = NodeProcess("plant", restart=False)
     p = Proc(spec, sup.run_dir / "logs" / "plant.log", None)
     p.ever_ran = True
-    sup._on_exit(p, -signal.SIGKILL, 0.0)
+    sup.process_exited(p, -signal.SIGKILL, 0.0)
     assert p.state == "failed" and "restart = false" in p.reason
     q = proc_for(sup, "daq1")
     q.stopping = "stop"
-    sup._on_exit(q, 0, 0.0)
+    sup.process_exited(q, 0, 0.0)
     assert q.state == "stopped" and q.restarts == 0
 
 
 def test_pid_file_lock_says_whether_a_rig_is_up(tmp_path):
     assert supervisor_pid(tmp_path) is None
-    fd = _acquire_pid_file(tmp_path / "supervisor.pid", "r")
+    fd = acquire_pid_file(tmp_path / "supervisor.pid", "r")
     try:
         assert supervisor_pid(tmp_path) == os.getpid()
         with pytest.raises(AlreadyUp, match=r'rig "r" is already up \(supervisor pid \d+\)'):
-            _acquire_pid_file(tmp_path / "supervisor.pid", "r")
+            acquire_pid_file(tmp_path / "supervisor.pid", "r")
     finally:
         os.close(fd)
     # a pid file whose lock is released (its supervisor died) is not a live rig
@@ -183,4 +183,4 @@ def test_control_requests_are_checked(tmp_path):
     r = sup.handle({"cmd": "signal", "node": "zzz", "signal": "KILL"})
     assert r == {"ok": False, "error": 'rig "unit": no process "zzz"'}
     assert sup.handle({"cmd": "ping"})["ok"] is True
-    assert sup.handle({"cmd": "down"})["ok"] is True and sup._stop_request == "down request"
+    assert sup.handle({"cmd": "down"})["ok"] is True and sup.stop_request == "down request"
