@@ -11,10 +11,10 @@ Library functions: no argparse, no printing (progress goes to an optional callba
     readiness report (keys: ``ok, rig, pid, run_dir, elapsed_s, up_timeout_s, timed_out,
     time_master, membership, processes``). Raises :class:`UpFailed` (naming each process that did
     not come up and why; the rig is torn down) or :class:`AlreadyUp`.
-``down(name=None, *, config=None, env=None, timeout_s=None) -> DownSummary``
+``down(name=None, *, config=None, env=None, timeout_s=None) -> DownSummary``  (``name`` may be a RunDir)
     Stop the rig (SIGTERM to the supervisor, SIGKILL if it hangs) and remove its run-time files;
     a rig without a supervisor has its leftover processes stopped. Raises :class:`NotUp`.
-``status(name=None, *, config=None, env=None) -> dict``
+``status(name=None, *, config=None, env=None) -> dict``  (``name`` may be a RunDir)
     The ``rig status --json`` object (docs/status-json.md). Raises :class:`NotUp`.
 ``control(rig, action, node=None, *, config=None, env=None, signal=None) -> dict``
     One control request (``ping, status, down, restart, stop, start, signal``): what ``rig kill``
@@ -294,7 +294,7 @@ def kill_leftovers(rd: RunDir, grace_s: float) -> list[int]:
     return pids
 
 
-def down(name: str | None = None, *, config: str | os.PathLike | None = None,
+def down(name: str | RunDir | None = None, *, config: str | os.PathLike | None = None,
          env: Mapping[str, str] | None = None, timeout_s: float | None = None) -> DownSummary:
     """Stop the rig and remove its run-time files (logs and metrics stay); see the module docstring.
 

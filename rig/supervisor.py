@@ -151,11 +151,11 @@ class Supervisor:
     ):
         self.source_cfg = cfg
         self.registry = processes
-        self.rig = paths.rig_name(rig)
+        self.env = dict(os.environ if env is None else env)
+        self.rig = paths.rig_name(rig, environ=self.env)
         self.only = only
         self.bus_override = bus_override
         self.sup = cfg.supervisor
-        self.env = dict(os.environ if env is None else env)
         self.run_dir = paths.run_dir(self.rig, cfg.rig.run_root, environ=self.env)
         self.rundir = RunDir(self.rig, self.run_dir)
         self.policy = RestartPolicy(self.sup)

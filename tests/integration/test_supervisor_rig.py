@@ -317,3 +317,25 @@ def test_bad_arguments_are_one_line():
     assert r.returncode == 2 and 'did you mean "rigbus"?' in r.stderr
     r = rig("down", "--name", "nope")
     assert r.returncode == 2 and r.stderr.startswith('error: rig "nope" is not up')
+
+
+def test_rigctl_brings_a_rig_up_and_down_for_a_library_caller(toy_config):
+    """What a bench or a scenario calls: the environment passed, not set; the RunDir returned."""
+    from rig import rigctl
+
+    before = dict(os.environ)
+    events = []
+    rd = rigctl.up(toy_config, env=env(), progress=lambda ev, report: events.append((ev, report)))
+    try:
+        assert dict(os.environ) == before
+        assert [ev for ev, _ in events] == ["ready"] and events[0][1]["ok"] is True
+        assert rd.rig == os.environ["RIG_NAME"] and rd.supervisor_pid() == events[0][1]["pid"]
+        st = rigctl.status(rd)
+        assert st["phase"] == "up" and set(st["nodes"]) == {"core", "daq1", "quiet"}
+        assert rigctl.control(rd, "ping")["rig"] == rd.rig
+        with pytest.raises(rigctl.AlreadyUp):
+            rigctl.up(toy_config, env=env())
+    finally:
+        s = rigctl.down(rd)
+    assert s.supervisor and s.processes == 5 and not s.forced
+    assert no_rig_files(rd.path) == [] and not pid_alive(events[0][1]["pid"])
