@@ -2,7 +2,10 @@
 
 Every module in :mod:`rig.cli` (other than this one and names starting with ``_``) is a
 subcommand: it exports ``add_subparser(subparsers)``, which adds its parser and sets
-``func=handler`` with ``handler(args) -> int``.
+``func=handler`` with ``handler(args) -> int``. The system under test adds its own subcommands
+the same way, as modules registered in the entry point group ``rig.cli``
+(:func:`rig.profile.cli_modules`); ``rig --help`` lists all of them by name, each module named
+after its subcommand.
 
 Errors: a :class:`rig.errors.RigError` prints one ``error: ...`` line and exits 2 (``--debug``
 shows the traceback); bad arguments exit 2 with one line as well; Ctrl-C exits 130 cleanly.
@@ -15,8 +18,10 @@ import importlib
 import pkgutil
 import sys
 import traceback
+from types import ModuleType
 
 import rig
+from rig import profile
 from rig.errors import RigError
 
 
@@ -37,6 +42,13 @@ def subcommand_modules() -> list[str]:
     return sorted(names)
 
 
+def subcommands() -> list[ModuleType]:
+    """The rig's own subcommand modules and those of installed profiles, by subcommand name."""
+    mods = [importlib.import_module(f"rig.cli.{name}") for name in subcommand_modules()]
+    mods += profile.cli_modules()
+    return sorted(mods, key=lambda mod: mod.__name__.rpartition(".")[2])
+
+
 def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog="rig",
@@ -45,8 +57,7 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--version", action="version", version=f"vce-hil-rig {rig.__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    for name in subcommand_modules():
-        mod = importlib.import_module(f"rig.cli.{name}")
+    for mod in subcommands():
         mod.add_subparser(sub)
     return parser
 

@@ -210,7 +210,7 @@ def _must_refuse_early(path: tuple[str, ...], argv: list[str], poison: dict[str,
         known = set(load_config(config).nodes)
         return any(n.strip() and n.strip() not in known for n in nodes)
     if path == ("sim",):
-        from rig.cli.sim import FIGURE_CHOICES
+        from nodes.cli.sim import FIGURE_CHOICES
 
         return ns.figure not in FIGURE_CHOICES or not (0.01 <= ns.dt_ms <= 10.0)
     if path == ("run",):
