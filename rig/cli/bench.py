@@ -22,7 +22,7 @@ max) and lossless throughput from one sender to 3 receivers, with bit-timing emu
 on, against a raw Unix-socket ping-pong measured in the same run (direct, and through a relay
 process, which is the floor of any broker), with the ratios.
 
-``schedule``: the runtime alone (:mod:`rig.schedule_bench`): the scheduled nodes as bench nodes
+``schedule``: the runtime alone (:mod:`rig.bench.schedule`): the scheduled nodes as bench nodes
 that only fill their slots, slot offset error against a bare sleep loop over 60 s (10 s quick).
 
 Each sub-benchmark is one entry of :data:`BENCHMARKS` (``name -> (help, add_arguments, run)``),
@@ -67,7 +67,7 @@ def _schedule_args(p) -> None:
 
 
 def _schedule_run(args) -> int:
-    from rig import schedule_bench
+    from rig.bench import schedule as schedule_bench
 
     out = _json_path(args, "rig bench schedule")
     res = schedule_bench.run(args.quick, out, config=args.config)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from rig import bench
+from rig.bench.machine import ProcCpu
 from rig.cli.main import main as cli
 from rig.config import load_config
 from rig.errors import RigError, ScheduleError
@@ -88,10 +89,10 @@ def test_no_process_left(measured):
 def _brute_latencies(rec, max_age_s=bench.MAX_SAMPLE_AGE_S):
     """The pairing by hand: for each DAQ frame, walk back to the sample with its COUNTER, then
     forward to the first demand."""
-    pt, pk = list(rec["press_t"]), list(rec["press_k"])
+    pt, pk = list(rec["sample_t"]), list(rec["sample_k"])
     dt = sorted(rec["demand_t"])
     out = []
-    for tg, seq in zip(rec["gas_t"], rec["gas_seq"]):
+    for tg, seq in zip(rec["daq_t"], rec["daq_seq"]):
         ts = None
         for t, k in zip(reversed(pt), reversed(pk)):
             if t <= tg and k == seq:
@@ -108,23 +109,23 @@ def _brute_latencies(rec, max_age_s=bench.MAX_SAMPLE_AGE_S):
 def test_latency_pairing_matches_brute_force(measured):
     res, _ = measured
     rec = res["raw"]["monitor"]
-    assert rec["gas_t"].size > 100 and rec["press_t"].size > 5 * rec["gas_t"].size // 2
-    lat = bench.latencies(rec["press_t"], rec["press_k"], rec["gas_t"], rec["gas_seq"], rec["demand_t"])
+    assert rec["daq_t"].size > 100 and rec["sample_t"].size > 5 * rec["daq_t"].size // 2
+    lat = bench.latencies(rec["sample_t"], rec["sample_k"], rec["daq_t"], rec["daq_seq"], rec["demand_t"])
     ref = _brute_latencies(rec)
     assert lat["matched"] == len(ref) > 0
-    assert np.allclose(lat["gas_t"], [r[0] for r in ref], rtol=0, atol=1e-9)
+    assert np.allclose(lat["daq_t"], [r[0] for r in ref], rtol=0, atol=1e-9)
     assert np.allclose(lat["sample_t"], [r[1] for r in ref], rtol=0, atol=1e-9)
     assert np.allclose(lat["demand_t"], [r[2] for r in ref], rtol=0, atol=1e-9)
     # a sample comes before its DAQ frame, which comes before the demand
-    assert np.all(lat["sample_t"] <= lat["gas_t"]) and np.all(lat["gas_t"] < lat["demand_t"])
+    assert np.all(lat["sample_t"] <= lat["daq_t"]) and np.all(lat["daq_t"] < lat["demand_t"])
     assert np.all(lat["latency_s"] > 0)
 
 
 def test_latency_figure_is_the_window_of_the_pairing(measured):
     res, _ = measured
     rec = res["raw"]["monitor"]
-    lat = bench.latencies(rec["press_t"], rec["press_k"], rec["gas_t"], rec["gas_seq"], rec["demand_t"])
-    sel = (lat["gas_t"] >= res["t0"]) & (lat["gas_t"] <= res["t1"])
+    lat = bench.latencies(rec["sample_t"], rec["sample_k"], rec["daq_t"], rec["daq_seq"], rec["demand_t"])
+    sel = (lat["daq_t"] >= res["t0"]) & (lat["daq_t"] <= res["t1"])
     assert res["latency_ms"]["n"] == int(sel.sum())
     assert res["latency_ms"]["max"] == pytest.approx(float(lat["latency_s"][sel].max() * 1e3), abs=0.051)
 
@@ -204,11 +205,12 @@ def test_proc_cpu_reads_what_the_process_used():
     try:
         used = float(p.stdout.readline())
         got = bench.proc_cpu_s(p.pid)
-        assert got is not None and got[0] == pytest.approx(used, abs=0.05)
-        before = {"x": (0.0, got[1]), "gone": (0.0, got[1])}
-        after = {"x": (got[0], got[1]), "gone": (got[0], got[1] + 1)}  # a restart: another start time
+        assert got is not None and got.cpu_s == pytest.approx(used, abs=0.05)
+        before = {"x": ProcCpu(0.0, got.start_ticks), "gone": ProcCpu(0.0, got.start_ticks)}
+        # a restart: another start time
+        after = {"x": got, "gone": ProcCpu(got.cpu_s, got.start_ticks + 1)}
         pct = bench.cpu_pct(before, after, 2.0)
-        assert pct["x"] == pytest.approx(50.0 * got[0], abs=0.1) and pct["gone"] is None
+        assert pct["x"] == pytest.approx(50.0 * got.cpu_s, abs=0.1) and pct["gone"] is None
     finally:
         p.stdin.close()
         p.wait(5)

@@ -1,0 +1,104 @@
+"""The machine and its processes: CPU time per process, the machine's busy time, real-time
+processes, SCHED_FIFO for a child, and a description of the machine."""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+
+@dataclass(frozen=True)
+class ProcCpu:
+    """CPU time a process has used, and when it started (which tells a restarted process with a
+    reused pid from the one measured before)."""
+
+    cpu_s: float
+    start_ticks: int
+
+
+def proc_cpu_s(pid: int) -> ProcCpu | None:
+    """The CPU time (utime + stime) and start time of ``pid`` from /proc, or None."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            parts = f.read().rsplit(b")", 1)[1].split()
+        return ProcCpu((int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK"), int(parts[19]))
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def cpu_pct(before: Mapping[str, ProcCpu | None], after: Mapping[str, ProcCpu | None],
+            elapsed_s: float) -> dict[str, float | None]:
+    """CPU per process in % of one core between two :func:`proc_cpu_s` readings (None: the
+    process was restarted or is gone)."""
+    out: dict[str, float | None] = {}
+    for k, b in before.items():
+        a = after.get(k)
+        if b is None or a is None or a.start_ticks != b.start_ticks or elapsed_s <= 0:
+            out[k] = None
+        else:
+            out[k] = round(100.0 * (a.cpu_s - b.cpu_s) / elapsed_s, 1)
+    return out
+
+
+def machine_busy_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores: user, nice, system, irq, softirq,
+    steal), from /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()
+        user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in parts[1:9])
+        return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
+    """Pids of SCHED_FIFO / SCHED_RR user processes on the machine (other work that preempts
+    ours; kernel threads are left out)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit() or int(d) in exclude:
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                parts = f.read().rsplit(b")", 1)[1].split()
+            if int(parts[38]) in (1, 2) and int(d) != 2 and int(parts[1]) != 2:  # not kernel threads
+                out.append(int(d))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def fifo(prio: int) -> Callable[[], None] | None:
+    """A ``preexec_fn`` giving the child SCHED_FIFO at ``prio`` when permitted (None for 0)."""
+    if prio <= 0:
+        return None
+
+    def setup() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError):
+            pass
+    return setup
+
+
+def loadavg() -> list[float] | None:
+    """The load averages over 1, 5 and 15 minutes."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def machine() -> dict[str, Any]:
+    """The machine the figures were measured on."""
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count()
+    return {"nproc": usable, "cpus": os.cpu_count(), "arch": platform.machine(), "kernel": platform.release(),
+            "python": platform.python_version(), "loadavg": loadavg(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %z")}
