@@ -184,3 +184,25 @@ def test_control_requests_are_checked(tmp_path):
     assert r == {"ok": False, "error": 'rig "unit": no process "zzz"'}
     assert sup.handle({"cmd": "ping"})["ok"] is True
     assert sup.handle({"cmd": "down"})["ok"] is True and sup.stop_request == "down request"
+
+
+def test_restart_policy_alone_with_time_as_input(tmp_path):
+    from types import SimpleNamespace
+
+    from rig.proctable import ExitEvent, RestartPolicy
+
+    policy = RestartPolicy(SimpleNamespace(restart_backoff_s=[0.2, 1.0], max_restarts=2, restart_window_s=5.0))
+    p = Proc(NodeProcess("core", node_id=1), tmp_path / "core.log", None)
+    p.ever_ran = True
+    crash = ExitEvent(-signal.SIGKILL, "killed by SIGKILL", "", None)
+    assert policy.after_crash(p, crash, 0.0) == "core killed by SIGKILL; restarting in 0.20 s"
+    assert (p.state, p.next_start) == ("restarting", 0.2)
+    policy.after_crash(p, crash, 1.0)
+    assert p.next_start == 2.0
+    assert policy.after_crash(p, crash, 2.0).startswith("core failed: 2 restarts within 5 s; last killed by SIGKILL")
+    assert p.state == "failed"
+    p.reason = "heartbeat 9.0 s old (watchdog_s = 3)"
+    q = Proc(NodeProcess("daq1", node_id=2), tmp_path / "daq1.log", None)
+    q.reason = p.reason
+    policy.after_crash(q, ExitEvent(-signal.SIGKILL, "killed by SIGKILL", "x", "watchdog"), 0.0)
+    assert (q.state, q.reason) == ("restarting", "heartbeat 9.0 s old (watchdog_s = 3)")
