@@ -14,7 +14,8 @@ import os
 import selectors
 import socket
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from rig import paths
 from rig.errors import NodeTimeout, RigError, UsageError
@@ -112,7 +113,7 @@ class Control:
         self.timeout_s = timeout_s
 
     @classmethod
-    def for_rig(cls, rig: str | None = None, configured_root: str = "", timeout_s: float = 5.0) -> "Control":
+    def for_rig(cls, rig: str | None = None, configured_root: str = "", timeout_s: float = 5.0) -> Control:
         name = paths.rig_name(rig)
         return cls(paths.run_dir(name, configured_root, create=False), name, timeout_s)
 
@@ -136,7 +137,7 @@ class Control:
             raise NotUp(f'rig "{self.rig}": supervisor is starting or stopping (no {path})') from None
         except ConnectionRefusedError:
             raise NotUp(f'rig "{self.rig}": supervisor is not accepting requests on {path}') from None
-        except socket.timeout:
+        except TimeoutError:
             raise NodeTimeout(f'rig "{self.rig}": supervisor did not answer within {self.timeout_s:g} s') from None
         finally:
             s.close()

@@ -33,7 +33,8 @@ import hashlib
 import heapq
 import random
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping
+from typing import Any
+from collections.abc import Callable, Iterable, Iterator, Mapping
 
 import can
 
@@ -146,7 +147,7 @@ class Lockstep:
         self.buses: dict[str, SimBus] = {}
         for b, bc in cfg.bus.items():
             sb = SimBus(b, bc.bitrate, bc.data_bitrate, bc.bit_timing)
-            for n, sh in self.shells.items():
+            for sh in self.shells.values():
                 if b in sh.bus:
                     sb.members.append((sh, frozenset(sh.bus[b].accept), True))
             self.buses[b] = sb
@@ -159,7 +160,7 @@ class Lockstep:
         self._heap: list[tuple[float, int, int, Any]] = []
         self._seq = 0
         self._due: dict[str, float] = {}
-        for n, sh in self.shells.items():
+        for sh in self.shells.values():
             self._resched(sh)
 
     # ----------------------------------------------------------------- clock and freshness

@@ -305,13 +305,5 @@ def _default(obj: Any) -> Any:
     return str(obj)
 
 
-def read_metrics(run_dir: Path, node: str) -> dict[str, Any] | None:
-    """The node's last metrics, or None when there is no (readable) file."""
-    try:
-        return json.loads(metrics_path(run_dir, node).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-
-
-__all__ = ["BlockMax", "WriterProcess", "Rolling", "dumps", "metrics_path", "read_metrics", "write_json_atomic",
+__all__ = ["BlockMax", "WriterProcess", "Rolling", "dumps", "metrics_path", "write_json_atomic",
            "write_text_atomic"]

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping, Sequence
 
 if TYPE_CHECKING:  # pragma: no cover
     import can
@@ -40,7 +41,7 @@ class Rx:
     name: str  #: DBC message name
     signals: Mapping[str, float]
     status: str = "ok"  #: one of RX_STATUS
-    frame: "can.Message | None" = None  #: the raw frame, for nodes that need it
+    frame: can.Message | None = None  #: the raw frame, for nodes that need it
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,7 +89,7 @@ class Node:
         (``tet_max_us`` is 0 there)."""
 
     @classmethod
-    def from_config(cls, name: str, cfg: "RigConfig", **args: Any) -> "Node":
+    def from_config(cls, name: str, cfg: RigConfig, **args: Any) -> Node:
         """Build the node from the rig configuration. ``args`` come from [nodes.NAME].args."""
         return cls(name, cfg, **args)  # type: ignore[call-arg]
 
@@ -110,7 +111,7 @@ def load_node_class(impl: str, where: str = "impl") -> type[Node]:
     return klass
 
 
-def build_node(cfg: "RigConfig", name: str) -> Node:
+def build_node(cfg: RigConfig, name: str) -> Node:
     """Construct the node ``name`` as declared in ``cfg.nodes``."""
     nc = cfg.nodes[name]
     node = load_node_class(nc.impl, f"nodes.{name}.impl").from_config(name, cfg, **nc.args)

@@ -14,7 +14,7 @@ import os
 import re
 import stat
 from pathlib import Path
-from typing import Mapping
+from collections.abc import Mapping
 
 from rig.errors import RigError
 

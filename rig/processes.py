@@ -28,7 +28,8 @@ import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
+from collections.abc import Callable, Sequence
 
 from rig.config import BACKENDS, RigConfig, display_path, load_config
 from rig.errors import UsageError

@@ -21,7 +21,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 from rig.errors import UsageError
 from rig.processes import BrokerProcess, ManagedProcess

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -172,7 +172,7 @@ def load(name: str | None = None) -> Profile:
     return _load(name or os.environ.get("RIG_PROFILE") or None)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _load(name: str | None) -> Profile:
     eps = {ep.name: ep for ep in entry_points(group=PROFILE_GROUP)}
     if name == GENERIC.name:

@@ -13,7 +13,8 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
+from collections.abc import Iterable
 
 from rig.processes import NodeProcess
 from rig.proctable import Proc

@@ -26,7 +26,8 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
+from collections.abc import Iterable, Mapping
 
 from rig import paths
 from rig.errors import RigError
@@ -303,7 +304,7 @@ class RunDir:
 
     @classmethod
     def find(cls, name: str | None = None, config: str | os.PathLike | None = None,
-             *, environ: Mapping[str, str] | None = None) -> "RunDir":
+             *, environ: Mapping[str, str] | None = None) -> RunDir:
         """The run directory of the rig named by ``name``, ``$RIG_NAME``, ``[rig].name``, in that
         order (``environ`` instead of ``os.environ``); not created."""
         env = os.environ if environ is None else environ

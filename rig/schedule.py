@@ -31,7 +31,8 @@ from __future__ import annotations
 import difflib
 import json
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal, Sequence
+from typing import TYPE_CHECKING, Any, Literal
+from collections.abc import Sequence
 
 from rig.bus import bits
 from rig.bus.bits import frame_time_s
@@ -100,7 +101,7 @@ class ScheduleConfig:
     spin_us: float = num(200.0, **NON_NEGATIVE)
     windows: list[WindowConfig] = num([])
 
-    def _check_config(self, cfg: "RigConfig", where: "Where") -> None:
+    def _check_config(self, cfg: RigConfig, where: Where) -> None:
         if self.bus:
             build_schedule(cfg)
 
@@ -342,7 +343,7 @@ def _fmt_ms(x: float) -> str:
     return f"{x:g}"
 
 
-def build_schedule(cfg: "RigConfig") -> Schedule | None:
+def build_schedule(cfg: RigConfig) -> Schedule | None:
     """Validate ``cfg.schedule`` against the nodes, the DBC and the bit rate; None without one.
 
     Raises
@@ -559,7 +560,7 @@ class BusLoad:
     events: list[str] = field(default_factory=list)
 
 
-def untimed_load(cfg: "RigConfig", bus: str) -> BusLoad:
+def untimed_load(cfg: RigConfig, bus: str) -> BusLoad:
     """Load of an untimed bus from GenMsgCycleTime and frame lengths (worst-case stuffing)."""
     from rig.dbc import Codec
 
@@ -589,7 +590,7 @@ def _table(rows: list[list[str]], right: set[int]) -> list[str]:
     return out
 
 
-def render(cfg: "RigConfig", sched: Schedule | None) -> str:
+def render(cfg: RigConfig, sched: Schedule | None) -> str:
     """The text of ``rig schedule show``: matrix, timing, load per bus, minimum basic cycle."""
     lines: list[str] = []
     if sched is None:

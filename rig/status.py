@@ -8,7 +8,8 @@ the time master and the faults are the run directory's own (:meth:`RunDir.time_m
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
 
 from rig.rundir import Snapshot, num
 
@@ -31,7 +32,7 @@ def _base(p: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def broker_row(rd: "RunDir", p: Mapping[str, Any]) -> dict[str, Any]:
+def broker_row(rd: RunDir, p: Mapping[str, Any]) -> dict[str, Any]:
     """A broker's entry of ``brokers``."""
     bst = rd.bus_stats(str(p.get("bus"))) or {}
     errors = bst.get("errors")
@@ -110,7 +111,7 @@ def _status_order() -> tuple[str, ...]:
     return tuple(load_profile().status_order)
 
 
-def collect(rd: "RunDir", snap: Snapshot) -> dict[str, Any]:
+def collect(rd: RunDir, snap: Snapshot) -> dict[str, Any]:
     """The ``rig status --json`` object of ``rd`` from ``snap`` (a live supervisor's)."""
     procs = snap.processes
     nodes: dict[str, Any] = {}

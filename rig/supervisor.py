@@ -53,7 +53,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 from rig import paths
 from rig.config import RigConfig, load_config

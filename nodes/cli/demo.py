@@ -10,9 +10,7 @@ Exit 0 when every check passes, 1 otherwise.
 
 from __future__ import annotations
 
-import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -120,8 +118,8 @@ def main(args) -> int:
     agree_fail = []
     if "hil" in modes:
         for n in SCENARIOS:
-            h, l = results[n]["hil"].figures["steady_state_pct"], results[n]["lockstep"].figures["steady_state_pct"]
-            agree_fail += [(n, k) for k in ("wf", "a8", "a125") if not agree(h[k], l[k])]
+            h, ln = results[n]["hil"].figures["steady_state_pct"], results[n]["lockstep"].figures["steady_state_pct"]
+            agree_fail += [(n, k) for k in ("wf", "a8", "a125") if not agree(h[k], ln[k])]
     for r, c in failed:
         print(f"FAIL {r.scenario} ({r.mode}): {c.name}: measured {c.value}; expected {c.limit}")
     for n, k in agree_fail:

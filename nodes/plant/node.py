@@ -32,7 +32,8 @@ files, lockstep runs), with the same names, units and checks.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -125,7 +126,7 @@ class PlantNode(Node):
 
     # ----------------------------------------------------------------- construction
     @classmethod
-    def from_config(cls, name: str, cfg: RigConfig, **args: Any) -> "PlantNode":
+    def from_config(cls, name: str, cfg: RigConfig, **args: Any) -> PlantNode:
         """From ``[plant]``; ``args`` (``[nodes.NAME].args``) may give ``seed`` and ``noise``."""
         unknown = sorted(set(args) - {"seed", "noise"})
         if unknown:

@@ -7,7 +7,8 @@ import os
 import platform
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 
 @dataclass(frozen=True)

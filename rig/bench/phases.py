@@ -45,7 +45,7 @@ class Plan:
     soak: bool = False
 
     @classmethod
-    def make(cls, quick: bool = False, soak_s: float | None = None) -> "Plan":
+    def make(cls, quick: bool = False, soak_s: float | None = None) -> Plan:
         if quick:
             p = cls(measure_s=15.0, settle_s=3.0, hold_s=5.0, hold_settle_s=2.0, lockstep_sim_s=3.0)
         else:

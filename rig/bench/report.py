@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from rig.bench.figures import (GOAL_CPU_PCT, GOAL_LATENCY_P99_MS, GOAL_LOCKSTEP_X, GOAL_RATIO_P99, GOAL_SLOT_P99_US,
                                goals)

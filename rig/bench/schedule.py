@@ -47,6 +47,7 @@ import numpy as np
 from rig.bench.figures import pct
 from rig.bench.machine import fifo, proc_cpu_s
 from rig.node import Node, Tx
+from rig.rundir import RunDir
 
 GOAL_P99_US = 300.0
 GOAL_RATIO = 2.0
@@ -192,11 +193,10 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
                                         preexec_fn=fifo(prios[n]))
             log.close()
 
+        run = RunDir(rig, rd)
+
         def metrics(n: str) -> dict | None:
-            try:
-                return json.loads((rd / "metrics" / f"{n}.json").read_text())
-            except (OSError, ValueError):
-                return None
+            return run.metrics(n)
 
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -274,7 +274,7 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         for n in names:
             d = json.loads((tmp / f"{n}.samples.json").read_text())
 
-            def window(key: str) -> np.ndarray:
+            def window(key: str, d: dict = d) -> np.ndarray:
                 t = np.array(d[key]["t"])
                 v = np.array(d[key]["v"])
                 return v[(t >= t0) & (t <= t1)] * 1e6

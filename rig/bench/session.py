@@ -1,63 +1,23 @@
 """One rig under measurement: brought up, read while it runs, brought down.
 
-The bring-up goes through the CLI's own ``rig up`` and ``rig down`` called in this process
-(:func:`cli_up`, :func:`cli_down`); everything else a session does is a library call.
+Bring-up and shutdown are :func:`rig.rigctl.up` and :func:`rig.rigctl.down`, the library calls
+behind ``rig up`` and ``rig down``; the nodes are told to write their raw samples at exit through
+the supervisor's environment (``$RIG_RUNTIME_DUMP``), never through this process's.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
+from rig import rigctl
 from rig.errors import BusError, RigError
-
-
-# --------------------------------------------------------------------------- bring-up through the CLI
-@dataclass(frozen=True)
-class CliOutcome:
-    """Exit code and the text (stdout, then stderr) of one in-process CLI call."""
-
-    rc: int
-    text: str
-
-
-def _cli(argv: list[str]) -> CliOutcome:
-    from rig.cli.main import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(argv)
-    if rc == 130:
-        raise KeyboardInterrupt
-    return CliOutcome(rc, (out.getvalue() + err.getvalue()).strip())
-
-
-def cli_up(config: Path, rig: str, dump_dir: Path | None) -> CliOutcome:
-    """``rig up --config CONFIG --name RIG`` in this process, the nodes told to write their raw
-    samples to ``dump_dir`` at exit (``$RIG_RUNTIME_DUMP``, set for the call only)."""
-    saved = os.environ.get("RIG_RUNTIME_DUMP")
-    if dump_dir is not None:
-        os.environ["RIG_RUNTIME_DUMP"] = str(dump_dir)
-    else:
-        os.environ.pop("RIG_RUNTIME_DUMP", None)
-    try:
-        return _cli(["up", "--config", str(config), "--name", rig])
-    finally:
-        if saved is None:
-            os.environ.pop("RIG_RUNTIME_DUMP", None)
-        else:
-            os.environ["RIG_RUNTIME_DUMP"] = saved
-
-
-def cli_down(config: Path, rig: str) -> CliOutcome:
-    """``rig down --name RIG --config CONFIG`` in this process."""
-    return _cli(["down", "--name", rig, "--config", str(config)])
+from rig.rundir import RunDir
 
 
 # --------------------------------------------------------------------------- the session
@@ -92,25 +52,31 @@ class RigSession:
         self.rig = rig
         self.dump_dir = dump_dir
         self.run_dir = paths.run_dir(rig, self.cfg.rig.run_root, create=False)
+        self.rundir = RunDir(rig, self.run_dir)
         self.up_s: float | None = None
         self.is_up = False
 
     def up(self) -> None:
+        env = {k: v for k, v in os.environ.items() if k != "RIG_RUNTIME_DUMP"}
+        if self.dump_dir is not None:
+            env["RIG_RUNTIME_DUMP"] = str(self.dump_dir)
         t = time.monotonic()
-        got = cli_up(self.config, self.rig, self.dump_dir)
-        self.up_s = round(time.monotonic() - t, 1)
-        if got.rc != 0:
-            lines = [ln for ln in got.text.splitlines() if ln.strip()]
-            raise RigError(f"rig bench: rig up of {self.config.name} failed (exit {got.rc}): "
-                           + " / ".join(ln.strip() for ln in lines[:4]))
+        try:
+            rigctl.up(self.config, name=self.rig, env=env)
+        except RigError as exc:
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            raise RigError(f"rig bench: rig up of {self.config.name} failed: " + " / ".join(lines[:4])) from None
+        finally:
+            self.up_s = round(time.monotonic() - t, 1)
         self.is_up = True
 
     def down(self) -> None:
-        from rig.supervisor import supervisor_pid
-
-        if supervisor_pid(self.run_dir) is None and not self.is_up:
+        if self.rundir.supervisor_pid() is None and not self.is_up:
             return
-        cli_down(self.config, self.rig)
+        try:
+            rigctl.down(self.rig, config=self.config)
+        except rigctl.NotUp:
+            pass
         self.is_up = False
 
     def remove(self) -> None:
@@ -118,9 +84,7 @@ class RigSession:
         shutil.rmtree(self.run_dir, ignore_errors=True)
 
     def status(self) -> dict[str, Any]:
-        from rig.supervisor import collect_status
-
-        return collect_status(self.rig, self.run_dir)
+        return rigctl.status(self.rundir)
 
     def pids(self, st: dict[str, Any] | None = None) -> dict[str, int]:
         st = st or self.status()
@@ -132,9 +96,7 @@ class RigSession:
         return out
 
     def metrics(self, nodes: Sequence[str]) -> dict[str, dict[str, Any] | None]:
-        from rig.metrics import read_metrics
-
-        return {n: read_metrics(self.run_dir, n) for n in nodes}
+        return {n: self.rundir.metrics(n) for n in nodes}
 
     def broker_stats(self) -> dict[str, dict[str, Any] | None]:
         from rig.bus.control import rigbus_control

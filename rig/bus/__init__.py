@@ -87,7 +87,7 @@ def check_udp_group(bus: str, group: str, hop_limit: int) -> None:
         raise BusError(f"bus {bus}: udp_multicast group {group}: hop_limit must be 0, got {hop_limit}")
 
 
-def _resolve(name: str, config) -> tuple["BusConfig", str, str]:
+def _resolve(name: str, config) -> tuple[BusConfig, str, str]:
     from rig.config import BusConfig, RigConfig
 
     if isinstance(config, RigConfig):
@@ -102,8 +102,8 @@ def _resolve(name: str, config) -> tuple["BusConfig", str, str]:
     raise BusError(f"bus {name!r}: expected a RigConfig or a BusConfig, got {type(config).__name__}")
 
 
-def open_bus(name: str, config: "RigConfig | BusConfig", *, rig: str | None = None, receive_own_messages: bool = False,
-             can_filters=None, **kw: Any) -> "can.BusABC":
+def open_bus(name: str, config: RigConfig | BusConfig, *, rig: str | None = None, receive_own_messages: bool = False,
+             can_filters=None, **kw: Any) -> can.BusABC:
     """Open bus ``name`` of the configuration as a python-can bus.
 
     Parameters

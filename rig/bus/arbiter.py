@@ -27,7 +27,8 @@ FIFO (a controller's queue), the lockstep every frame waiting.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple
+from collections.abc import Sequence
 
 from rig.bus import bits, wire
 

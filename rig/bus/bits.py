@@ -249,7 +249,7 @@ def bits_time_s(nominal_bits: int, data_bits: int, brs: bool, bitrate: float, da
 _FT_CACHE: dict[tuple, float] = {}
 
 
-def frame_time_s(msg: "can.Message", bitrate: float = 500_000.0, data_bitrate: float | None = None) -> float:
+def frame_time_s(msg: can.Message, bitrate: float = 500_000.0, data_bitrate: float | None = None) -> float:
     """Seconds the frame ``msg`` occupies the bus (its own stuff bits, intermission included).
 
     The one frame length of the rig: the broker stamps a frame at the end of this time, and the

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import random
 from collections import deque
-from typing import Iterator
+from collections.abc import Iterator
 
 from rig.bus import wire
 

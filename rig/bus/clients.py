@@ -9,7 +9,7 @@ from __future__ import annotations
 import socket
 import time
 from collections import deque
-from typing import Iterable
+from collections.abc import Iterable
 
 from rig.bus import wire
 

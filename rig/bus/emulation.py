@@ -11,7 +11,7 @@ the bus with an :class:`~rig.bus.arbiter.Arbiter`, applies the bus-level faults
 from __future__ import annotations
 
 from collections import deque
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 from rig.bus import bits, wire
 from rig.bus.arbiter import Arbiter, Pending, record_bits, record_key

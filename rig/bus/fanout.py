@@ -10,7 +10,7 @@ output buffers (``Conn.out``) are filled and the broker writes them.
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 from rig.bus import wire
 from rig.bus.clients import Conn

@@ -44,7 +44,8 @@ import socket
 import sys
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import can
 from can import BusState, CanOperationError, CanProtocol, Message
@@ -148,7 +149,7 @@ class RigBus(can.BusABC):
         except Exception as exc:  # RigError from names/paths
             raise can.CanInitializationError(f"rigbus channel {channel!r}: {exc}") from None
         if timing is not None:
-            bitrate = int(getattr(timing, "nom_bitrate", None) or getattr(timing, "bitrate"))
+            bitrate = int(getattr(timing, "nom_bitrate", None) or timing.bitrate)
             if getattr(timing, "data_bitrate", None):
                 data_bitrate = int(timing.data_bitrate)
         self.channel = str(channel)

@@ -18,7 +18,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import can
 
@@ -178,7 +179,7 @@ class Pump:
         self.errors: dict[str, int] = {n: 0 for n, _ in buses}
         self.threads = [threading.Thread(target=self._run, args=(n, b), daemon=True, name=f"rx-{n}") for n, b in buses]
 
-    def start(self) -> "Pump":
+    def start(self) -> Pump:
         for t in self.threads:
             t.start()
         return self
@@ -257,7 +258,7 @@ class Signals:
             return
         self._saved.setdefault(sig, old)
 
-    def __enter__(self) -> "Signals":
+    def __enter__(self) -> Signals:
         import signal
 
         def _raise(signum, frame):

@@ -118,7 +118,8 @@ def context(args, *, need_rig: bool):
     """(cfg, rig name, run dir, up): the running rig's configuration unless --config is given."""
     from rig import paths
     from rig.config import load_config
-    from rig.supervisor import STATE_FILE, NotUp, locate, not_up_message, read_json, supervisor_pid
+    from rig.rundir import RunDir
+    from rig.supervisor import NotUp, locate, not_up_message, supervisor_pid
 
     if args.config:
         cfg = load_config(args.config)
@@ -126,7 +127,7 @@ def context(args, *, need_rig: bool):
         run_dir = paths.run_dir(rig, cfg.rig.run_root, create=False)
     else:
         rig, run_dir = locate(args.name, None)
-        state = read_json(run_dir / STATE_FILE) if supervisor_pid(run_dir) is not None else None
+        state = RunDir(rig, run_dir).live_state()
         path = (state or {}).get("config")
         cfg = load_config(path if path and Path(path).is_file() else None)
     up = supervisor_pid(run_dir) is not None

@@ -25,7 +25,8 @@ from __future__ import annotations
 import logging
 import os
 import time
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from rig.errors import BusError, UsageError
 from rig.faults.catalogue import FaultRequest, fmt_number

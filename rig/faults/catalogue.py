@@ -34,7 +34,8 @@ from __future__ import annotations
 import difflib
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
+from collections.abc import Iterable, Mapping, Sequence
 
 from rig.errors import UsageError
 
@@ -367,10 +368,10 @@ class FaultCatalogue:
         self._targets[target.code] = target
         return target
 
-    def copy(self) -> "FaultCatalogue":
+    def copy(self) -> FaultCatalogue:
         return FaultCatalogue(self._faults.values(), self._targets.values())
 
-    def with_nodes(self, nodes: Mapping[str, int], *, unscheduled: bool = False) -> "FaultCatalogue":
+    def with_nodes(self, nodes: Mapping[str, int], *, unscheduled: bool = False) -> FaultCatalogue:
         """A copy with one ``node`` target per node: ``{name: node_id}``, ids 1..15.
 
         Nodes with id 0 (off the schedule) are skipped, unless ``unscheduled``: then they get

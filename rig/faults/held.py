@@ -84,7 +84,7 @@ class Held:
             t = min(t, self.next_tick)
         return min(t, self.next_check)
 
-    def state(self) -> "HeldState":
+    def state(self) -> HeldState:
         """What it is doing now, for a display."""
         return HeldState(self.t_start, self.applied, self.toggles, self.error, self.ended, self.action.frames_sent())
 
@@ -190,7 +190,7 @@ class HeldFaults:
                 h.ended = "cleared"
                 h.done = True
 
-    def cancel(self, key: str) -> "Cancelled | None":
+    def cancel(self, key: str) -> Cancelled | None:
         """Clear a held fault here; None when this injector does not hold it."""
         with self._job_lock:
             with self._cond:

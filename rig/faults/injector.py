@@ -518,7 +518,7 @@ class LiveInjector:
         self.held.close()
         self.sender.close()
 
-    def __enter__(self) -> "LiveInjector":
+    def __enter__(self) -> LiveInjector:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -16,7 +16,8 @@ import fcntl
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 from rig.faults.catalogue import FaultSpec, Target
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 from rig.errors import BusError, RigError
 from rig.faults.catalogue import FaultRejected, FaultRequest, FaultSpec, Target, fmt_number

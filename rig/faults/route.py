@@ -32,7 +32,8 @@ Route(path='broker', node=None, bus='dcs')
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from rig.errors import UsageError
 from rig.faults.catalogue import FaultRequest, FaultSpec, Target

@@ -14,7 +14,8 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 from rig.errors import BusError, RigError, UsageError
 

@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping
+from typing import Any
+from collections.abc import Iterable, Mapping
 
 from rig.faults.catalogue import FaultCatalogue, FaultRejected, FaultRequest, FaultSpec, Target, fmt_number
 from rig.faults.catalogue import catalogue as default_catalogue

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from typing import Iterable
+from collections.abc import Iterable
 
 import can
 
@@ -53,7 +53,7 @@ class FilterSet:
     err_mask: int = CAN_ERR_MASK
 
     @classmethod
-    def parse(cls, specs: Iterable[str]) -> "FilterSet":
+    def parse(cls, specs: Iterable[str]) -> FilterSet:
         """Parse ``id:mask``, ``id~mask`` and ``#errmask`` specs (candump syntax, hex)."""
         fs = cls()
         for spec in specs:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import can
 
@@ -187,7 +187,7 @@ def format_short(msg: can.Message) -> str:
         head = f"{msg.arbitration_id & CAN_SFF_MASK:03X}#"
     n = _length(msg)
     if msg.is_remote_frame and not msg.is_fd and not msg.is_error_frame:
-        return head + ("R%d" % n if n else "R")
+        return head + (f"R{n}" if n else "R")
     if msg.is_fd:
         head += f"#{fd_flags(msg):X}"
     return head + bytes(msg.data[:n]).hex().upper()
@@ -285,18 +285,18 @@ def error_frame_text(msg: can.Message, sep: str = ",") -> str:
             continue
         text = name
         if mask == _CAN_ERR_LOSTARB:
-            text += "{at bit %d}" % data[0]
+            text += f"{{at bit {data[0]}}}"
         elif mask == _CAN_ERR_CRTL:
             text += "{" + _bits(data[1], _CONTROLLER_PROBLEMS) + "}"
         elif mask == _CAN_ERR_PROT:
             loc = _PROTOCOL_LOCATIONS[data[3]] if 0 < data[3] < len(_PROTOCOL_LOCATIONS) else ""
             text += "{{" + _bits(data[2], _PROTOCOL_TYPES) + "}{" + loc + "}}"
         elif mask == _CAN_ERR_CNT:
-            text += "{{%d}{%d}}" % (data[6], data[7])
+            text += f"{{{{{data[6]}}}{{{data[7]}}}}}"
         parts.append(text)
     out = sep.join(parts)
     if not cls & _CAN_ERR_CNT and (data[6] or data[7]):
-        out += sep + "error-counter-tx-rx{{%d}{%d}}" % (data[6], data[7])
+        out += sep + f"error-counter-tx-rx{{{{{data[6]}}}{{{data[7]}}}}}"
     return out
 
 

@@ -8,7 +8,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Iterator
 
 import can
 
@@ -44,7 +44,7 @@ _CAN_ERR_FLAG = 0x20000000
 
 def _iter_log(path: Path, counters: dict) -> Iterator[can.Message | Event]:
     """A .log file: frames through python-can's reader line by line, ``#`` lines as events."""
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
+    with open(path, encoding="utf-8", errors="replace") as f:
         for line in f:
             s = line.strip()
             if not s:
@@ -78,7 +78,7 @@ def _iter_log(path: Path, counters: dict) -> Iterator[can.Message | Event]:
 def _iter_asc(path: Path, counters: dict) -> Iterator[can.Message | Event]:
     """A .asc file: python-can's reader for frames (relative times), event lines by hand."""
     events = []
-    with open(path, "r", encoding="utf-8", errors="replace") as f:
+    with open(path, encoding="utf-8", errors="replace") as f:
         for line in f:
             s = line.strip()
             head, _, rest = s.partition(" ")

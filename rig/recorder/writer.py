@@ -12,7 +12,8 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import can
 
@@ -358,7 +359,7 @@ class Recorder(can.Listener):
                 if self._sidecar is not None:
                     self._sidecar.close()
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import can
 
@@ -40,7 +40,7 @@ class TxTrigger:
     planned: float
     window: Window
 
-    def shifted(self, shift_s: float) -> "TxTrigger":
+    def shifted(self, shift_s: float) -> TxTrigger:
         return TxTrigger(self.t + shift_s, self.planned + shift_s, self.window)
 
 
@@ -52,7 +52,7 @@ class ArbWindow:
     end: float
     window: Window
 
-    def shifted(self, shift_s: float) -> "ArbWindow":
+    def shifted(self, shift_s: float) -> ArbWindow:
         return ArbWindow(self.open + shift_s, self.end + shift_s, self.window)
 
 

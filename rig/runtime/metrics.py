@@ -6,7 +6,8 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from typing import Any, Iterable
+from typing import Any
+from collections.abc import Iterable
 
 from rig.metrics import BlockMax, Rolling
 from rig.runtime.frames import LostSlot

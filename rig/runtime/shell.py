@@ -20,7 +20,8 @@ import logging
 import math
 import time
 import traceback
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import can
 

@@ -12,7 +12,8 @@ node's exclusive windows and the arbitrating windows for its event messages.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import can
 

@@ -8,20 +8,19 @@ one fault router (:class:`rig.faults.route.Router`) and feed one :class:`~rig.sc
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import can
 
-from rig import profile
+from rig import profile, rigctl
 from rig.config import load_config
 from rig.dbc import Codec
 from rig.errors import RigError, UsageError
+from rig.rundir import RunDir
 from rig.scenario.spec import FaultAction
 from rig.scenario.trace import Trace, design_values, member_ids
 
@@ -211,6 +210,7 @@ class LiveDriver(Driver):
         self.attach = attach
         self.bus_override = bus
         self.run_dir = paths.run_dir(rig, cfg.rig.run_root)
+        self.rundir = RunDir(rig, self.run_dir)
         self.codecs = {b: Codec(cfg.bus[b].dbc_path, b) for b in cfg.bus}
         self.trace = Trace(self.codecs, design_values(cfg), member_ids=member_ids(cfg))
         self._rec_path = record
@@ -230,22 +230,16 @@ class LiveDriver(Driver):
             scheduled_bus = None
         self.router = _fault_router(cfg, self.codecs, scheduled_bus)
 
-    def _rig_cli(self, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-        argv = [sys.executable, "-m", "rig.cli.main", *args]
-        return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
-
     def start(self) -> None:
         from rig.bus import open_bus
 
         if not self.attach:
             self.progress(f"rig up {self.rig}")
-            args = ["up", "--config", str(Path(self.cfg.path).resolve()), "--name", self.rig]
-            if self.bus_override:
-                args += ["--bus", self.bus_override]
-            r = self._rig_cli(*args)
-            if r.returncode != 0:
-                msg = (r.stderr or r.stdout).strip().splitlines()
-                raise RigError(f"rig up failed: {' / '.join(msg[:4]) if msg else f'exit {r.returncode}'}")
+            try:
+                rigctl.up(Path(self.cfg.path).resolve(), name=self.rig, bus=self.bus_override or None)
+            except RigError as exc:
+                msg = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+                raise RigError(f"rig up failed: {' / '.join(msg[:4])}") from None
             self._up = True
         cfg = self.cfg
         if self.bus_override:
@@ -395,15 +389,8 @@ class LiveDriver(Driver):
             self._writer.mark(text)
 
     def metrics(self) -> dict[str, dict]:
-        out = {}
-        mdir = self.run_dir / "metrics"
-        for n in self.cfg.nodes:
-            p = mdir / f"{n}.json"
-            try:
-                out[n] = json.loads(p.read_text())
-            except (OSError, ValueError):
-                continue
-        return out
+        got = {n: self.rundir.metrics(n) for n in self.cfg.nodes}
+        return {n: m for n, m in got.items() if m is not None}
 
     def stop(self) -> None:
         try:
@@ -429,7 +416,10 @@ class LiveDriver(Driver):
                     pass
                 self._sched = None
             if self._up:
-                self._rig_cli("down", "--name", self.rig, timeout=60.0)
+                try:
+                    rigctl.down(self.rundir)
+                except rigctl.NotUp:
+                    pass
                 self._up = False
 
 

@@ -10,7 +10,8 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from rig import profile
 from rig.scenario.checks import CheckResult, compute_figures, evaluate

@@ -190,7 +190,7 @@ class Scenario:
             raise where.child("scenario").child("sweep").child("action").error(
                 "the index of a fault action in [[actions]]", sw.action)
 
-    def expand(self) -> list["Scenario"]:
+    def expand(self) -> list[Scenario]:
         """The runs of this scenario: itself, or one per sweep value."""
         sw = self.scenario.sweep
         if sw is None:

@@ -8,7 +8,8 @@ value (:attr:`rig.profile.Profile.design_values`), guarded by a validity signal.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import can
 

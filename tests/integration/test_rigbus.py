@@ -113,7 +113,7 @@ def finish(procs, timeout: float = 60.0) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
-            raise AssertionError(f"worker {p.args[2:]} did not finish in {timeout} s")
+            raise AssertionError(f"worker {p.args[2:]} did not finish in {timeout} s") from None
         finally:
             if p.stdout:
                 p.stdout.close()
@@ -166,7 +166,7 @@ def test_two_senders_three_receivers_no_loss_one_order_one_timestamp(tmp_path, b
     for i, r in enumerate(rows):
         assert len(r) == 2 * n_each, f"receiver {i} got {len(r)} of {2 * n_each} frames"
         seen = {1: [], 2: []}
-        for cid, ext, data, *_ in r:
+        for cid, _ext, data, *_ in r:
             s, k = struct.unpack("<BxxxI", bytes.fromhex(data))
             assert cid == 0x100 + s
             seen[s].append(k)

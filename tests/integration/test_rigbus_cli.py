@@ -28,7 +28,7 @@ def rb(bus: str = "dcs", **kw):
 
 def test_rig_bus_stats_clients_fault_stop(capsys):
     with rb(client_name="node-a") as a, rb("harness", client_name="node-b", bit_timing=False) as b:
-        for i in range(3):
+        for _i in range(3):
             a.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=b"\x01"))
         a.send(can.Message(arbitration_id=0x18DAF110, is_extended_id=True, data=b"\x02"))
         b.send(can.Message(arbitration_id=0x7, is_extended_id=False))

@@ -88,7 +88,7 @@ def test_a_stalled_receiver_is_disconnected_and_the_bus_goes_on(tmp_path):
 def test_drop_and_corrupt_faults_are_counted():
     with rb() as rx, rb(receive=False) as tx:
         ctl({"op": "fault", "drop_pct": 100})
-        for i in range(50):
+        for _ in range(50):
             tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"\x01"))
         ctl({"op": "ping"})
         time.sleep(0.1)

@@ -270,9 +270,9 @@ node_id = 0
     assert r.returncode == 1, r.stdout + r.stderr
     lines = r.stderr.splitlines()
     assert lines[0].startswith(f'error: rig "{os.environ["RIG_NAME"]}" did not come up')
-    broken = [l for l in lines if l.strip().startswith("broken")]
+    broken = [ln for ln in lines if ln.strip().startswith("broken")]
     assert broken and "failed" in broken[0] and "exited with code 2" in broken[0] and "broken on purpose" in broken[0]
-    assert not any(l.strip().startswith(("core", "daq1")) for l in lines[1:])
+    assert not any(ln.strip().startswith(("core", "daq1")) for ln in lines[1:])
     assert rig("status").returncode == 2
 
 

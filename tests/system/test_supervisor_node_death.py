@@ -89,14 +89,14 @@ def test_killing_any_node_is_detected_and_restarted(tmp_path):
             before = status()["nodes"][name]
             assert before["state"] == "running", (name, before)
             os.kill(before["pid"], signal.SIGKILL)
-            st = wait_for(lambda s: s["nodes"][name]["restarts"] == before["restarts"] + 1
+            st = wait_for(lambda s, name=name, before=before: s["nodes"][name]["restarts"] == before["restarts"] + 1
                           and s["nodes"][name]["state"] == "running", 120, f"{name} restarted")
             row = st["nodes"][name]
             assert row["pid"] != before["pid"]
             assert row["last_exit"]["signal"] == "SIGKILL", row
             if name in scheduled:
                 # back on the bus: the time master hears it in its slot again
-                wait_for(lambda s: s["membership"].get(name) is True, 120, f"{name} back in the membership")
+                wait_for(lambda s, name=name: s["membership"].get(name) is True, 120, f"{name} back in the membership")
         st = status()
         assert all(st["nodes"][n]["restarts"] == 1 for n in nodes), {n: st["nodes"][n]["restarts"] for n in nodes}
         assert st["phase"] == "up" and st["time_master"] in scheduled

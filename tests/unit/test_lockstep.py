@@ -81,7 +81,7 @@ def test_toy_rig_runs_with_no_lost_slot_and_every_frame_in_its_window(cfg):
     assert all(b[2] == (a[2] + 1) % 4 for a, b in zip(r, r[1:]))
     # T4_DATA has repeat factor 2: only in odd basic cycles
     cycles = {}
-    for bus, t, fid, data in frames:
+    for _bus, _t, fid, data in frames:
         if fid == 0x10:
             cc = cantools.database.load_file(str(cfg.bus["tt"].dbc_path)).decode_message(fid, data)["CYCLE_COUNT"]
         elif fid == 0x103:
@@ -211,7 +211,7 @@ def test_event_messages_wait_for_the_arbitrating_window(tmp_path):
     ls.run_until(1.0)
     ref_start = None
     inside = 0
-    for bus, t, fid, data in frames:
+    for _bus, t, fid, data in frames:
         msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False)
         if fid == 0x10:
             ref_start = t - frame_time_s(msg, 500_000)

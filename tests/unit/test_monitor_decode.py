@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 
 import can
-import cantools
 import pytest
 
 from rig import monitor

@@ -239,7 +239,7 @@ def test_master_refines_its_cycle_from_the_echo_of_its_ref(cfg):
 def test_ref_jitter_and_membership_from_ref(cfg):
     sh = shell(cfg, "n3")
     ref = Ref(sh)
-    for k, dt in enumerate((0.0, 0.0101, 0.0201, 0.0300)):
+    for _k, dt in enumerate((0.0, 0.0101, 0.0201, 0.0300)):
         sh.on_frame("tt", ref.at(1.0 + dt, membership=0b01110))
     s = sh.snapshot(2.0)["ref_jitter_us"]
     assert s["n"] == 3 and s["max"] == pytest.approx(100.0, abs=0.2)

@@ -16,7 +16,8 @@ from __future__ import annotations
 import textwrap
 from collections import deque
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from rig.node import Node, Rx, Tx
 

@@ -96,10 +96,10 @@ def test_status_text_is_a_table(rig_dir):
     name, d = rig_dir
     text = render(collect_status(name, d))
     lines = text.splitlines()
-    header = next(l for l in lines if l.startswith("NODE"))
+    header = next(ln for ln in lines if ln.startswith("NODE"))
     for col in ("PID", "STATE", "RESTARTS", "LOST", "GUARD", "OFFSET p50/p99/max us", "TET p50/max us", "OVERRUNS"):
         assert col in header
-    core = next(l for l in lines if l.startswith("core*"))
+    core = next(ln for ln in lines if ln.startswith("core*"))
     assert "1001" in core and "running" in core and "12/40/85" in core and "120/410" in core
     assert "time master: core    law: smc (normal)" in text
     assert "membership: 2/3  core+ daq1+ act_a8-" in text

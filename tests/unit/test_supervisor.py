@@ -20,7 +20,7 @@ from rig.processes import (
     rig_processes,
     write_effective_config,
 )
-from rig.rundir import RunDir, acquire_pid_file
+from rig.rundir import acquire_pid_file
 from rig.supervisor import (
     AlreadyUp,
     Proc,
