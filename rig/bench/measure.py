@@ -123,7 +123,7 @@ class Reading:
 
 
 @dataclass(frozen=True)
-class Window:
+class MeasureWindow:
     """Both edges of the window, the processes measured and the metrics read in between."""
 
     start: Reading
@@ -215,7 +215,7 @@ class _Pool:
                              self.covered and bool(self.values), self.windows)
 
 
-def node_figures(rp: RigPlan, dumps: dict[str, dict[str, Any] | None], w: Window) -> NodeFigures:
+def node_figures(rp: RigPlan, dumps: dict[str, dict[str, Any] | None], w: MeasureWindow) -> NodeFigures:
     """Per node: slot offset error, REF jitter (scheduled nodes) and TET from the raw samples of
     the window, merged with the metrics windows where those do not reach back; counter deltas."""
     m0, m1 = w.start.metrics, w.end.metrics
@@ -253,7 +253,7 @@ def bus_loads(cfg: Any, b0: dict[str, Any], b1: dict[str, Any]) -> dict[str, flo
     return loads
 
 
-def _cpu_figures(w: Window) -> dict[str, Any]:
+def _cpu_figures(w: MeasureWindow) -> dict[str, Any]:
     cpu = cpu_pct(w.start.cpu, w.end.cpu, w.elapsed_s)
     rig_cpu = {k: cpu[k] for k in w.pids}
     known = [v for v in rig_cpu.values() if v is not None]
@@ -273,7 +273,7 @@ def _cpu_figures(w: Window) -> dict[str, Any]:
     return out
 
 
-def _plant_figures(plant: str | None, per: dict[str, Any], w: Window) -> dict[str, Any]:
+def _plant_figures(plant: str | None, per: dict[str, Any], w: MeasureWindow) -> dict[str, Any]:
     s0 = ((w.start.metrics.get(plant) or {}).get("status") or {}) if plant else {}
     s1 = ((w.end.metrics.get(plant) or {}).get("status") or {}) if plant else {}
     return {
@@ -285,7 +285,7 @@ def _plant_figures(plant: str | None, per: dict[str, Any], w: Window) -> dict[st
     }
 
 
-def window_figures(cfg: Any, rp: RigPlan, w: Window, nf: NodeFigures, bare_err_us: np.ndarray,
+def window_figures(cfg: Any, rp: RigPlan, w: MeasureWindow, nf: NodeFigures, bare_err_us: np.ndarray,
                    latency_ms: dict[str, Any]) -> dict[str, Any]:
     """The result keys of phase 4 (see :mod:`rig.bench`) from the window's readings."""
     per, slot = nf.per, nf.slot
@@ -315,7 +315,7 @@ def window_figures(cfg: Any, rp: RigPlan, w: Window, nf: NodeFigures, bare_err_u
 
 
 def _window(sess: RigSession, rp: RigPlan, helpers: Helpers, measure_s: float, prog: Progress,
-            label: str) -> Window:
+            label: str) -> MeasureWindow:
     """Start the bare loop, read the rig, wait out the window, read it again."""
     st0 = sess.status()
     pids = sess.pids(st0)
@@ -328,7 +328,7 @@ def _window(sess: RigSession, rp: RigPlan, helpers: Helpers, measure_s: float, p
     snapshots = _watch(sess, rp, helpers, start, measure_s, prog)
     end = _read_end(sess, rp, procs, ours, start)
     prog.done(f"{end.t - start.t:.1f} s")
-    return Window(start, end, pids, bench_pids, snapshots)
+    return MeasureWindow(start, end, pids, bench_pids, snapshots)
 
 
 def measure_rig(config: Path, rig: str, *, measure_s: float, settle_s: float, prog: Progress,

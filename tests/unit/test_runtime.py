@@ -16,7 +16,8 @@ import pytest
 
 from rig.dbc import Encoder
 from rig.faults import catalogue_for_config, encode_request
-from rig.metrics import Rolling, read_metrics, write_json_atomic
+from rig.metrics import Rolling, write_json_atomic
+from rig.rundir import RunDir
 from rig.node import Node, Tx
 from rig.runtime import NodeShell, RealTimeRunner
 from rig.schedule import build_schedule, frame_time_s
@@ -275,7 +276,8 @@ def test_rolling_window_and_atomic_metrics_file(tmp_path):
     write_json_atomic(p, {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
     assert json.loads(p.read_text()) == {"a": None, "b": [1.0, None], "c": {"d": 2}}
     assert not (tmp_path / "metrics" / ".x.tmp").exists()
-    assert read_metrics(tmp_path, "x")["c"] == {"d": 2} and read_metrics(tmp_path, "y") is None
+    rd = RunDir("r", tmp_path)
+    assert rd.metrics("x")["c"] == {"d": 2} and rd.metrics("y") is None
 
 
 # --------------------------------------------------------------------------- real time, virtual bus
