@@ -40,7 +40,8 @@ from rig.config import NON_NEGATIVE, POSITIVE, num
 from rig.errors import ScheduleError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rig.config import RigConfig, Where
+    from rig.config import NodeConfig, RigConfig, Where
+    from rig.dbc import Codec, DbcMessage
 
 #: Largest matrix: REF.CYCLE_COUNT has 6 bits.
 MAX_CYCLES = 64
@@ -343,19 +344,33 @@ def _fmt_ms(x: float) -> str:
     return f"{x:g}"
 
 
-def build_schedule(cfg: RigConfig) -> Schedule | None:
-    """Validate ``cfg.schedule`` against the nodes, the DBC and the bit rate; None without one.
+@dataclass(frozen=True)
+class _BuildContext:
+    """What every step of :func:`build_schedule` reads: the section, the scheduled bus, its DBC."""
 
-    Raises
-    ------
-    ScheduleError
-        The first inconsistency found, naming the object.
-    """
-    from rig.dbc import Codec  # rig.dbc imports cantools: keep config loading light without a schedule
+    sc: ScheduleConfig
+    cfg_name: str
+    bitrate: float
+    codec: Codec
+    dbc_name: str
+    cycle_s: float
+    #: ``cycles_in_matrix``.
+    cycles: int
+    nodes: dict[str, NodeConfig]
 
+
+@dataclass(frozen=True)
+class _BuiltWindows:
+    """The windows in config order, the window of each exclusive message, and the slot of REF."""
+
+    windows: tuple[Window, ...]
+    window_of: dict[str, Window]
+    ref_slot: Slot
+
+
+def _context(cfg: RigConfig, codec_type: type[Codec]) -> _BuildContext:
+    """Check the scheduled bus and the matrix size; load the bus's DBC."""
     sc: ScheduleConfig = cfg.schedule
-    if not sc.bus:
-        return None
     cfg_name = cfg.path.name
     if sc.bus not in cfg.bus:
         buses = list(cfg.bus)
@@ -364,105 +379,149 @@ def build_schedule(cfg: RigConfig) -> Schedule | None:
             + _mean(sc.bus, buses))
     bus_cfg = cfg.bus[sc.bus]
     bitrate = float(bus_cfg.bitrate)
-    codec = Codec(bus_cfg.dbc_path, sc.bus)
+    codec = codec_type(bus_cfg.dbc_path, sc.bus)
     dbc_name = bus_cfg.dbc_path.name
     cycle_s = sc.basic_cycle_ms / 1000.0
     m = sc.cycles_in_matrix
     if not (0 < m <= MAX_CYCLES and m & (m - 1) == 0):
         raise ScheduleError(f"schedule.cycles_in_matrix: expected a power of 2 (1, 2, 4, ... {MAX_CYCLES}), got {m}")
-    nodes = cfg.nodes
+    return _BuildContext(sc=sc, cfg_name=cfg_name, bitrate=bitrate, codec=codec, dbc_name=dbc_name,
+                         cycle_s=cycle_s, cycles=m, nodes=cfg.nodes)
+
+
+def _check_node(ctx: _BuildContext, name: str, what: str) -> None:
+    """``name`` is a node on the scheduled bus with a node id."""
+    nodes = ctx.nodes
     known = sorted(nodes)
+    if name not in nodes:
+        raise ScheduleError(f"{what}: {json.dumps(name)} is not a node in [nodes] (expected one of {_names(known)})"
+                            + _mean(name, known))
+    n = nodes[name]
+    if ctx.sc.bus not in n.buses:
+        raise ScheduleError(f"{what}: node {name} is not attached to bus {ctx.sc.bus} (its buses: {_names(n.buses)})")
+    if not n.node_id:
+        raise ScheduleError(f"{what}: node {name} has node_id 0; expected 1..15 (its membership bit)")
 
-    def node_check(name: str, what: str) -> None:
-        if name not in nodes:
-            raise ScheduleError(f"{what}: {json.dumps(name)} is not a node in [nodes] (expected one of {_names(known)})"
-                                + _mean(name, known))
-        n = nodes[name]
-        if sc.bus not in n.buses:
-            raise ScheduleError(f"{what}: node {name} is not attached to bus {sc.bus} (its buses: {_names(n.buses)})")
-        if not n.node_id:
-            raise ScheduleError(f"{what}: node {name} has node_id 0; expected 1..15 (its membership bit)")
 
-    # time masters
+def _check_time_masters(ctx: _BuildContext) -> None:
+    """At least one potential time master, each a node of the bus, none listed twice."""
+    sc = ctx.sc
     if not sc.time_masters:
         raise ScheduleError("schedule.time_masters: expected at least one potential time master, got none")
     for i, name in enumerate(sc.time_masters):
-        node_check(name, f"schedule.time_masters[{i}]")
+        _check_node(ctx, name, f"schedule.time_masters[{i}]")
         if sc.time_masters.index(name) != i:
             raise ScheduleError(f"schedule.time_masters[{i}]: {name} is listed twice")
 
-    # windows
+
+def _window_name(i: int, wc: WindowConfig, slots_in: Sequence[MessageSlot], n_arb: int) -> str:
+    """The configured name, else "ARB"/"ARB<n>" (``n_arb``: unnamed arbitrating windows so far, this
+    one included), else the first message, else "windows[<i>]"."""
+    if wc.name:
+        return wc.name
+    if wc.kind == "arbitrating":
+        return f"ARB{n_arb}" if n_arb > 1 else "ARB"
+    if slots_in:
+        return slots_in[0].name
+    return f"windows[{i}]"
+
+
+def _window_owner(ctx: _BuildContext, wc: WindowConfig, label: str, slots_in: Sequence[MessageSlot]) -> str | None:
+    """Check the owner and the message count against the window's kind; the owner (exclusive only)."""
+    owner: str | None = None
+    if wc.kind == "exclusive":
+        if not wc.owner:
+            raise ScheduleError(f"{label}: an exclusive window needs an owner node, got none")
+        _check_node(ctx, wc.owner, f"{label}: owner")
+        owner = wc.owner
+        if not slots_in:
+            raise ScheduleError(f"{label}: an exclusive window needs at least one message, got none")
+    else:
+        if wc.owner:
+            who = "the current time master" if wc.kind == "reference" else "no owner"
+            art = "an" if wc.kind[0] in "aeiou" else "a"
+            raise ScheduleError(f"{label}: {art} {wc.kind} window has {who}; expected no owner, "
+                                f"got {json.dumps(wc.owner)}")
+    if wc.kind == "arbitrating" and slots_in:
+        raise ScheduleError(f"{label}: an arbitrating window carries any event message; expected no messages, "
+                            f"got {', '.join(s.name for s in slots_in)}")
+    if wc.kind == "reference" and len(slots_in) != 1:
+        raise ScheduleError(f"{label}: a reference window carries exactly one message (REF), got {len(slots_in)}")
+    return owner
+
+
+def _slot_message(ctx: _BuildContext, s: MessageSlot, kind: str, owner: str | None) -> DbcMessage:
+    """The DBC message of slot ``s``, checked to exist and to be sent by the window's owner (REF:
+    by every time master)."""
+    codec, dbc_name = ctx.codec, ctx.dbc_name
+    if not codec.has(s.name):
+        raise ScheduleError(f"{s.name}: no such message in {dbc_name}" + _mean(s.name, codec.names()))
+    msg = codec.message(s.name)
+    senders = tuple(msg.senders or ())
+    if kind == "reference":
+        for tm in ctx.sc.time_masters:
+            if tm not in senders:
+                raise ScheduleError(f"{s.name}: sent by {_names(senders) or 'nobody'} in {dbc_name}; "
+                                    f"expected the time master {tm} among its senders")
+    elif owner not in senders:
+        raise ScheduleError(f"{s.name}: sent by {_names(senders) or 'nobody'} in {dbc_name}, "
+                            f"window owner is {owner}")
+    return msg
+
+
+def _check_slot_period(ctx: _BuildContext, s: MessageSlot, msg: DbcMessage) -> None:
+    """Repeat factor and cycle offset valid; basic cycle x repeat equals the DBC's GenMsgCycleTime."""
+    sc, m, dbc_name = ctx.sc, ctx.cycles, ctx.dbc_name
+    if not (0 < s.repeat <= m and s.repeat & (s.repeat - 1) == 0):
+        raise ScheduleError(f"{s.name}: repeat {s.repeat}: expected a power of 2 up to cycles_in_matrix ({m})")
+    if not 0 <= s.cycle_offset < s.repeat:
+        raise ScheduleError(f"{s.name}: cycle_offset {s.cycle_offset}: expected 0 .. {s.repeat - 1} (below repeat {s.repeat})")
+    planned_ms = sc.basic_cycle_ms * s.repeat
+    ct = msg.cycle_time
+    if not ct:
+        raise ScheduleError(f"{s.name}: {_fmt_ms(planned_ms)} ms in {ctx.cfg_name}, "
+                            f"no GenMsgCycleTime (an event message) in {dbc_name}")
+    if abs(float(ct) - planned_ms) > 1e-9:
+        raise ScheduleError(f"{s.name}: {_fmt_ms(planned_ms)} ms in {ctx.cfg_name}, {_fmt_ms(float(ct))} ms in {dbc_name}")
+
+
+def _window_slots(ctx: _BuildContext, kind: str, owner: str | None, wname: str, slots_in: Sequence[MessageSlot],
+                  window_of: dict[str, Window], ref_slot: Slot | None) -> list[Slot]:
+    """The slots of one window, each checked against the DBC and scheduled only once."""
+    slots: list[Slot] = []
+    for s in slots_in:
+        msg = _slot_message(ctx, s, kind, owner)
+        _check_slot_period(ctx, s, msg)
+        if s.name in window_of or (ref_slot is not None and ref_slot.name == s.name) or \
+                any(x.name == s.name for x in slots):
+            other = window_of[s.name].name if s.name in window_of else wname
+            raise ScheduleError(f"{s.name}: scheduled twice (windows {other} and {wname}); expected one window per message")
+        slots.append(Slot(s.name, msg.frame_id, bool(msg.is_extended_frame), int(msg.length), s.repeat,
+                          s.cycle_offset, worst_frame_s(int(msg.length), bool(msg.is_extended_frame), ctx.bitrate),
+                          tuple(msg.senders or ())))
+    return slots
+
+
+def _build_windows(ctx: _BuildContext) -> _BuiltWindows:
+    """The windows of ``[[schedule.windows]]`` with their slots, in config order; exactly one
+    reference window, at offset 0."""
+    m = ctx.cycles
     windows: list[Window] = []
     window_of: dict[str, Window] = {}
     ref_slot: Slot | None = None
     n_arb = 0
     seen_names: set[str] = set()
-    for i, wc in enumerate(sc.windows):
+    for i, wc in enumerate(ctx.sc.windows):
         slots_in: list[MessageSlot] = [s if isinstance(s, MessageSlot) else MessageSlot(s) for s in wc.messages]
-        if wc.name:
-            wname = wc.name
-        elif wc.kind == "arbitrating":
+        if not wc.name and wc.kind == "arbitrating":
             n_arb += 1
-            wname = f"ARB{n_arb}" if n_arb > 1 else "ARB"
-        elif slots_in:
-            wname = slots_in[0].name
-        else:
-            wname = f"windows[{i}]"
+        wname = _window_name(i, wc, slots_in, n_arb)
         label = f"window {wname}"
         if wname in seen_names:
             raise ScheduleError(f"{label}: the name is used by two windows; expected unique window names")
         seen_names.add(wname)
-        owner: str | None = None
-        if wc.kind == "exclusive":
-            if not wc.owner:
-                raise ScheduleError(f"{label}: an exclusive window needs an owner node, got none")
-            node_check(wc.owner, f"{label}: owner")
-            owner = wc.owner
-            if not slots_in:
-                raise ScheduleError(f"{label}: an exclusive window needs at least one message, got none")
-        else:
-            if wc.owner:
-                who = "the current time master" if wc.kind == "reference" else "no owner"
-                art = "an" if wc.kind[0] in "aeiou" else "a"
-                raise ScheduleError(f"{label}: {art} {wc.kind} window has {who}; expected no owner, "
-                                    f"got {json.dumps(wc.owner)}")
-        if wc.kind == "arbitrating" and slots_in:
-            raise ScheduleError(f"{label}: an arbitrating window carries any event message; expected no messages, "
-                                f"got {', '.join(s.name for s in slots_in)}")
-        if wc.kind == "reference" and len(slots_in) != 1:
-            raise ScheduleError(f"{label}: a reference window carries exactly one message (REF), got {len(slots_in)}")
-        slots: list[Slot] = []
-        for s in slots_in:
-            if not codec.has(s.name):
-                raise ScheduleError(f"{s.name}: no such message in {dbc_name}" + _mean(s.name, codec.names()))
-            msg = codec.message(s.name)
-            senders = tuple(msg.senders or ())
-            if wc.kind == "reference":
-                for tm in sc.time_masters:
-                    if tm not in senders:
-                        raise ScheduleError(f"{s.name}: sent by {_names(senders) or 'nobody'} in {dbc_name}; "
-                                            f"expected the time master {tm} among its senders")
-            elif owner not in senders:
-                raise ScheduleError(f"{s.name}: sent by {_names(senders) or 'nobody'} in {dbc_name}, "
-                                    f"window owner is {owner}")
-            if not (0 < s.repeat <= m and s.repeat & (s.repeat - 1) == 0):
-                raise ScheduleError(f"{s.name}: repeat {s.repeat}: expected a power of 2 up to cycles_in_matrix ({m})")
-            if not 0 <= s.cycle_offset < s.repeat:
-                raise ScheduleError(f"{s.name}: cycle_offset {s.cycle_offset}: expected 0 .. {s.repeat - 1} (below repeat {s.repeat})")
-            planned_ms = sc.basic_cycle_ms * s.repeat
-            ct = msg.cycle_time
-            if not ct:
-                raise ScheduleError(f"{s.name}: {_fmt_ms(planned_ms)} ms in {cfg_name}, "
-                                    f"no GenMsgCycleTime (an event message) in {dbc_name}")
-            if abs(float(ct) - planned_ms) > 1e-9:
-                raise ScheduleError(f"{s.name}: {_fmt_ms(planned_ms)} ms in {cfg_name}, {_fmt_ms(float(ct))} ms in {dbc_name}")
-            if s.name in window_of or (ref_slot is not None and ref_slot.name == s.name) or \
-                    any(x.name == s.name for x in slots):
-                other = window_of[s.name].name if s.name in window_of else wname
-                raise ScheduleError(f"{s.name}: scheduled twice (windows {other} and {wname}); expected one window per message")
-            slots.append(Slot(s.name, msg.frame_id, bool(msg.is_extended_frame), int(msg.length), s.repeat,
-                              s.cycle_offset, worst_frame_s(int(msg.length), bool(msg.is_extended_frame), bitrate),
-                              senders))
+        owner = _window_owner(ctx, wc, label, slots_in)
+        slots = _window_slots(ctx, wc.kind, owner, wname, slots_in, window_of, ref_slot)
         w = Window(i, wname, wc.kind, owner, wc.offset_us * 1e-6, wc.width_us * 1e-6, wc.tx_enable_us * 1e-6,
                    tuple(slots), tuple(tuple(x for x in slots if x.in_cycle(c)) for c in range(m)))
         if wc.kind == "reference":
@@ -471,24 +530,39 @@ def build_schedule(cfg: RigConfig) -> Schedule | None:
             ref_slot = slots[0]
             if wc.offset_us != 0:
                 raise ScheduleError(f"{label}: a reference window opens the cycle; expected offset_us 0, got {wc.offset_us:g}")
-        for sl in slots:
-            if wc.kind != "reference":
+        else:
+            for sl in slots:
                 window_of[sl.name] = w
         windows.append(w)
     if ref_slot is None:
         raise ScheduleError("schedule.windows: expected one reference window (kind = \"reference\") at offset 0, got none")
+    return _BuiltWindows(windows=tuple(windows), window_of=window_of, ref_slot=ref_slot)
 
-    # timing: inside the cycle, no overlap, frames fit
-    kbit = f"{bitrate / 1000:g} kbit/s"
+
+def _check_inside_cycle(ctx: _BuildContext, windows: Sequence[Window]) -> None:
+    """Every window ends within the basic cycle."""
+    cycle_s = ctx.cycle_s
     for w in windows:
         if w.end_s > cycle_s + 1e-9:
             raise ScheduleError(f"window {w.name}: ends at {_fmt_us(w.end_s)} us, after the end of the basic cycle "
                                 f"({_fmt_us(cycle_s)} us)")
+
+
+def _ordered_without_overlap(windows: Sequence[Window]) -> list[Window]:
+    """The windows in time order (config order on ties), checked not to overlap."""
     ordered = sorted(windows, key=lambda w: (w.offset_s, w.index))
     for a, b in zip(ordered, ordered[1:]):
         if b.offset_s < a.end_s - 1e-9:
             raise ScheduleError(f"window {b.name} ({_fmt_us(b.offset_s)} .. {_fmt_us(b.end_s)} us) overlaps window "
                                 f"{a.name} ({_fmt_us(a.offset_s)} .. {_fmt_us(a.end_s)} us)")
+    return ordered
+
+
+def _check_frames_fit(ctx: _BuildContext, ordered: Sequence[Window]) -> None:
+    """An arbitrating window holds an 8-byte frame; any other holds its Tx enable plus the
+    worst-case frames of its slots in every basic cycle, at the bus's bit rate."""
+    bitrate, m = ctx.bitrate, ctx.cycles
+    kbit = f"{bitrate / 1000:g} kbit/s"
     max8 = worst_frame_s(8, False, bitrate)
     for w in ordered:
         if w.kind == "arbitrating":
@@ -506,13 +580,19 @@ def build_schedule(cfg: RigConfig) -> Schedule | None:
                     f"{_fmt_us(need - w.tx_enable_s)} us (worst-case stuffing at {kbit}) = {_fmt_us(need)} us; "
                     f"expected <= the window's {_fmt_us(w.width_s)} us")
 
-    # every periodic message of the bus has a window
-    for msg in codec.db.messages:
-        if msg.cycle_time and msg.name not in window_of and msg.name != ref_slot.name:
-            raise ScheduleError(f"{msg.name}: periodic message of {dbc_name} (sent by {_names(msg.senders or ()) or 'nobody'}) "
+
+def _check_periodic_have_windows(ctx: _BuildContext, built: _BuiltWindows) -> None:
+    """Every periodic message of the bus's DBC has a window."""
+    for msg in ctx.codec.db.messages:
+        if msg.cycle_time and msg.name not in built.window_of and msg.name != built.ref_slot.name:
+            raise ScheduleError(f"{msg.name}: periodic message of {ctx.dbc_name} (sent by {_names(msg.senders or ()) or 'nobody'}) "
                                 f"has no window in the schedule")
 
-    # master handover and takeover timing
+
+def _check_master_timing(ctx: _BuildContext, windows: Sequence[Window]) -> None:
+    """Watch trigger, takeover steps, the free tail for a master handover, and the step lead
+    against the basic cycle."""
+    sc, cycle_s = ctx.sc, ctx.cycle_s
     ref_w = next(w for w in windows if w.kind == "reference")
     if sc.watch_us * 1e-6 < ref_w.width_s - 1e-12:
         raise ScheduleError(f"schedule.watch_us: expected at least the reference window's width "
@@ -534,14 +614,42 @@ def build_schedule(cfg: RigConfig) -> Schedule | None:
         raise ScheduleError(f"schedule.step_lead_us: expected less than the basic cycle ({_fmt_us(cycle_s)} us), "
                             f"got {sc.step_lead_us:g}")
 
+
+def _make_schedule(ctx: _BuildContext, built: _BuiltWindows, ordered: Sequence[Window]) -> Schedule:
+    """The :class:`Schedule` of the checked matrix, windows in time order."""
+    sc, nodes = ctx.sc, ctx.nodes
     ids = {name: n.node_id for name, n in nodes.items() if n.node_id}
-    events = frozenset(msg.name for msg in codec.db.messages if not msg.cycle_time)
+    events = frozenset(msg.name for msg in ctx.codec.db.messages if not msg.cycle_time)
     return Schedule(
-        bus=sc.bus, bitrate=bitrate, dbc_name=dbc_name, config_name=cfg_name, cycle_s=cycle_s, cycles=m,
-        masters=tuple(sc.time_masters), node_ids=ids, windows=tuple(ordered), ref=ref_slot,
+        bus=sc.bus, bitrate=ctx.bitrate, dbc_name=ctx.dbc_name, config_name=ctx.cfg_name, cycle_s=ctx.cycle_s,
+        cycles=ctx.cycles, masters=tuple(sc.time_masters), node_ids=ids, windows=tuple(ordered), ref=built.ref_slot,
         watch_s=sc.watch_us * 1e-6, takeover_step_s=sc.takeover_step_us * 1e-6, step_lead_s=sc.step_lead_us * 1e-6,
-        spin_s=sc.spin_us * 1e-6, event_messages=events, window_of=window_of,
+        spin_s=sc.spin_us * 1e-6, event_messages=events, window_of=built.window_of,
         step_periods={w.owner: 1.0 / nodes[w.owner].rate_hz for w in ordered if w.kind == "exclusive"})
+
+
+def build_schedule(cfg: RigConfig) -> Schedule | None:
+    """Validate ``cfg.schedule`` against the nodes, the DBC and the bit rate; None without one.
+
+    Raises
+    ------
+    ScheduleError
+        The first inconsistency found, naming the object.
+    """
+    from rig.dbc import Codec  # rig.dbc imports cantools: keep config loading light without a schedule
+
+    if not cfg.schedule.bus:
+        return None
+    ctx = _context(cfg, Codec)
+    _check_time_masters(ctx)
+    built = _build_windows(ctx)
+    # timing: inside the cycle, no overlap, frames fit
+    _check_inside_cycle(ctx, built.windows)
+    ordered = _ordered_without_overlap(built.windows)
+    _check_frames_fit(ctx, ordered)
+    _check_periodic_have_windows(ctx, built)
+    _check_master_timing(ctx, built.windows)
+    return _make_schedule(ctx, built, ordered)
 
 
 # --------------------------------------------------------------------------- bus load of untimed buses
