@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from rig.rundir import write_json_atomic  # the one writer of the run directory's JSON files
 
 
 class Rolling:
@@ -150,6 +149,39 @@ def dumps(data: dict[str, Any]) -> str:
         return json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default)
     except ValueError:  # a NaN or infinity somewhere (a node's status): write null instead
         return json.dumps(_finite(data), separators=(",", ":"), allow_nan=False, default=_default)
+
+
+def num(v: Any) -> float | int | None:
+    """``v`` if it is a number (not a bool), else None."""
+    return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def write_json_atomic(path: Path, data: Any, *, indent: int | None = None, mode: int = 0o666) -> None:
+    """Write ``data`` as JSON to ``path`` through ``.STEM.tmp`` and ``os.replace`` (atomic on POSIX).
+
+    A reader never sees a half-written file, and the file's mtime is the time of the last write
+    (a node's heartbeat). The parent directory is created (0700) when missing.
+
+    Parameters
+    ----------
+    indent : int, optional
+        None: compact, non-finite numbers written as null (:func:`dumps`, the
+        metrics files); a number: indented, anything else JSON cannot hold as its ``str``, and
+        a final newline (``supervisor.json``).
+    mode : int
+        Permissions of a new file (before the umask); the supervisor's state file is 0600.
+    """
+    if indent is None:
+        text = dumps(data)
+    else:
+        text = json.dumps(data, indent=indent, sort_keys=False, default=str) + "\n"
+    path = Path(path)
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -305,5 +337,5 @@ def _default(obj: Any) -> Any:
     return str(obj)
 
 
-__all__ = ["BlockMax", "WriterProcess", "Rolling", "dumps", "metrics_path", "write_json_atomic",
+__all__ = ["BlockMax", "WriterProcess", "Rolling", "dumps", "metrics_path", "num", "write_json_atomic",
            "write_text_atomic"]

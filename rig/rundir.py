@@ -30,6 +30,8 @@ from typing import Any
 from collections.abc import Iterable, Mapping
 
 from rig import paths
+from rig.status import collect
+from rig.metrics import num, write_json_atomic  # noqa: F401 - re-exported: the run directory's writer
 from rig.errors import RigError
 
 PID_FILE = "supervisor.pid"
@@ -65,36 +67,6 @@ def read_json(path: Path) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return data if isinstance(data, dict) else None
-
-
-def write_json_atomic(path: Path, data: Any, *, indent: int | None = None, mode: int = 0o666) -> None:
-    """Write ``data`` as JSON to ``path`` through ``.STEM.tmp`` and ``os.replace`` (atomic on POSIX).
-
-    A reader never sees a half-written file, and the file's mtime is the time of the last write
-    (a node's heartbeat). The parent directory is created (0700) when missing.
-
-    Parameters
-    ----------
-    indent : int, optional
-        None: compact, non-finite numbers written as null (:func:`rig.metrics.dumps`, the
-        metrics files); a number: indented, anything else JSON cannot hold as its ``str``, and
-        a final newline (``supervisor.json``).
-    mode : int
-        Permissions of a new file (before the umask); the supervisor's state file is 0600.
-    """
-    if indent is None:
-        from rig.metrics import dumps
-
-        text = dumps(data)
-    else:
-        text = json.dumps(data, indent=indent, sort_keys=False, default=str) + "\n"
-    path = Path(path)
-    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def unlink(path: Path) -> None:
@@ -185,11 +157,6 @@ def acquire_pid_file(path: Path, rig: str) -> int:
 
 
 # --------------------------------------------------------------------------- the time master
-def num(v: Any) -> float | int | None:
-    """``v`` if it is a number (not a bool), else None."""
-    return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-
-
 def pick_time_master(metrics: Iterable[tuple[str, Mapping[str, Any]]]) -> str | None:
     """The time master among ``(node, metrics)`` pairs: the node whose metrics say
     ``time_master`` with the latest ``t`` (the first such node on a tie); None when none says so.
@@ -491,8 +458,6 @@ class RunDir:
 
         Raises :class:`NotUp` when the rig has no live supervisor.
         """
-        from rig.status import collect
-
         snap = self.snapshot()
         if snap.sup_pid is None or not snap.state:
             raise self.not_up()

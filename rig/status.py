@@ -11,10 +11,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 from collections.abc import Mapping
 
-from rig.rundir import Snapshot, num
+from rig.metrics import num
 
 if TYPE_CHECKING:
-    from rig.rundir import RunDir
+    from rig.rundir import RunDir, Snapshot
 
 
 def _pick(d: Any, *keys: str) -> dict[str, Any]:
