@@ -351,6 +351,81 @@ class BlastStats:
                 "late_s_max": self.late_s_max}
 
 
+def _check_blast_args(rate_hz: float, duration_s: float) -> None:
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise UsageError(f"fuzz: rate: expected frames per second > 0, got {rate_hz!r}")
+    if not (duration_s >= 0 and math.isfinite(duration_s)):
+        raise UsageError(f"fuzz: duration: expected seconds >= 0, got {duration_s!r}")
+
+
+class _Rotation:
+    """The one message of its DBC that each bus receives at a time, moved on every ``rotate_s``."""
+
+    def __init__(self, ids: dict[str, list[tuple[int, bool]]], rotate_s: float, t0: float):
+        self.ids = ids
+        self.turn = {n: -1 for n in ids}
+        self.rotate_s = rotate_s
+        self.next_turn = t0
+
+    def advance(self, buses: Sequence[tuple[str, can.BusABC]], now: float) -> None:
+        """Move every bus's filter on to its next message once the turn is over."""
+        if not self.ids or now < self.next_turn:
+            return
+        self.next_turn = now + self.rotate_s
+        for name, bus in buses:
+            ids = self.ids[name]
+            if not ids:
+                continue
+            self.turn[name] = (self.turn[name] + 1) % len(ids)
+            fid, ext = ids[self.turn[name]]
+            try:
+                bus.set_filters([{"can_id": fid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}])
+            except (can.CanError, OSError, ValueError, NotImplementedError):
+                self.ids[name] = []  # the bus cannot filter: it receives everything
+
+
+@dataclass(frozen=True)
+class _Pace:
+    period: float
+    max_burst: int
+
+
+def _send_due(name: str, bus: can.BusABC, fz: FrameFuzzer, stats: BlastStats, due: dict[str, float],
+              now: float, pace: _Pace) -> None:
+    """Send the frames of ``name`` that are due (at most a burst); drop the backlog beyond it."""
+    n = 0
+    k = stats.sent[name]
+    while due[name] <= now and n < pace.max_burst:
+        f = fz.next()
+        f.msg.timestamp = time.time()
+        try:
+            bus.send(f.msg, timeout=0.05)
+            k[f.kind] = k.get(f.kind, 0) + 1
+        except (can.CanError, OSError, ValueError):
+            stats.errors[name] += 1
+        due[name] += pace.period
+        n += 1
+    if due[name] <= now:
+        stats.late_s_max = max(stats.late_s_max, now - due[name])
+        due[name] = now + pace.period
+
+
+def _drain(name: str, bus: can.BusABC, fz: FrameFuzzer, stats: BlastStats, until: float,
+           clock: Callable[[], float]) -> None:
+    """Show what ``bus`` received to its fuzzer until it is empty or ``until`` (8 frames at least)."""
+    for i in range(100_000):
+        if i >= 8 and clock() >= until:  # sending first: read on in the next gap
+            break
+        try:
+            m = bus.recv(0.0)
+        except can.CanError:
+            break
+        if m is None:
+            break
+        fz.observe(m)
+        stats.observed[name] += 1
+
+
 def blast(buses: Sequence[tuple[str, can.BusABC]], fuzzers: Mapping[str, FrameFuzzer], *, rate_hz: float,
           duration_s: float, observe: bool = True, rotate_s: float = 0.05,
           should_stop: Callable[[], bool] | None = None, clock: Callable[[], float] = time.monotonic,
@@ -378,67 +453,26 @@ def blast(buses: Sequence[tuple[str, can.BusABC]], fuzzers: Mapping[str, FrameFu
     should_stop : callable, optional
         Checked every loop; True ends the run early (a signal handler's flag).
     """
-    if not (rate_hz > 0 and math.isfinite(rate_hz)):
-        raise UsageError(f"fuzz: rate: expected frames per second > 0, got {rate_hz!r}")
-    if not (duration_s >= 0 and math.isfinite(duration_s)):
-        raise UsageError(f"fuzz: duration: expected seconds >= 0, got {duration_s!r}")
+    _check_blast_args(rate_hz, duration_s)
     stats = BlastStats(sent={n: {} for n, _ in buses}, errors={n: 0 for n, _ in buses},
                        observed={n: 0 for n, _ in buses})
-    period = 1.0 / rate_hz
+    pace = _Pace(period=1.0 / rate_hz, max_burst=max_burst)
     t0 = clock()
     end = t0 + duration_s
     due = {n: t0 for n, _ in buses}
-    rotation = {n: fuzzers[n].learnable() for n, _ in buses} if observe and rotate_s > 0 else {}
-    turn = {n: -1 for n in rotation}
-    next_turn = t0
+    rotation = _Rotation({n: fuzzers[n].learnable() for n, _ in buses} if observe and rotate_s > 0 else {},
+                         rotate_s, t0)
     while True:
         now = clock()
         if now >= end or (should_stop is not None and should_stop()):
             break
-        if rotation and now >= next_turn:
-            next_turn = now + rotate_s
-            for name, bus in buses:
-                ids = rotation[name]
-                if not ids:
-                    continue
-                turn[name] = (turn[name] + 1) % len(ids)
-                fid, ext = ids[turn[name]]
-                try:
-                    bus.set_filters([{"can_id": fid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}])
-                except (can.CanError, OSError, ValueError, NotImplementedError):
-                    rotation[name] = []
+        rotation.advance(buses, now)
         for name, bus in buses:
-            n = 0
-            k = stats.sent[name]
-            fz = fuzzers[name]
-            while due[name] <= now and n < max_burst:
-                f = fz.next()
-                f.msg.timestamp = time.time()
-                try:
-                    bus.send(f.msg, timeout=0.05)
-                    k[f.kind] = k.get(f.kind, 0) + 1
-                except (can.CanError, OSError, ValueError):
-                    stats.errors[name] += 1
-                due[name] += period
-                n += 1
-            if due[name] <= now:
-                stats.late_s_max = max(stats.late_s_max, now - due[name])
-                due[name] = now + period
+            _send_due(name, bus, fuzzers[name], stats, due, now, pace)
         nxt = min(min(due.values()), end)
         if observe:
             for name, bus in buses:
-                fz = fuzzers[name]
-                for i in range(100_000):
-                    if i >= 8 and clock() >= nxt:  # sending first: read on in the next gap
-                        break
-                    try:
-                        m = bus.recv(0.0)
-                    except can.CanError:
-                        break
-                    if m is None:
-                        break
-                    fz.observe(m)
-                    stats.observed[name] += 1
+                _drain(name, bus, fuzzers[name], stats, nxt, clock)
         wait = nxt - clock()
         if wait > 0:
             time.sleep(min(wait, 0.002))
