@@ -39,6 +39,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -145,221 +146,395 @@ def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
 # --------------------------------------------------------------------------- the run
 
 
+@dataclass(frozen=True)
+class _Setup:
+    """The benchmark's rig, written and loaded: what every later phase works on."""
+
+    rig: str
+    tmp: Path
+    path: Path
+    cfg: Any
+    sched: Any
+    names: list[str]
+    prios: dict[str, int]
+    env: dict[str, str]
+    rundir: RunDir
+
+
+@dataclass
+class _Procs:
+    """Every process the run starts, so that the clean-up stops each of them on every path."""
+
+    nodes: dict[str, subprocess.Popen] = field(default_factory=dict)
+    bare: subprocess.Popen | None = None
+
+    def all(self) -> list[subprocess.Popen]:
+        return list(self.nodes.values()) + ([self.bare] if self.bare is not None else [])
+
+
+class _Spy:
+    """A receiver on the scheduled bus that keeps every frame (not error frames) in a thread."""
+
+    def __init__(self) -> None:
+        self.bus = None
+        self.stop = threading.Event()
+        self.frames: list = []
+        self.thread: threading.Thread | None = None
+
+    def start(self, setup: _Setup) -> None:
+        from rig.bus import open_bus
+
+        self.bus = open_bus(setup.sched.bus, setup.cfg, rig=setup.rig)
+        self.thread = threading.Thread(target=self._record, daemon=True)
+        self.thread.start()
+
+    def _record(self) -> None:
+        while not self.stop.is_set():
+            m = self.bus.recv(0.1)
+            if m is not None and not m.is_error_frame:
+                self.frames.append(m)
+
+    def finish(self) -> None:
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join(2)
+
+    def shutdown(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+
+
+@dataclass(frozen=True)
+class _Measured:
+    """What the measurement window leaves for the figures."""
+
+    t0: float
+    t1: float
+    pids: dict[str, int]
+    cpu0: dict[str, float | None]
+    cpu1: dict[str, float | None]
+    before: dict[str, dict | None]
+    after: dict[str, dict | None]
+    frames: list
+
+
+def _bench_run_dir_on_tmpfs(rig: str, cfg: Any) -> None:
+    """The run directory on tmpfs, as with $XDG_RUNTIME_DIR: no disk stalls in the brokers."""
+    from rig.paths import run_dir
+
+    target = run_dir(rig, cfg.rig.run_root, create=False)
+    if Path("/dev/shm").is_dir() and not target.exists():
+        shm = Path(tempfile.mkdtemp(prefix="schedbench-", dir="/dev/shm"))
+        target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        target.symlink_to(shm, target_is_directory=True)
+
+
+def _realtime(src: Any, names: list[str]) -> dict[str, Any]:
+    """Scheduling as under the supervisor: SCHED_FIFO at [nodes.*].rt_priority when
+    [supervisor].realtime is on, the brokers at [supervisor].broker_rt_priority."""
+    realtime = bool(getattr(src.supervisor, "realtime", False))
+    prios = {n: (getattr(src.nodes[n], "rt_priority", 0) if realtime else 0) for n in names}
+    return {"nodes": prios, "broker": getattr(src.supervisor, "broker_rt_priority", 0) if realtime else 0}
+
+
+def _prepare(src: Any, rig: str, tmp: Path, realtime: dict[str, Any]) -> _Setup:
+    """Write and load the bench configuration, place its run directory; fills ``realtime``."""
+    from rig.config import load_config
+    from rig.paths import run_dir
+    from rig.schedule import build_schedule
+
+    path = bench_config(src, rig, tmp)
+    cfg = load_config(path)
+    sched = build_schedule(cfg)
+    names = [n for n in cfg.nodes]
+    _bench_run_dir_on_tmpfs(rig, cfg)
+    rd = run_dir(rig, cfg.rig.run_root)
+    env = dict(os.environ, RIG_RUNTIME_DUMP=str(tmp), RIG_NAME=rig)
+    realtime.update(_realtime(src, names))
+    return _Setup(rig=rig, tmp=tmp, path=path, cfg=cfg, sched=sched, names=names, prios=realtime["nodes"],
+                  env=env, rundir=RunDir(rig, rd))
+
+
+def _start_nodes(setup: _Setup, procs: _Procs, prog: Any) -> None:
+    """One runtime process per node; each goes into ``procs`` as soon as it is started."""
+    prog.start(f"starting {len(setup.names)} node processes on the embedded bus")
+    for n in setup.names:
+        with open(setup.tmp / f"{n}.log", "wb") as log:
+            procs.nodes[n] = subprocess.Popen(
+                [sys.executable, "-m", "rig.runtime", "--config", str(setup.path), "--name", setup.rig, "--node", n],
+                stdout=log, stderr=subprocess.STDOUT, env=setup.env, preexec_fn=fifo(setup.prios[n]))
+
+
+def _fully_synced(setup: _Setup) -> bool:
+    ms = [setup.rundir.metrics(n) for n in setup.names]
+    return all(m and m.get("synced") and m.get("master") == setup.sched.masters[0]
+               and all(m["membership"].get(x) for x in setup.names) for m in ms)
+
+
+def _wait_for_membership(setup: _Setup, procs: _Procs, prog: Any) -> None:
+    """Until every node is synced to the first master and sees all the others (at most 60 s)."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if _fully_synced(setup):
+            break
+        dead = [n for n, p in procs.nodes.items() if p.poll() is not None]
+        if dead:
+            raise RuntimeError(f"node {dead[0]} exited: {(setup.tmp / f'{dead[0]}.log').read_text()[-500:]}")
+        prog.update("waiting for full membership")
+        time.sleep(0.2)
+    else:
+        raise RuntimeError("the nodes did not reach full membership in 60 s")
+    prog.done("full membership")
+
+
+def _raise_broker_priority(setup: _Setup, realtime: dict[str, Any]) -> None:
+    """SCHED_FIFO for the scheduled bus's broker; ``realtime["broker"]`` is 0 where refused."""
+    from rig.bus.control import broker_pid
+
+    if not realtime["broker"]:
+        return
+    for b in (setup.sched.bus,):
+        pid = broker_pid(setup.rig, b)
+        if pid:
+            try:
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(realtime["broker"]))
+            except (OSError, AttributeError):
+                realtime["broker"] = 0
+
+
+def _bare_out(setup: _Setup) -> Path:
+    return setup.tmp / "bare.json"
+
+
+def _start_bare_loop(setup: _Setup, procs: _Procs, duration: float) -> None:
+    procs.bare = subprocess.Popen([sys.executable, "-m", "rig.schedule_bench", "--bare-loop", str(duration),
+                                   str(_bare_out(setup))], preexec_fn=fifo(max(setup.prios.values(), default=0)))
+
+
+def _measured_pids(setup: _Setup, procs: _Procs) -> dict[str, int]:
+    """The processes whose CPU is measured: the nodes, the broker (if found), the bare loop."""
+    from rig.bus.control import broker_pid
+
+    pids = {n: p.pid for n, p in procs.nodes.items()}
+    bp = broker_pid(setup.rig, setup.sched.bus)
+    if bp:
+        pids["broker"] = bp
+    pids["bare_loop"] = procs.bare.pid
+    return pids
+
+
+def _show_progress(setup: _Setup, spy: _Spy, before: dict, t0: float, duration: float, prog: Any) -> None:
+    metrics = setup.rundir.metrics
+    m = metrics(setup.sched.masters[0]) or {}
+    lost = sum((metrics(n) or {}).get("lost_slots", 0) - before[n]["lost_slots"] for n in setup.names)
+    so = m.get("slot_offset_us", {})
+    prog.update(f"{time.time() - t0:5.1f}/{duration:g} s: {len(spy.frames)} frames, lost slots {lost}, "
+                f"{setup.sched.masters[0]} slot offset p99 {so.get('p99')} us")
+
+
+def _measure(setup: _Setup, procs: _Procs, spy: _Spy, duration: float, prog: Any) -> _Measured:
+    """Start the spy and the bare loop, measure for ``duration`` s, wait for the bare loop."""
+    spy.start(setup)
+    _start_bare_loop(setup, procs, duration)
+    pids = _measured_pids(setup, procs)
+    cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
+    before = {n: setup.rundir.metrics(n) for n in setup.names}
+    t0 = time.time()
+    prog.start(f"measuring for {duration:g} s")
+    while time.time() - t0 < duration:
+        time.sleep(0.5)
+        _show_progress(setup, spy, before, t0, duration, prog)
+    t1 = time.time()
+    cpu1 = {k: _cpu_s(p) for k, p in pids.items()}
+    after = {n: setup.rundir.metrics(n) for n in setup.names}
+    procs.bare.wait(duration + 30)
+    prog.done(f"{len(spy.frames)} frames")
+    return _Measured(t0=t0, t1=t1, pids=pids, cpu0=cpu0, cpu1=cpu1, before=before, after=after, frames=spy.frames)
+
+
+def _stop_nodes(procs: _Procs) -> None:
+    """SIGTERM to every node (they write their samples on the way out), kill after 15 s."""
+    for p in procs.nodes.values():
+        p.send_signal(signal.SIGTERM)
+    for p in procs.nodes.values():
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+# --------------------------------------------------------------------------- the figures
+
+_SAMPLE_KEYS = ("slot_offset", "wake_error", "spin", "tet", "ref_jitter")
+_COUNT_KEYS = ("ref_missing", "takeovers", "yields", "dual_master_refs", "late_refs", "empty_slots", "tx_errors")
+
+
+def _node_samples(setup: _Setup, n: str, m: _Measured) -> dict[str, np.ndarray]:
+    """A node's dumped samples inside the measurement window, in us."""
+    d = json.loads((setup.tmp / f"{n}.samples.json").read_text())
+
+    def window(key: str) -> np.ndarray:
+        t = np.array(d[key]["t"])
+        v = np.array(d[key]["v"])
+        return v[(t >= m.t0) & (t <= m.t1)] * 1e6
+
+    return {k: window(k) for k in _SAMPLE_KEYS}
+
+
+def _cpu_pct(m: _Measured, k: str) -> float | None:
+    c0, c1 = m.cpu0.get(k), m.cpu1.get(k)
+    return None if c0 is None or c1 is None else round(100 * (c1 - c0) / (m.t1 - m.t0), 1)
+
+
+def _node_figures(n: str, s: dict[str, np.ndarray], m: _Measured) -> dict[str, Any]:
+    before, after = m.before[n], m.after[n]
+    return {
+        "slot_offset_us": pct(s["slot_offset"]), "ref_jitter_us": pct(s["ref_jitter"]), "tet_us": pct(s["tet"]),
+        "wake_error_us": pct(s["wake_error"]), "spin_us": pct(s["spin"]),
+        "lost_slots": after["lost_slots"] - before["lost_slots"],
+        "late_steps": after["late_steps"] - before["late_steps"],
+        "overruns": after["overruns"] - before["overruns"],
+        "cpu_pct": _cpu_pct(m, n),
+        "counts": {k: after["counts"].get(k, 0) - before["counts"].get(k, 0) for k in _COUNT_KEYS},
+    }
+
+
+def _bus_offsets(sched: Any, m: _Measured) -> list[float]:
+    """On the bus: frame start against the plan of the REF that opened its cycle, in us."""
+    from rig.schedule import frame_time_s
+
+    by_id = {sl.frame_id: w for w in sched.exclusive for sl in w.slots}
+    bus_off, ref_start = [], None
+    for f in m.frames:
+        if not m.t0 <= f.timestamp <= m.t1:
+            continue
+        dur = frame_time_s(f, sched.bitrate)
+        if f.arbitration_id == sched.ref.frame_id:
+            ref_start = f.timestamp - dur
+        elif f.arbitration_id in by_id and ref_start is not None:
+            w = by_id[f.arbitration_id]
+            if w.slots[0].frame_id == f.arbitration_id:  # the first frame of the window
+                bus_off.append((f.timestamp - dur - ref_start - w.offset_s) * 1e6)
+    return bus_off
+
+
+def _joined(samples: dict[str, dict[str, np.ndarray]], key: str) -> np.ndarray:
+    parts = [s[key] for s in samples.values()]
+    return np.concatenate(parts) if parts else np.array([])
+
+
+def _ratio(a: dict, b: dict, key: str) -> float | None:
+    return (a[key] / b[key]) if a[key] is not None and b[key] else None
+
+
+def _figures(setup: _Setup, m: _Measured) -> dict[str, Any]:
+    """Every figure of the run, in the order of the JSON (``goals`` last)."""
+    samples = {n: _node_samples(setup, n, m) for n in setup.names}
+    per = {n: _node_figures(n, samples[n], m) for n in setup.names}
+    bare_err = np.array(json.loads(_bare_out(setup).read_text())) * 1e6
+    cpu = {k: _cpu_pct(m, k) for k in m.pids}
+    slot = pct(_joined(samples, "slot_offset"))
+    base = pct(bare_err)
+    figs = {
+        "nodes": per,
+        "slot_offset_us": slot,
+        "bus_offset_us": pct(np.array(_bus_offsets(setup.sched, m))),
+        "bare_wakeup_us": base,
+        "wake_error_us": pct(_joined(samples, "wake_error")),
+        "spin_us": pct(_joined(samples, "spin")),
+        "ratio_p99": _ratio(slot, base, "p99"),
+        "ratio_p50": _ratio(slot, base, "p50"),
+        "lost_slots": sum(p["lost_slots"] for p in per.values()),
+        "frames": len(m.frames),
+        "cpu_pct": cpu,
+        "cpu_pct_nodes_total": round(sum(v for k, v in cpu.items() if k in per and v is not None), 1),
+    }
+    figs["goals"] = {
+        "p99_us": GOAL_P99_US, "p99_met": slot["p99"] is not None and slot["p99"] <= GOAL_P99_US,
+        "ratio": GOAL_RATIO, "ratio_met": figs["ratio_p99"] is not None and figs["ratio_p99"] <= GOAL_RATIO,
+    }
+    return figs
+
+
+# --------------------------------------------------------------------------- the clean-up
+
+
+def _kill_all(procs: _Procs) -> None:
+    for p in procs.all():
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
+def _stop_brokers(rig: str, buses: list[str]) -> None:
+    """Ask each bus's broker to stop and give it 5 s to go."""
+    from rig.bus.control import broker_pid, rigbus_control
+    from rig.errors import BusError
+
+    for b in buses:
+        try:
+            rigbus_control(rig, b, {"op": "stop"})
+        except BusError:
+            pass
+    for b in buses:
+        pid = broker_pid(rig, b)
+        end = time.monotonic() + 5
+        while pid and time.monotonic() < end:
+            try:
+                os.kill(pid, 0)
+            except OSError:
+                break
+            time.sleep(0.02)
+
+
+def _remove_dirs(rig: str, tmp: Path) -> None:
+    from rig.paths import run_dir
+
+    rdir = run_dir(rig, create=False)
+    if rdir.is_symlink():
+        shutil.rmtree(rdir.resolve(), ignore_errors=True)
+        rdir.unlink()
+    shutil.rmtree(rdir, ignore_errors=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _clean_up(rig: str, tmp: Path, procs: _Procs, spy: _Spy, buses: list[str]) -> None:
+    """Every path out of :func:`run`: no process, broker or directory of the run is left."""
+    spy.stop.set()
+    _kill_all(procs)
+    spy.shutdown()
+    _stop_brokers(rig, buses)
+    _remove_dirs(rig, tmp)
+
+
 def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, config: str | None = None,
         progress: Any = None) -> dict[str, Any]:
     """Run the benchmark; return the figures (and write them to ``json_path`` as JSON)."""
     from rig.bus.bench import Progress
-    from rig.bus.control import broker_pid, rigbus_control
     from rig.config import load_config
-    from rig.errors import BusError
-    from rig.paths import run_dir
-    from rig.schedule import build_schedule, frame_time_s
 
     prog = progress or Progress()
     duration = 10.0 if quick else 60.0
     src = load_config(config)
     rig = f"schedbench-{os.getpid()}"
     tmp = Path(tempfile.mkdtemp(prefix="schedbench-"))
-    procs: dict[str, subprocess.Popen] = {}
-    spy = None
-    stop = threading.Event()
-    frames: list = []
+    procs, spy, setup = _Procs(), _Spy(), None
     res: dict[str, Any] = {"quick": quick, "duration_s": duration, "cpus": os.cpu_count(),
-                           "python": sys.version.split()[0]}
+                           "python": sys.version.split()[0], "realtime": {}}
     t_begin = time.time()
     try:
-        path = bench_config(src, rig, tmp)
-        cfg = load_config(path)
-        sched = build_schedule(cfg)
-        names = [n for n in cfg.nodes]
-        target = run_dir(rig, cfg.rig.run_root, create=False)
-        if Path("/dev/shm").is_dir() and not target.exists():
-            # the run directory on tmpfs, as with $XDG_RUNTIME_DIR: no disk stalls in the brokers
-            shm = Path(tempfile.mkdtemp(prefix="schedbench-", dir="/dev/shm"))
-            target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-            target.symlink_to(shm, target_is_directory=True)
-        rd = run_dir(rig, cfg.rig.run_root)
-        env = dict(os.environ, RIG_RUNTIME_DUMP=str(tmp), RIG_NAME=rig)
-        # scheduling as under the supervisor: SCHED_FIFO at [nodes.*].rt_priority when
-        # [supervisor].realtime is on, the brokers at [supervisor].broker_rt_priority
-        realtime = bool(getattr(src.supervisor, "realtime", False))
-        prios = {n: (getattr(src.nodes[n], "rt_priority", 0) if realtime else 0) for n in names}
-        res["realtime"] = {"nodes": prios, "broker": getattr(src.supervisor, "broker_rt_priority", 0) if realtime else 0}
-        prog.start(f"starting {len(names)} node processes on the embedded bus")
-        for n in names:
-            log = open(tmp / f"{n}.log", "wb")
-            procs[n] = subprocess.Popen([sys.executable, "-m", "rig.runtime", "--config", str(path), "--name", rig,
-                                         "--node", n], stdout=log, stderr=subprocess.STDOUT, env=env,
-                                        preexec_fn=fifo(prios[n]))
-            log.close()
-
-        run = RunDir(rig, rd)
-
-        def metrics(n: str) -> dict | None:
-            return run.metrics(n)
-
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            ms = [metrics(n) for n in names]
-            if all(m and m.get("synced") and m.get("master") == sched.masters[0]
-                   and all(m["membership"].get(x) for x in names) for m in ms):
-                break
-            dead = [n for n, p in procs.items() if p.poll() is not None]
-            if dead:
-                raise RuntimeError(f"node {dead[0]} exited: {(tmp / f'{dead[0]}.log').read_text()[-500:]}")
-            prog.update("waiting for full membership")
-            time.sleep(0.2)
-        else:
-            raise RuntimeError("the nodes did not reach full membership in 60 s")
-        prog.done("full membership")
-        if res["realtime"]["broker"]:
-            for b in (sched.bus,):
-                pid = broker_pid(rig, b)
-                if pid:
-                    try:
-                        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(res["realtime"]["broker"]))
-                    except (OSError, AttributeError):
-                        res["realtime"]["broker"] = 0
-
-        from rig.bus import open_bus
-
-        spy = open_bus(sched.bus, cfg, rig=rig)
-
-        def record() -> None:
-            while not stop.is_set():
-                m = spy.recv(0.1)
-                if m is not None and not m.is_error_frame:
-                    frames.append(m)
-
-        th = threading.Thread(target=record, daemon=True)
-        th.start()
-        bare_out = tmp / "bare.json"
-        bare = subprocess.Popen([sys.executable, "-m", "rig.schedule_bench", "--bare-loop", str(duration),
-                                 str(bare_out)], preexec_fn=fifo(max(prios.values(), default=0)))
-        pids = {n: p.pid for n, p in procs.items()}
-        bp = broker_pid(rig, sched.bus)
-        if bp:
-            pids["broker"] = bp
-        pids["bare_loop"] = bare.pid
-        cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
-        before = {n: metrics(n) for n in names}
-        t0 = time.time()
-        prog.start(f"measuring for {duration:g} s")
-        while time.time() - t0 < duration:
-            time.sleep(0.5)
-            m = metrics(sched.masters[0]) or {}
-            lost = sum((metrics(n) or {}).get("lost_slots", 0) - before[n]["lost_slots"] for n in names)
-            so = m.get("slot_offset_us", {})
-            prog.update(f"{time.time() - t0:5.1f}/{duration:g} s: {len(frames)} frames, lost slots {lost}, "
-                        f"{sched.masters[0]} slot offset p99 {so.get('p99')} us")
-        t1 = time.time()
-        cpu1 = {k: _cpu_s(p) for k, p in pids.items()}
-        after = {n: metrics(n) for n in names}
-        bare.wait(duration + 30)
-        prog.done(f"{len(frames)} frames")
-        stop.set()
-        th.join(2)
-        for p in procs.values():
-            p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-
-        # ------------------------------------------------------------ figures
-        per: dict[str, Any] = {}
-        all_off, all_wake, all_spin = [], [], []
-        for n in names:
-            d = json.loads((tmp / f"{n}.samples.json").read_text())
-
-            def window(key: str, d: dict = d) -> np.ndarray:
-                t = np.array(d[key]["t"])
-                v = np.array(d[key]["v"])
-                return v[(t >= t0) & (t <= t1)] * 1e6
-
-            off, wake, spin, tet, jit = (window(k) for k in ("slot_offset", "wake_error", "spin", "tet", "ref_jitter"))
-            all_off.append(off)
-            all_wake.append(wake)
-            all_spin.append(spin)
-            c0, c1 = cpu0.get(n), cpu1.get(n)
-            per[n] = {
-                "slot_offset_us": pct(off), "ref_jitter_us": pct(jit), "tet_us": pct(tet),
-                "wake_error_us": pct(wake), "spin_us": pct(spin),
-                "lost_slots": after[n]["lost_slots"] - before[n]["lost_slots"],
-                "late_steps": after[n]["late_steps"] - before[n]["late_steps"],
-                "overruns": after[n]["overruns"] - before[n]["overruns"],
-                "cpu_pct": None if c0 is None or c1 is None else round(100 * (c1 - c0) / (t1 - t0), 1),
-                "counts": {k: after[n]["counts"].get(k, 0) - before[n]["counts"].get(k, 0)
-                           for k in ("ref_missing", "takeovers", "yields", "dual_master_refs", "late_refs",
-                                     "empty_slots", "tx_errors")},
-            }
-        off = np.concatenate(all_off) if all_off else np.array([])
-        bare_err = np.array(json.loads(bare_out.read_text())) * 1e6
-        # on the bus: frame start against the plan of the REF that opened its cycle
-        by_id = {sl.frame_id: w for w in sched.exclusive for sl in w.slots}
-        bus_off, ref_start = [], None
-        for m in frames:
-            if not t0 <= m.timestamp <= t1:
-                continue
-            dur = frame_time_s(m, sched.bitrate)
-            if m.arbitration_id == sched.ref.frame_id:
-                ref_start = m.timestamp - dur
-            elif m.arbitration_id in by_id and ref_start is not None:
-                w = by_id[m.arbitration_id]
-                if w.slots[0].frame_id == m.arbitration_id:  # the first frame of the window
-                    bus_off.append((m.timestamp - dur - ref_start - w.offset_s) * 1e6)
-        cpu = {k: (None if cpu0.get(k) is None or cpu1.get(k) is None else
-                   round(100 * (cpu1[k] - cpu0[k]) / (t1 - t0), 1)) for k in pids}
-        slot = pct(off)
-        base = pct(bare_err)
-        res.update({
-            "nodes": per,
-            "slot_offset_us": slot,
-            "bus_offset_us": pct(np.array(bus_off)),
-            "bare_wakeup_us": base,
-            "wake_error_us": pct(np.concatenate(all_wake) if all_wake else np.array([])),
-            "spin_us": pct(np.concatenate(all_spin) if all_spin else np.array([])),
-            "ratio_p99": (slot["p99"] / base["p99"]) if slot["p99"] is not None and base["p99"] else None,
-            "ratio_p50": (slot["p50"] / base["p50"]) if slot["p50"] is not None and base["p50"] else None,
-            "lost_slots": sum(p["lost_slots"] for p in per.values()),
-            "frames": len(frames),
-            "cpu_pct": cpu,
-            "cpu_pct_nodes_total": round(sum(v for k, v in cpu.items() if k in per and v is not None), 1),
-        })
-        res["goals"] = {
-            "p99_us": GOAL_P99_US, "p99_met": slot["p99"] is not None and slot["p99"] <= GOAL_P99_US,
-            "ratio": GOAL_RATIO, "ratio_met": res["ratio_p99"] is not None and res["ratio_p99"] <= GOAL_RATIO,
-        }
+        setup = _prepare(src, rig, tmp, res["realtime"])
+        _start_nodes(setup, procs, prog)
+        _wait_for_membership(setup, procs, prog)
+        _raise_broker_priority(setup, res["realtime"])
+        measured = _measure(setup, procs, spy, duration, prog)
+        spy.finish()
+        _stop_nodes(procs)
+        res.update(_figures(setup, measured))
     finally:
-        stop.set()
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
-        if spy is not None:
-            spy.shutdown()
-        for b in ("dcs", "harness"):
-            try:
-                rigbus_control(rig, b, {"op": "stop"})
-            except BusError:
-                pass
-        for b in ("dcs", "harness"):
-            pid = broker_pid(rig, b)
-            end = time.monotonic() + 5
-            while pid and time.monotonic() < end:
-                try:
-                    os.kill(pid, 0)
-                except OSError:
-                    break
-                time.sleep(0.02)
-        rdir = run_dir(rig, create=False)
-        if rdir.is_symlink():
-            shutil.rmtree(rdir.resolve(), ignore_errors=True)
-            rdir.unlink()
-        shutil.rmtree(rdir, ignore_errors=True)
-        shutil.rmtree(tmp, ignore_errors=True)
+        # the buses of the configuration run (the bench's copies the source's buses)
+        _clean_up(rig, tmp, procs, spy, list((setup.cfg if setup is not None else src).bus))
     res["elapsed_s"] = round(time.time() - t_begin, 1)
     if json_path is not None:
         Path(json_path).write_text(json.dumps(res, indent=1) + "\n")
