@@ -39,25 +39,101 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run)
 
 
-@_buses.command("rig record")
-def run(args) -> int:
-    from rig import monitor, paths
-    from rig.dbc import Codec
-    from rig.recorder import Recorder, check_suffix
-
+def _check_args(args) -> None:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"rig record: --duration: expected seconds > 0, got {args.duration:g}")
     if args.count is not None and args.count < 1:
         raise UsageError(f"rig record: -n: expected a count >= 1, got {args.count}")
     if not (math.isfinite(args.flush_interval) and args.flush_interval >= 0):
         raise UsageError(f"rig record: --flush-interval: expected seconds >= 0, got {args.flush_interval:g}")
-    check_suffix(args.file)
-    cfg, rig = _buses.load(args)
+
+
+def _targets(args, cfg, rig) -> list:
+    """The buses to record (default: all), each checked to be up unless --wait."""
     names = args.buses or list(cfg.bus)
     targets = [_buses.resolve(n, cfg, rig) for n in names]
     if not args.wait:
         for t in targets:
             _buses.check_up(t, cfg.rig.run_root, hint=", or add --wait to record it coming up")
+    return targets
+
+
+class _GapWatch:
+    """Stamps a gap in the recording for each bus reconnect and each receive outage."""
+
+    def __init__(self, buses: list) -> None:
+        self.seen_reconnects = {n: _buses.reconnect_count(b) for n, b in buses}
+        self.seen_gaps = {n: len(getattr(b, "gaps", None) or ()) for n, b in buses}
+        self.rx_errors = {n: 0 for n, _ in buses}
+        self.failing = {n: False for n, _ in buses}
+
+    def reconnects(self, rec, buses: list) -> None:
+        for n, b in buses:
+            c = _buses.reconnect_count(b)
+            if c is not None and self.seen_reconnects[n] is not None and c > self.seen_reconnects[n]:
+                gaps = list(getattr(b, "gaps", None) or ())
+                new = gaps[self.seen_gaps[n]:]
+                self.seen_gaps[n] = len(gaps)
+                if new:  # the embedded bus says when the connection was lost and restored
+                    for t_lost, t_back in new:
+                        rec.mark_gap(n, "reconnect", t=t_lost, restored_after_s=round(t_back - t_lost, 6),
+                                     reconnects=c)
+                else:
+                    rec.mark_gap(n, "reconnect", reconnects=c)
+            self.seen_reconnects[n] = c
+
+    def receive_errors(self, rec, pump) -> None:
+        for n, errs in pump.errors.items():
+            # the bus failed to receive (disconnected): frames may be missing; once per outage
+            if errs > self.rx_errors[n] and not self.failing[n]:
+                rec.mark_gap(n, "receive-error", errors=errs)
+            self.failing[n] = errs > self.rx_errors[n]
+            self.rx_errors[n] = errs
+
+
+def _record_until_done(args, rec, pump, buses: list, watch: _GapWatch, progress) -> None:
+    """Tick the recorder every 50 ms until --duration or -n is reached (or Ctrl-C)."""
+    t0 = time.monotonic()
+    while True:
+        time.sleep(0.05)
+        rec.tick()
+        watch.reconnects(rec, buses)
+        watch.receive_errors(rec, pump)
+        progress.update(rec.frames, f"{len(rec.events)} events")
+        if args.duration is not None and time.monotonic() - t0 >= args.duration:
+            break
+        if args.count is not None and rec.frames >= args.count:
+            break
+
+
+def _close(sig, pump, buses: list, rec) -> None:
+    sig.quiet()  # a second Ctrl-C or SIGTERM must not cut the file's trailer short
+    try:
+        if pump is not None:
+            pump.stop(drain_s=5.0)  # every frame the broker delivered goes into the file
+        _buses.close_all(b for _, b in buses)
+        rec.stop()
+    finally:
+        sig.__exit__()
+
+
+def _summary(args, rec, progress) -> None:
+    progress.update(rec.frames, f"{len(rec.events)} events", final=True)
+    if not args.quiet:
+        more = f", {rec.errors} not written" if rec.errors else ""
+        print(f"recorded {rec.frames} frames and {len(rec.events)} events to {args.file}{more}", file=sys.stderr)
+
+
+@_buses.command("rig record")
+def run(args) -> int:
+    from rig import monitor, paths
+    from rig.dbc import Codec
+    from rig.recorder import Recorder, check_suffix
+
+    _check_args(args)
+    check_suffix(args.file)
+    cfg, rig = _buses.load(args)
+    targets = _targets(args, cfg, rig)
     codecs = {t.shown: Codec(t.dbc_path, t.bus) for t in targets if t.dbc_path is not None}
     run_dir = paths.run_dir(rig, cfg.rig.run_root)
     buses = []
@@ -72,8 +148,7 @@ def run(args) -> int:
         for t in targets:
             buses.append((t.shown, _buses.open_target(t)))
         rec.stamp("recording", {"buses": ",".join(n for n, _ in buses), "rig": rig})
-        seen_reconnects = {n: _buses.reconnect_count(b) for n, b in buses}
-        seen_gaps = {n: len(getattr(b, "gaps", None) or ()) for n, b in buses}
+        watch = _GapWatch(buses)
         limit = args.count
 
         def take(n, m):
@@ -81,49 +156,10 @@ def run(args) -> int:
                 rec.record(m, n)
 
         pump = _buses.Pump(buses, take).start()
-        rx_errors = {n: 0 for n, _ in buses}
-        failing = {n: False for n, _ in buses}
-        t0 = time.monotonic()
-        while True:
-            time.sleep(0.05)
-            rec.tick()
-            for n, b in buses:
-                c = _buses.reconnect_count(b)
-                if c is not None and seen_reconnects[n] is not None and c > seen_reconnects[n]:
-                    gaps = list(getattr(b, "gaps", None) or ())
-                    new = gaps[seen_gaps[n]:]
-                    seen_gaps[n] = len(gaps)
-                    if new:  # the embedded bus says when the connection was lost and restored
-                        for t_lost, t_back in new:
-                            rec.mark_gap(n, "reconnect", t=t_lost, restored_after_s=round(t_back - t_lost, 6),
-                                         reconnects=c)
-                    else:
-                        rec.mark_gap(n, "reconnect", reconnects=c)
-                seen_reconnects[n] = c
-            for n, errs in pump.errors.items():
-                # the bus failed to receive (disconnected): frames may be missing; once per outage
-                if errs > rx_errors[n] and not failing[n]:
-                    rec.mark_gap(n, "receive-error", errors=errs)
-                failing[n] = errs > rx_errors[n]
-                rx_errors[n] = errs
-            progress.update(rec.frames, f"{len(rec.events)} events")
-            if args.duration is not None and time.monotonic() - t0 >= args.duration:
-                break
-            if args.count is not None and rec.frames >= args.count:
-                break
+        _record_until_done(args, rec, pump, buses, watch, progress)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the normal way to stop a recording
         pass
     finally:
-        sig.quiet()  # a second Ctrl-C or SIGTERM must not cut the file's trailer short
-        try:
-            if pump is not None:
-                pump.stop(drain_s=5.0)  # every frame the broker delivered goes into the file
-            _buses.close_all(b for _, b in buses)
-            rec.stop()
-        finally:
-            sig.__exit__()
-    progress.update(rec.frames, f"{len(rec.events)} events", final=True)
-    if not args.quiet:
-        more = f", {rec.errors} not written" if rec.errors else ""
-        print(f"recorded {rec.frames} frames and {len(rec.events)} events to {args.file}{more}", file=sys.stderr)
+        _close(sig, pump, buses, rec)
+    _summary(args, rec, progress)
     return 0
