@@ -467,18 +467,18 @@ def _kill_all(procs: _Procs) -> None:
             p.wait(5)
 
 
-def _stop_brokers(rig: str, buses: list[str]) -> None:
+def _stop_brokers(rig: str, buses: list[str], run_root: str) -> None:
     """Ask each bus's broker to stop and give it 5 s to go."""
     from rig.bus.control import broker_pid, rigbus_control
     from rig.errors import BusError
 
     for b in buses:
         try:
-            rigbus_control(rig, b, {"op": "stop"})
+            rigbus_control(rig, b, {"op": "stop"}, run_root=run_root)
         except BusError:
             pass
     for b in buses:
-        pid = broker_pid(rig, b)
+        pid = broker_pid(rig, b, run_root)
         end = time.monotonic() + 5
         while pid and time.monotonic() < end:
             try:
@@ -488,10 +488,10 @@ def _stop_brokers(rig: str, buses: list[str]) -> None:
             time.sleep(0.02)
 
 
-def _remove_dirs(rig: str, tmp: Path) -> None:
+def _remove_dirs(rig: str, tmp: Path, run_root: str) -> None:
     from rig.paths import run_dir
 
-    rdir = run_dir(rig, create=False)
+    rdir = run_dir(rig, run_root, create=False)
     if rdir.is_symlink():
         shutil.rmtree(rdir.resolve(), ignore_errors=True)
         rdir.unlink()
@@ -499,13 +499,13 @@ def _remove_dirs(rig: str, tmp: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _clean_up(rig: str, tmp: Path, procs: _Procs, spy: _Spy, buses: list[str]) -> None:
+def _clean_up(rig: str, tmp: Path, procs: _Procs, spy: _Spy, cfg: Any) -> None:
     """Every path out of :func:`run`: no process, broker or directory of the run is left."""
     spy.stop.set()
     _kill_all(procs)
     spy.shutdown()
-    _stop_brokers(rig, buses)
-    _remove_dirs(rig, tmp)
+    _stop_brokers(rig, list(cfg.bus), cfg.rig.run_root)
+    _remove_dirs(rig, tmp, cfg.rig.run_root)
 
 
 def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, config: str | None = None,
@@ -533,8 +533,8 @@ def run(quick: bool = False, json_path: str | os.PathLike | None = None, *, conf
         _stop_nodes(procs)
         res.update(_figures(setup, measured))
     finally:
-        # the buses of the configuration run (the bench's copies the source's buses)
-        _clean_up(rig, tmp, procs, spy, list((setup.cfg if setup is not None else src).bus))
+        # the buses and run root of the configuration run (the bench's copies the source's)
+        _clean_up(rig, tmp, procs, spy, setup.cfg if setup is not None else src)
     res["elapsed_s"] = round(time.time() - t_begin, 1)
     if json_path is not None:
         Path(json_path).write_text(json.dumps(res, indent=1) + "\n")
