@@ -96,14 +96,7 @@ def _iter_asc(path: Path, counters: dict) -> Iterator[can.Message | Event]:
             frames.append(m)
     except Exception:  # a file cut short by a crash: keep what was read
         counters["bad"] += 1
-    # merge by time (events first at equal times)
-    i = 0
-    for m in frames:
-        while i < len(events) and events[i].t <= m.timestamp:
-            yield events[i]
-            i += 1
-        yield m
-    yield from events[i:]
+    yield from _by_time(frames, events)
 
 
 from can.io.blf import GLOBAL_MARKER as _GLOBAL_MARKER  # noqa: E402
@@ -175,14 +168,7 @@ def _iter_blf(path: Path, counters: dict) -> Iterator[can.Message | Event]:
             frames.append(m)
     except Exception:  # a container cut short by a crash
         counters["bad"] += 1
-    events = _blf_markers(path, start)
-    i = 0
-    for m in frames:
-        while i < len(events) and events[i].t <= m.timestamp:
-            yield events[i]
-            i += 1
-        yield m
-    yield from events[i:]
+    yield from _by_time(frames, _blf_markers(path, start))
 
 
 def _iter_mf4(path: Path, counters: dict) -> Iterator[can.Message | Event]:
@@ -234,3 +220,14 @@ def read_recording(path: str | Path) -> Recording:
     for item in iter_recording(path, counters):
         (events if isinstance(item, Event) else frames).append(item)
     return Recording(Path(path), frames, events, counters["bad"])
+
+
+def _by_time(frames: list, events: list) -> Iterator:
+    """Frames and events merged by time, an event first at an equal time."""
+    i = 0
+    for m in frames:
+        while i < len(events) and events[i].t <= m.timestamp:
+            yield events[i]
+            i += 1
+        yield m
+    yield from events[i:]
