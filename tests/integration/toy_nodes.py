@@ -67,45 +67,8 @@ def _q(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-TOY_DBC = """VERSION ""
-
-NS_ :
-    CM_
-    BA_DEF_
-    BA_
-    BA_DEF_DEF_
-    BO_TX_BU_
-
-BS_:
-
-BU_: core daq1
-
-BO_ 16 REF: 5 core
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" core,daq1
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" core,daq1
- SG_ MASTER_ID : 12|4@1+ (1,0) [0|15] "" core,daq1
- SG_ CYCLE_COUNT : 16|6@1+ (1,0) [0|63] "" core,daq1
- SG_ GAP : 22|1@1+ (1,0) [0|1] "" core,daq1
- SG_ MEMBERSHIP : 24|16@1+ (1,0) [0|65535] "" core,daq1
-
-BO_ 256 TOY_DAQ: 4 daq1
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" core
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" core
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" core
-
-BO_ 320 TOY_CORE: 4 core
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" daq1
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" daq1
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" daq1
-
-BO_TX_BU_ 16 : core,daq1;
-
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
-BA_DEF_DEF_ "GenMsgCycleTime" 0;
-BA_ "GenMsgCycleTime" BO_ 16 10;
-BA_ "GenMsgCycleTime" BO_ 256 10;
-BA_ "GenMsgCycleTime" BO_ 320 10;
-"""
+#: The supervised toy rig's DBC (tests/fixtures/toy_supervised.dbc): no engine file.
+TOY_DBC = (Path(__file__).resolve().parents[1] / "fixtures" / "toy_supervised.dbc").read_text()
 
 
 def write_toy_config(path: Path, *, grace_s: float = 1.0, backoff: Sequence[float] = (0.5, 1.0),

@@ -21,100 +21,11 @@ from collections.abc import Sequence
 
 from rig.node import Node, Rx, Tx
 
-TOY_DBC = '''VERSION ""
+#: The toy rig's DBCs (tests/fixtures/): the generic bench's own test data, no engine file.
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+TOY_DBC = (FIXTURES / "toy.dbc").read_text()
 
-NS_ :
-    NS_DESC_
-    CM_
-    BA_DEF_
-    BA_
-    VAL_
-    BA_DEF_DEF_
-    BO_TX_BU_
-    SG_MUL_VAL_
-
-BS_:
-
-BU_: m1 m2 n3 n4 tester
-
-BO_ 16 REF: 5 m1
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n3,n4,tester
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n3,n4,tester
- SG_ MASTER_ID : 12|4@1+ (1,0) [0|15] "" m1,m2,n3,n4,tester
- SG_ CYCLE_COUNT : 16|6@1+ (1,0) [0|63] "" m1,m2,n3,n4,tester
- SG_ GAP : 22|1@1+ (1,0) [0|1] "" m1,m2,n3,n4,tester
- SG_ MEMBERSHIP : 24|16@1+ (1,0) [0|65535] "" m1,m2,n3,n4,tester
-
-BO_ 256 T1_DATA: 6 m1
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" m2,n3,n4
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m2,n3,n4
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m2,n3,n4
- SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m2,n3,n4
-
-BO_ 257 T2_DATA: 6 m2
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,n3,n4
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,n3,n4
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,n3,n4
- SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,n3,n4
-
-BO_ 258 T3_DATA: 6 n3
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n4
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n4
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,m2,n4
- SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,m2,n4
-
-BO_ 259 T4_DATA: 6 n4
- SG_ CRC : 0|8@1+ (1,0) [0|255] "" m1,m2,n3
- SG_ COUNTER : 8|4@1+ (1,0) [0|15] "" m1,m2,n3
- SG_ VALUE : 16|16@1+ (1,0) [0|65535] "" m1,m2,n3
- SG_ ECHO : 32|16@1+ (0.5,0) [0|32767.5] "" m1,m2,n3
-
-BO_ 512 T_EVENT: 2 n3
- SG_ CODE : 0|16@1+ (1,0) [0|65535] "" m1
-
-BO_ 528 TEST_CMD: 8 tester
- SG_ OP M : 0|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
- SG_ PARAM m1 : 4|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
- SG_ PARAM_EXP m1 : 8|4@1+ (1,0) [0|15] "" m1,m2,n3,n4
- SG_ PARAM_MANT m1 : 12|12@1- (1,0) [-2048|2047] "" m1,m2,n3,n4
- SG_ FAULT m2 : 4|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
- SG_ TARGET m2 : 12|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
- SG_ CLR_FAULT m3 : 4|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
- SG_ CLR_TARGET m3 : 12|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
- SG_ FRESHNESS : 24|8@1+ (1,0) [0|255] "" m1,m2,n3,n4
- SG_ MAC : 32|32@1+ (1,0) [0|4294967295] "" m1,m2,n3,n4
-
-BO_TX_BU_ 16 : m1,m2;
-
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
-BA_DEF_DEF_ "GenMsgCycleTime" 0;
-BA_ "GenMsgCycleTime" BO_ 16 10;
-BA_ "GenMsgCycleTime" BO_ 256 10;
-BA_ "GenMsgCycleTime" BO_ 257 10;
-BA_ "GenMsgCycleTime" BO_ 258 10;
-BA_ "GenMsgCycleTime" BO_ {t4_id} {t4_ms};
-'''
-
-IO_DBC = '''VERSION ""
-
-NS_ :
-    CM_
-    BA_DEF_
-    BA_
-    BA_DEF_DEF_
-
-BS_:
-
-BU_: n4 m1
-
-BO_ 64 IO_TICK: 3 n4
- SG_ COUNTER : 0|8@1+ (1,0) [0|255] "" m1
- SG_ TICK : 8|16@1+ (1,0) [0|65535] "" m1
-
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
-BA_DEF_DEF_ "GenMsgCycleTime" 0;
-BA_ "GenMsgCycleTime" BO_ 64 10;
-'''
+IO_DBC = (FIXTURES / "io.dbc").read_text()
 
 #: The toy [schedule] (windows in microseconds from the start of REF).
 TOY_SCHEDULE = '''
@@ -232,7 +143,8 @@ def write_toy(tmp: Path, *, backend: str = "virtual", nodes: Sequence[str] = ("m
               node_args: dict[str, str] | None = None, bit_timing: bool = True, rt_priority: int = 0) -> Path:
     """Write toy.dbc, io.dbc and toy.toml into ``tmp``; returns the config path."""
     tmp = Path(tmp)
-    (tmp / "toy.dbc").write_text(TOY_DBC.replace("{t4_id}", "259").replace("{t4_ms}", str(t4_ms)))
+    (tmp / "toy.dbc").write_text(TOY_DBC.replace('BA_ "GenMsgCycleTime" BO_ 259 20;',
+                                                 f'BA_ "GenMsgCycleTime" BO_ 259 {t4_ms};'))
     (tmp / "io.dbc").write_text(IO_DBC)
     ids = {"m1": 1, "m2": 2, "n3": 3, "n4": 4}
     parts = [f'''[rig]
@@ -290,6 +202,21 @@ RUNTIME_LAUNCHER = (
 
 
 # --------------------------------------------------------------------------- tests of the toy itself
+
+
+def test_the_fixture_config_is_what_write_toy_writes(tmp_path):
+    text = (FIXTURES / "toy.toml").read_text()
+    body = "".join(ln for ln in text.splitlines(keepends=True) if not ln.startswith("#"))
+    assert write_toy(tmp_path).read_text() == body
+    assert (tmp_path / "toy.dbc").read_text() == TOY_DBC and (tmp_path / "io.dbc").read_text() == IO_DBC
+
+
+def test_the_fixture_rig_passes_rig_schedule_check(capsys, monkeypatch):
+    from rig.cli.main import main
+
+    monkeypatch.setenv("RIG_PROFILE", "generic")
+    assert main(["schedule", "check", "--config", str(FIXTURES / "toy.toml")]) == 0
+    assert "schedule of bus tt" in capsys.readouterr().out
 
 
 def test_toy_config_loads_and_validates(tmp_path):
