@@ -174,14 +174,7 @@ def _iter_blf(path: Path, counters: dict) -> Iterator[can.Message | Event]:
 def _iter_mf4(path: Path, counters: dict) -> Iterator[can.Message | Event]:
     side = Path(str(path) + ".events.log")
     events = list(e for e in _iter_log(side, counters) if isinstance(e, Event)) if side.is_file() else []
-    frames = list(can.LogReader(str(path)))
-    i = 0
-    for m in frames:
-        while i < len(events) and events[i].t <= m.timestamp:
-            yield events[i]
-            i += 1
-        yield m
-    yield from events[i:]
+    yield from _by_time(list(can.LogReader(str(path))), events)
 
 
 def iter_recording(path: str | Path, counters: dict | None = None) -> Iterator[can.Message | Event]:
