@@ -256,6 +256,8 @@ class CycleSync:
         self.cycle_start = start
         self.cycle_count = cc
         self.master_id = master_id
+        if self.metrics.marks.on:
+            self.metrics.marks.mark("ref", start=start, cc=cc, master=master_id)
         self.membership_bits = mem
         self.cycles_seen += 1
         self.synced = True

@@ -132,6 +132,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)
+        # `rig trace` asks for the node's own events in the kernel's trace (rig.runtime.tracemark)
+        shell.marks.run_dir = rd
+        signal.signal(signal.SIGUSR2, shell.marks.refresh)
+        shell.marks.refresh()
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt)
         runner.run(args.duration)

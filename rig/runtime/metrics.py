@@ -11,6 +11,7 @@ from collections.abc import Iterable
 
 from rig.metrics import BlockMax, Rolling
 from rig.runtime.frames import LostSlot
+from rig.runtime.tracemark import TraceMarks
 
 log = logging.getLogger("rig.runtime")
 
@@ -77,6 +78,8 @@ class ShellMetrics:
         self.lost_recent: deque[LostSlot] = deque(maxlen=LOST_RECENT_MAX)
         self._summary_cache: dict[str, dict[str, Any]] = {}
         self._summary_t: dict[str, float] = {}
+        #: the node's trace marks (off until ``rig trace`` runs; the shell names them)
+        self.marks = TraceMarks("", None)
 
     def count(self, key: str, n: int = 1) -> None:
         self.counts[key] += n

@@ -497,6 +497,8 @@ class RealTimeRunner:
         shell.prepare(t_next)
         t_spin = clock()
         shell.metrics.wake_error.add(t_spin, t_spin - (t_next - self.spin_s))
+        if shell.marks.on:
+            shell.marks.mark("wake", planned=t_next - self.spin_s, trigger=t_next)
         if tt is not None and shell.awaiting_own_ref and tt in self.buses:
             # the time master's REF is not back yet: its start on the bus moves this trigger
             # (TTCAN's master follows its own reference message too), so look for the echo while

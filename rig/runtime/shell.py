@@ -33,6 +33,7 @@ from rig.runtime.cycle import CycleSync
 from rig.runtime.faults import NodeFaults
 from rig.runtime.frames import BusState, Emitter, Out, SentFrame
 from rig.runtime.metrics import Limiter, ShellMetrics
+from rig.runtime.tracemark import TraceMarks
 from rig.runtime.tx import FrameEncoder, TxPlan
 from rig.schedule import Schedule, Window, build_schedule, frame_time_s
 from rig.secoc import SecOC
@@ -123,6 +124,8 @@ class NodeShell:
         self.t0 = t0
         self.key = bytes(key)
         self.metrics = ShellMetrics(self.rate_hz, self.buses)
+        #: the node's trace marks (see :mod:`rig.runtime.tracemark`): the runner opens them
+        self.marks = self.metrics.marks = TraceMarks(self.name, None)
         self._limit = Limiter()
         self.my_windows: tuple[Window, ...] = s.windows_of_node(self.name) if self.tt_bus else ()
         self.rank = s.rank(self.name) if self.tt_bus else None
@@ -427,6 +430,8 @@ class NodeShell:
             late -= missed * p
         if late > LATE_FRACTION * p:
             self.metrics.count("late_steps")
+            if self.marks.on:
+                self.marks.mark("late_step", start=now, due=self.step_due, late_us=round(late * 1e6))
         inputs, self.inputs = self.inputs, []
         result: Sequence[Tx] | None = None
         t0 = time.perf_counter() if self.realtime else 0.0
@@ -450,6 +455,9 @@ class NodeShell:
             if tet > p:
                 self.metrics.count("overruns")
         self.metrics.count("steps")
+        if self.marks.on:
+            self.marks.mark("step", start=now, end=now + (time.perf_counter() - t0 if self.realtime else 0.0),
+                            due=self.step_due)
         self.last_step_t = now
         self.step_due += p
         if result:
@@ -472,6 +480,9 @@ class NodeShell:
         self.metrics.sent(out.bus)
         if out.kind in ("slot", "ref") and out.planned is not None and out.first:
             self.metrics.slot_offset.add(t_send, t_send - out.planned)
+            if self.marks.on and out.kind == "slot" and out.window is not None:
+                self.marks.mark("slot", win=out.window.name, cc=self.cycle_count, planned=out.planned, go=t_send,
+                                enable_us=round(out.window.tx_enable_s * 1e6))
         st = self.bus.get(out.bus)
         if st is not None and st.echo and out.kind in ("slot", "ref"):
             st.unechoed.append(SentFrame(out.msg.arbitration_id, bytes(out.msg.data), out.kind, out.planned, t_send))

@@ -197,6 +197,10 @@ class TxPlan:
             return False
         if now - tr.t > w.tx_enable_s + 1e-9:
             self.metrics.lost(tr.t, w.name, now - tr.t)
+            marks = self.metrics.marks
+            if marks.on:
+                marks.mark("lost", win=w.name, cc=cc, planned=tr.t, late_us=round((now - tr.t) * 1e6),
+                           enable_us=round(w.tx_enable_s * 1e6))
             self.limit("lost", now, "%s: slot %s lost (Tx trigger served %.0f us late, Tx enable %.0f us)",
                        self.name, w.name, (now - tr.t) * 1e6, w.tx_enable_s * 1e6)
             self._prepared = None
