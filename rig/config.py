@@ -288,6 +288,11 @@ class BusConfig:
     group: str = ""
     port: int = num(43113, check=lambda p: 0 < p < 65536, expect="a port number 1..65535")
     hop_limit: int = 0
+    #: Embedded bus only: the SCHED_FIFO priority of this bus's broker (-1: [supervisor].broker_rt_priority).
+    broker_rt_priority: int = num(-1, check=lambda v: -1 <= v <= 99, expect="an integer -1..99")
+    #: Embedded bus only: the CPUs its broker may run on (empty: any).
+    broker_cpus: list[int] = num([], check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v),
+                                 expect="a list of CPU numbers 0..1023")
     name: str = field(default="", metadata={"derived": True})
     dbc_path: Path = field(default=Path(), metadata={"derived": True})
 
@@ -330,8 +335,15 @@ class NodeConfig:
     autostart: bool = True
     #: Real-time niceness hint: lower = more important (passed to os.nice as an increment).
     nice: int = 0
-    #: SCHED_FIFO priority 1..99 when [supervisor].realtime is on (0: normal scheduling).
+    #: SCHED_FIFO priority 1..99 of the node's steps when [supervisor].realtime is on (0: normal
+    #: scheduling). Its Tx triggers run at [supervisor].slot_rt_priority.
     rt_priority: int = num(0, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
+    #: CPUs the process may run on (empty: any); the CPU plan (``rig schedule check``) checks them.
+    cpus: list[int] = num([], check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v),
+                          expect="a list of CPU numbers 0..1023")
+    #: Planned execution time of one step in microseconds, for the CPU plan when no measured TETs
+    #: are given (``rig schedule check --tet FILE``); 0: unknown.
+    tet_budget_us: float = num(0.0, **NON_NEGATIVE)
     #: Keyword arguments for the node's ``from_config`` (the node class checks them).
     args: dict[str, Any] = num({})
     name: str = field(default="", metadata={"derived": True})
@@ -355,8 +367,13 @@ class SupervisorConfig:
     #: Run brokers and nodes with SCHED_FIFO at their rt_priority, as a real-time target would
     #: (needs root or CAP_SYS_NICE; without it they run at normal priority and their log says so).
     realtime: bool = True
-    #: SCHED_FIFO priority of the embedded-bus brokers (every frame passes through them).
-    broker_rt_priority: int = num(30, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
+    #: SCHED_FIFO priority of the embedded-bus brokers (every frame passes through them), unless
+    #: their bus sets its own (``[bus.NAME].broker_rt_priority``).
+    broker_rt_priority: int = num(40, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
+    #: SCHED_FIFO priority of a node from shortly before each of its Tx triggers (or REF) until
+    #: it is served: above every step and broker that may share its CPU, so that a slot does not
+    #: wait for other work (the CPU plan checks it at load). 0: the node's own priority + 6.
+    slot_rt_priority: int = num(50, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
     #: CPU idle-state exit latency in microseconds that each real-time node asks of Linux's PM QoS
     #: (``/dev/cpu_dma_latency``, as cyclictest does) while it runs; 0: idle CPUs poll instead of
     #: halting; -1: no request.

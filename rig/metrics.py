@@ -17,9 +17,10 @@ import os
 import sys
 from array import array
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 
 
@@ -69,6 +70,8 @@ class Rolling:
         self.total += 1
 
     def _views(self) -> tuple[np.ndarray, np.ndarray]:
+        import numpy as np  # (not at import: the rig's short commands read metrics without it)
+
         n = self._n
         return np.frombuffer(self._t, dtype=float)[:n], np.frombuffer(self._v, dtype=float)[:n]
 
@@ -84,6 +87,8 @@ class Rolling:
         t, v = self._views()
         if self._n < self.capacity:
             return t.copy(), v.copy()
+        import numpy as np
+
         i = self._i
         return np.concatenate((t[i:], t[:i])), np.concatenate((v[i:], v[:i]))
 
@@ -95,6 +100,8 @@ class Rolling:
         v = self.values(now)
         if v.size == 0:
             return {"p50": None, "p99": None, "max": None, "n": 0}
+        import numpy as np
+
         k50, k99 = (v.size - 1) // 2, min(v.size - 1, int(round(0.99 * (v.size - 1))))
         part = np.partition(v, (k50, k99, v.size - 1))
         return {"p50": _r(part[k50] * scale), "p99": _r(part[k99] * scale), "max": _r(part[-1] * scale),
@@ -325,9 +332,10 @@ def _finite(obj: Any) -> Any:
 
 
 def _default(obj: Any) -> Any:
-    if isinstance(obj, (np.integer,)):
+    np = sys.modules.get("numpy")  # a NumPy number can only come from a loaded NumPy
+    if np is not None and isinstance(obj, np.integer):
         return int(obj)
-    if isinstance(obj, (np.floating,)):
+    if np is not None and isinstance(obj, np.floating):
         v = float(obj)
         return v if math.isfinite(v) else None
     if isinstance(obj, (set, frozenset, tuple)):

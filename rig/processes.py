@@ -81,6 +81,8 @@ class ManagedProcess:
         Niceness increment applied in the child before exec.
     rt_priority : int
         SCHED_FIFO priority applied in the child before exec (0: normal scheduling).
+    cpus : tuple of int
+        CPU affinity applied in the child before exec (empty: any CPU).
     """
 
     name: str
@@ -90,6 +92,7 @@ class ManagedProcess:
     heartbeat: bool = False
     nice: int = 0
     rt_priority: int = 0
+    cpus: tuple[int, ...] = ()
 
     def argv(self, ctx: LaunchContext) -> list[str]:
         """The command line of the process."""
@@ -196,6 +199,7 @@ def node_processes(cfg: RigConfig) -> list[NodeProcess]:
             restart=nc.restart,
             nice=nc.nice,
             rt_priority=nc.rt_priority if cfg.supervisor.realtime else 0,
+            cpus=tuple(nc.cpus),
             node_id=nc.node_id,
         )
         for name, nc in cfg.nodes.items()
@@ -209,8 +213,17 @@ def broker_processes(ctx: LaunchContext, nodes: Sequence[NodeProcess]) -> list[B
         for b in ctx.cfg.nodes[n.name].buses:
             if b not in used:
                 used.append(b)
-    prio = ctx.cfg.supervisor.broker_rt_priority if ctx.cfg.supervisor.realtime else 0
-    return [BrokerProcess(f"bus-{b}", bus=b, rt_priority=prio) for b in used if bus_backend(ctx.cfg, b) == "rigbus"]
+    return [BrokerProcess(f"bus-{b}", bus=b, rt_priority=broker_priority(ctx.cfg, b),
+                          cpus=tuple(ctx.cfg.bus[b].broker_cpus))
+            for b in used if bus_backend(ctx.cfg, b) == "rigbus"]
+
+
+def broker_priority(cfg: RigConfig, bus: str) -> int:
+    """The SCHED_FIFO priority of ``bus``'s broker (0: normal scheduling)."""
+    if not cfg.supervisor.realtime:
+        return 0
+    own = cfg.bus[bus].broker_rt_priority
+    return own if own >= 0 else cfg.supervisor.broker_rt_priority
 
 
 def rig_processes(ctx: LaunchContext) -> list[ManagedProcess]:

@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 
 from rig.errors import UsageError
 from rig.processes import BrokerProcess, ManagedProcess
@@ -63,10 +63,10 @@ except OSError:  # pragma: no cover - every Linux has a libc
 _PR_SET_PDEATHSIG = 1
 
 
-def child_setup(nice: int, parent: int, rt_priority: int = 0) -> Callable[[], None]:
-    """Runs in the child before exec: die with the supervisor, apply the niceness increment and
-    the SCHED_FIFO priority (a real-time target's scheduling; the kernel's RT throttling keeps
-    5 % of each core for everything else)."""
+def child_setup(nice: int, parent: int, rt_priority: int = 0, cpus: Sequence[int] = ()) -> Callable[[], None]:
+    """Runs in the child before exec: die with the supervisor, apply the niceness increment, the
+    CPU affinity of the CPU plan and the SCHED_FIFO priority (a real-time target's scheduling;
+    the kernel's RT throttling keeps 5 % of each core for everything else)."""
 
     def setup() -> None:
         if _libc is not None:
@@ -78,6 +78,11 @@ def child_setup(nice: int, parent: int, rt_priority: int = 0) -> Callable[[], No
                 os.nice(nice)
             except OSError:
                 pass  # a negative increment needs privileges; run at the inherited priority
+        if cpus:
+            try:
+                os.sched_setaffinity(0, set(cpus))
+            except (OSError, ValueError) as exc:
+                os.write(2, f"rig: CPU affinity {sorted(cpus)} not available ({exc}); running on any CPU\n".encode())
         if rt_priority:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
@@ -184,7 +189,7 @@ class Proc:
                     env=dict(env),
                     cwd=str(cwd),
                     start_new_session=True,
-                    preexec_fn=child_setup(self.spec.nice, os.getpid(), self.spec.rt_priority),
+                    preexec_fn=child_setup(self.spec.nice, os.getpid(), self.spec.rt_priority, self.spec.cpus),
                     close_fds=True,
                 )
             except OSError as exc:

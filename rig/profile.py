@@ -201,5 +201,10 @@ def cli_modules() -> list[Any]:
     return [ep.load() for ep in sorted(entry_points(group=CLI_GROUP), key=lambda e: e.name)]
 
 
-__all__ = ["CLI_GROUP", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_modules",
-           "load"]
+def cli_module_names() -> dict[str, str]:
+    """Subcommand name -> module of the profiles' subcommands, without importing them."""
+    return {ep.name: ep.value for ep in entry_points(group=CLI_GROUP)}
+
+
+__all__ = ["CLI_GROUP", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_module_names",
+           "cli_modules", "load"]

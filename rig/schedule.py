@@ -36,7 +36,7 @@ from collections.abc import Sequence
 
 from rig.bus import bits
 from rig.bus.bits import frame_time_s
-from rig.config import NON_NEGATIVE, POSITIVE, num
+from rig.config import NON_NEGATIVE, POSITIVE, display_path, num
 from rig.errors import ScheduleError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -104,7 +104,13 @@ class ScheduleConfig:
 
     def _check_config(self, cfg: RigConfig, where: Where) -> None:
         if self.bus:
-            build_schedule(cfg)
+            sched = build_schedule(cfg)
+            from rig.cpuplan import check as check_plan
+
+            plan = check_plan(cfg, sched)
+            if plan.collisions:
+                more = f" (and {len(plan.collisions) - 1} more)" if len(plan.collisions) > 1 else ""
+                raise ScheduleError(f"{display_path(cfg.path)}: CPU plan: {plan.collisions[0]}{more}")
 
 
 # --------------------------------------------------------------------------- the built matrix

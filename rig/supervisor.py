@@ -357,6 +357,11 @@ class Supervisor:
         # A client's broker runs with its starter's scheduling (a node's thread, a recorder at
         # normal priority): give it the brokers' own, above the nodes, or the nodes' real-time
         # load starves the bus they all wait on. The broker is one thread: its pid is enough.
+        if p.spec.cpus:
+            try:
+                os.sched_setaffinity(other, set(p.spec.cpus))
+            except (OSError, ValueError) as exc:
+                p.reason += f"; CPU affinity {list(p.spec.cpus)} refused ({exc})"
         prio = p.spec.rt_priority
         if prio:
             try:

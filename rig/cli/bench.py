@@ -116,10 +116,18 @@ def _rig_run(args) -> int:
     plan = bench.Plan.make(args.quick, args.soak)
     if args.cycles:
         plan.cycles_ms = _cycles(args.cycles)
+    tet = Path(args.tet) if args.tet else None
+    if tet is not None and not tet.parent.is_dir():
+        raise UsageError(f"rig bench: --tet {args.tet}: directory {tet.parent} does not exist")
     res = bench.run(args.quick, args.json, config=args.config, soak_s=args.soak, plan=plan)
     print(bench.report(res))
     if md is not None:
         md.write_text(bench.markdown(res) + "\n")
+    if tet is not None:
+        from rig.config import load_config
+        from rig.cpuplan import tets_from_bench
+
+        tet.write_text(json.dumps(tets_from_bench(res, load_config(args.config)), indent=1) + "\n")
     return 0
 
 
@@ -134,6 +142,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--cycles", metavar="MS,MS,...",
                    help="basic cycles tried by the minimum-cycle search (default 10,8,6,5,4)")
     p.add_argument("--markdown", metavar="FILE", help="also write the figures as a Markdown table (for a README)")
+    p.add_argument("--tet", metavar="FILE",
+                   help="also write the measured step times and CPU per process (for rig schedule check --tet)")
     p.set_defaults(func=_rig_run)
     s = p.add_subparsers(dest="bench_cmd", metavar="BENCHMARK", parser_class=type(p))
     for name, (help_, add_args, run) in BENCHMARKS.items():

@@ -128,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         root = logging.getLogger()
         root.handlers[:] = [_PipeLogHandler(writer)]
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
-                                writer=writer)
+                                writer=writer, slot_priority=cfg.supervisor.slot_rt_priority)
         rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
         signal.signal(signal.SIGTERM, runner.request_stop)
         signal.signal(signal.SIGINT, runner.request_stop)

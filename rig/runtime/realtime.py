@@ -94,6 +94,8 @@ class RealTimeRunner:
         Reopens a bus after an error (counted in ``bus_reconnects``).
     spin_s : float
         Sleep until this long before a Tx trigger or REF, then spin.
+    slot_priority : int
+        Under SCHED_FIFO, the priority of the stretch before a Tx trigger (0: own + 6).
     clock : callable
         The clock of the bus timestamps (``time.time``).
     """
@@ -101,7 +103,7 @@ class RealTimeRunner:
     def __init__(self, shell: NodeShell, buses: dict[str, can.BusABC], *, metrics_path: Path | None = None,
                  opener: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
                  metrics_hz: float = 3.0, clock: Callable[[], float] = time.time,
-                 writer: WriterProcess | None = None):
+                 writer: WriterProcess | None = None, slot_priority: int = 0):
         self.shell = shell
         self.buses = dict(buses)
         self.metrics_path = metrics_path
@@ -134,6 +136,7 @@ class RealTimeRunner:
         self._gc_manual = False
         self._gc_full = self._gc_mid = clock()
         self._boosted = False
+        self._slot_priority = slot_priority
         self.read_priority()
         for b in self.buses:
             self._attach(b)
@@ -146,8 +149,9 @@ class RealTimeRunner:
                 self._rt_base = os.sched_getparam(0).sched_priority
         except (OSError, AttributeError):
             pass
-        #: priority for the stretch before a Tx trigger: above the steps of every node
-        self._rt_boost = min(98, max(self._rt_base + 6, 26))
+        #: priority for the stretch before a Tx trigger: above the steps of every node and the
+        #: brokers that share its CPUs ([supervisor].slot_rt_priority; 0: own priority + 6)
+        self._rt_boost = self._slot_priority if self._slot_priority > 0 else min(98, max(self._rt_base + 6, 26))
 
     @property
     def rt_priority(self) -> int:

@@ -128,14 +128,13 @@ DEFINITE = {"swap", "unknown", "nonfinite"}
 
 def apply(data: dict, mutation) -> None:
     kind, path, value = mutation
-    if kind == "remove":
-        parent = _get(data, path[:-1])
-        if path[-1] in parent:
-            del parent[path[-1]]
-        return
     try:
-        _get(data, path[:-1])
+        parent = _get(data, path[:-1])
     except (KeyError, IndexError, TypeError):  # an earlier mutation removed or replaced the parent
+        return
+    if kind == "remove":
+        if isinstance(parent, dict) and path[-1] in parent:
+            del parent[path[-1]]
         return
     _set(data, path, copy.deepcopy(value))
 

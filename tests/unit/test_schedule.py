@@ -318,8 +318,9 @@ def test_rig_schedule_show_prints_matrix_timing_and_load(generic, tmp_path, caps
 
 def test_rig_schedule_check_exit_codes(generic, tmp_path, capsys):
     assert main(["schedule", "check", "--config", str(_copy_rig(tmp_path / "good", base()))]) == 0
-    assert capsys.readouterr().out.strip().endswith(
-        "schedule of bus dcs: 8 windows, basic cycle 10 ms x 4, scheduled load 23.1 %")
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0].endswith("schedule of bus dcs: 8 windows, basic cycle 10 ms x 4, scheduled load 23.1 %")
+    assert out[1].startswith("CPU plan (")
     data = base()
     win(data, "DAQ_GASPATH")["offset_us"] = 1400
     bad = _copy_rig(tmp_path / "bad", data)

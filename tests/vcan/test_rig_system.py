@@ -164,7 +164,9 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
             status = json.loads(st.stdout)
             if status.get("membership_full"):
                 break
-            time.sleep(1.0)
+            # (each `rig status` is a Python start, seconds of CPU in the VM: ask every few seconds
+            # so that the test does not starve the rig it watches)
+            time.sleep(3.0)
         assert status.get("membership_full"), f"membership not full within 90 s of rig up: {status.get('membership')}"
         hs_ids = {m.frame_id for m in harness.messages}
         seen_hs = set()
