@@ -288,7 +288,8 @@ class BusConfig:
     group: str = ""
     port: int = num(43113, check=lambda p: 0 < p < 65536, expect="a port number 1..65535")
     hop_limit: int = 0
-    #: Embedded bus only: the SCHED_FIFO priority of this bus's broker (-1: [supervisor].broker_rt_priority).
+    #: Embedded bus only: the SCHED_FIFO priority of this bus's broker (-1: [supervisor].broker_rt_priority,
+    #: and for the scheduled bus at least slot_rt_priority + 5: it carries the slots).
     broker_rt_priority: int = num(-1, check=lambda v: -1 <= v <= 99, expect="an integer -1..99")
     #: Embedded bus only: the CPUs its broker may run on (empty: any).
     broker_cpus: list[int] = num([], check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v),

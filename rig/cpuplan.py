@@ -8,9 +8,14 @@ CPUs has to plan them as carefully as the bus. The plan is read off the configur
   ``rate_hz`` times a second, each taking its execution time (TET): measured by ``rig bench``
   (``rig schedule check --tet FILE``) or planned in ``[nodes.*].tet_budget_us``;
 - every node's **Tx triggers** (slots, and REF for the time master) run at
-  ``[supervisor].slot_rt_priority`` from its final spin (``[schedule].spin_us`` before the
-  trigger) to the end of the window's Tx enable;
+  ``[supervisor].slot_rt_priority`` from the wake-up before them (at most
+  :data:`BOOST_AHEAD_S`, and the node's phase-locked step, ``[schedule].step_lead_us``, or its
+  final spin, ``spin_us``, before the trigger) to the end of the window's Tx enable;
 - every embedded bus's **broker** runs at its priority on its ``broker_cpus``, at any moment.
+  The scheduled bus's broker is part of every slot's path (it stamps and delivers REF and the
+  slots), so it must run *above* the slots, like a priority ceiling: below them, the time master
+  spinning at the slot priority for its REF's echo can starve the broker that would deliver it
+  (measured: 5-15x the lost slots). The other brokers run below the slots.
 
 Under SCHED_FIFO a CPU runs the highest-priority work that is ready, and work of equal priority
 waits for the running one to finish. So a step or a broker *can collide* with a slot, that is
@@ -40,6 +45,10 @@ from rig.errors import ConfigError
 MAX_UTILISATION = 0.75
 #: Planned CPU time of one Tx trigger beyond its spin (prepare, send, bookkeeping), seconds.
 TRIGGER_WORK_S = 60e-6
+#: Under SCHED_FIFO, a node sleeps at the slot priority when its next wake-up is this near a Tx
+#: trigger (:mod:`rig.runtime.realtime`): what it does then (take in REF, the step whose outputs
+#: the slot carries, the final spin, the send) runs at the slot priority.
+BOOST_AHEAD_S = 1.5e-3
 
 
 @dataclass(frozen=True)
@@ -178,7 +187,8 @@ def works(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
         if not mine:
             continue
         slot_prio = slot_priority(cfg, nc.rt_priority) if realtime else 0
-        stretches = tuple((w.name, w.offset_s - sched.spin_s, w.offset_s + w.tx_enable_s) for w in mine)
+        lead = max(sched.spin_s, min(BOOST_AHEAD_S, sched.step_lead_s))
+        stretches = tuple((w.name, w.offset_s - lead, w.offset_s + w.tx_enable_s) for w in mine)
         per_cycle = sum(sched.spin_s + TRIGGER_WORK_S for _ in mine)
         out.append(Work(name, "trigger", slot_prio, cs, per_cycle / sched.cycle_s, stretches))
     for b in used_buses:
@@ -226,33 +236,55 @@ def check(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
     if not rep.realtime:
         return rep
     triggers = [w for w in ws if w.kind == "trigger"]
+    bus_of_slots = f"bus-{sched.bus}" if sched is not None else None
     for t in triggers:
         for w in ws:
             if w.process == t.process or w.kind == "trigger":
+                continue
+            if w.process == bus_of_slots:
+                # the scheduled bus's broker carries every slot and REF: a node at the slot
+                # priority that waits for a frame (the master spins for its REF's echo) would
+                # starve it, so it must run above the slots (its work per frame is short)
+                if w.priority <= t.priority and (w.cpus & t.cpus):
+                    rep.collisions.append(f"{w.label()} serves the slots of {t.label()} and must run above "
+                                          f"them (above FIFO {t.priority}): below, a node waiting at the slot "
+                                          f"priority for its frame starves the bus it waits on")
                 continue
             shared = w.cpus & t.cpus
             if shared and w.priority >= t.priority and w.priority > 0:
                 win = ", ".join(s[0] for s in t.stretches)
                 rep.collisions.append(f"{w.label()} can hold CPU {_cpus(shared)} through the Tx enable window of "
                                       f"{t.process}'s {win} ({t.label()}): its priority must be below {t.priority}")
-    cycle = sched.cycle_s if sched is not None else 0.0
-    ref = sched.ref_window.name if sched is not None else None
-    for i, a in enumerate(triggers):
-        for b in triggers[i + 1:]:
-            both = a.cpus | b.cpus
-            if len(both) >= 2 and not (len(a.cpus) == 1 and a.cpus == b.cpus):
-                continue
-            for na, a0, a1 in a.stretches:
-                for nb, b0, b1 in b.stretches:
-                    if na == nb == ref:
-                        continue  # (one time master at a time sends REF)
-                    if cycle and _overlap(a0, a1, b0, b1, cycle):
-                        rep.collisions.append(
-                            f"Tx trigger of {a.process}'s {na} and of {b.process}'s {nb} overlap in time on CPU "
-                            f"{_cpus(a.cpus & b.cpus or both)} ({a0 * 1e6:.0f}-{a1 * 1e6:.0f} us and "
-                            f"{b0 * 1e6:.0f}-{b1 * 1e6:.0f} us of the cycle)")
+    if sched is not None:
+        rep.collisions.extend(_crowded_stretches(triggers, sched.cycle_s, sched.ref_window.name))
     return rep
 
 
-__all__ = ["MAX_UTILISATION", "PlanReport", "TRIGGER_WORK_S", "Work", "check", "load_tets", "machine_cpus",
+def _crowded_stretches(triggers: list[Work], cycle: float, ref: str) -> list[str]:
+    """Moments of the cycle where more Tx stretches are open than CPUs they may use."""
+    spans = []  # (start, end, process, window, cpus) folded into [0, cycle), then the unfolded times
+    for t in triggers:
+        for name, a0, a1 in t.stretches:
+            start = a0 % cycle
+            spans.append((start, start + min(a1 - a0, cycle), t.process, name, t.cpus, a0, a1))
+    out: list[str] = []
+    seen: set[tuple[str, ...]] = set()
+    for s0, *_ in spans:
+        active = [x for x in spans if _overlap(s0, s0 + 1e-9, x[0], x[1], cycle)]
+        masters_ref = [x for x in active if x[3] == ref]
+        if len(masters_ref) > 1:  # one time master at a time sends REF: count one of them
+            active = [x for x in active if x[3] != ref] + masters_ref[:1]
+        cpus = frozenset().union(*(x[4] for x in active)) if active else frozenset()
+        if len(active) > len(cpus):
+            key = tuple(sorted(f"{x[2]}:{x[3]}" for x in active))
+            if key in seen:
+                continue
+            seen.add(key)
+            names = " and ".join(f"{x[2]}'s {x[3]} ({x[5] * 1e6:.0f}-{x[6] * 1e6:.0f} us)" for x in active)
+            out.append(f"Tx triggers of {names} overlap in time on CPU {_cpus(cpus)}: "
+                       f"{len(active)} stretches at the slot priority, {len(cpus)} CPU(s) for them")
+    return out
+
+
+__all__ = ["BOOST_AHEAD_S", "MAX_UTILISATION", "PlanReport", "TRIGGER_WORK_S", "Work", "check", "load_tets", "machine_cpus",
            "slot_priority", "tets_from_bench", "works"]

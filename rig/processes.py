@@ -219,11 +219,19 @@ def broker_processes(ctx: LaunchContext, nodes: Sequence[NodeProcess]) -> list[B
 
 
 def broker_priority(cfg: RigConfig, bus: str) -> int:
-    """The SCHED_FIFO priority of ``bus``'s broker (0: normal scheduling)."""
+    """The SCHED_FIFO priority of ``bus``'s broker (0: normal scheduling): its own
+    ``broker_rt_priority``, else [supervisor].broker_rt_priority, but for the scheduled bus at
+    least 5 above the slots (it carries them: see :mod:`rig.cpuplan`)."""
     if not cfg.supervisor.realtime:
         return 0
     own = cfg.bus[bus].broker_rt_priority
-    return own if own >= 0 else cfg.supervisor.broker_rt_priority
+    if own >= 0:
+        return own
+    prio = cfg.supervisor.broker_rt_priority
+    sched = getattr(cfg, "schedule", None)
+    if sched is not None and getattr(sched, "bus", "") == bus and cfg.supervisor.slot_rt_priority > 0:
+        prio = max(prio, min(98, cfg.supervisor.slot_rt_priority + 5))
+    return prio
 
 
 def rig_processes(ctx: LaunchContext) -> list[ManagedProcess]:

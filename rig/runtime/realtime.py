@@ -3,10 +3,12 @@
 It sleeps on absolute deadlines (``time.time()``, the clock of the embedded bus's timestamps),
 wakes on REF, spins the last ``spin_us`` before a Tx trigger, sends, and writes the metrics
 file. What it does to keep a Python process on time (measured by :mod:`rig.schedule_bench`): a
-timer slack of 1 ns; the frames of a trigger encoded before the final spin; under SCHED_FIFO
-(the supervisor's ``[nodes.*].rt_priority``), a raised priority from 1.5 ms before a Tx trigger
-until it is served, so that the node does not queue behind the others that are all taking in
-the REF; under SCHED_FIFO, a CPU idle-latency request (``[supervisor].cpu_latency_us``, Linux
+timer slack of 1 ns; the frames of a trigger encoded before the final spin; a wake-up early by
+the time it has been taking from waking to its final spin (learned: the OS's latency and the
+node's own work then); under SCHED_FIFO (the supervisor's ``[nodes.*].rt_priority``), the
+slot priority (``[supervisor].slot_rt_priority``, see :mod:`rig.cpuplan`) for a sleep that
+ends within 1.5 ms of a Tx trigger and until it is served, so that the node does not queue
+behind the other nodes' steps and the harness; under SCHED_FIFO, a CPU idle-latency request (``[supervisor].cpu_latency_us``, Linux
 PM QoS) so that a timer does not wait for a halted vCPU to be run again by its host; a wake-up
 per frame only when a REF may come (other frames carry their timestamps and are read at the
 next wake-up); the metrics file and the log written by a helper process (a disk write, or a
@@ -30,6 +32,7 @@ from collections.abc import Callable
 
 import can
 
+from rig.cpuplan import BOOST_AHEAD_S
 from rig.errors import RigError
 from rig.metrics import WriterProcess, dumps, write_json_atomic, write_text_atomic
 from rig.runtime.frames import Out
@@ -39,12 +42,12 @@ from rig.runtime.shell import NodeShell
 log = logging.getLogger("rig.runtime")
 
 _INF = math.inf
-#: Under SCHED_FIFO, the runner sleeps at a raised priority when its next Tx trigger is this near.
-BOOST_AHEAD_S = 1.5e-3
 #: a scheduled node reads the cycle's REF this long before its first Tx trigger's spin
 REF_READ_AHEAD_S = 300e-6
 #: before a Tx trigger, a sleep shorter than this is spun through
 MIN_SLEEP_S = 300e-6
+#: the longest extra lead the runner learns for the work between a wake-up and its final spin
+MAX_LEAD_S = 1e-3
 #: How long a send may wait while the bus holds senders back, by kind of frame.
 _SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
@@ -137,6 +140,11 @@ class RealTimeRunner:
         self._gc_full = self._gc_mid = clock()
         self._boosted = False
         self._slot_priority = slot_priority
+        #: extra lead of a wake-up for a Tx trigger, learned (:meth:`_learn_lead`)
+        self._lead_s = 0.0
+        self._pre: deque[float] = deque(maxlen=64)
+        self._pre_n = 0
+        self._planned_wake: float | None = None
         self.read_priority()
         for b in self.buses:
             self._attach(b)
@@ -400,29 +408,49 @@ class RealTimeRunner:
         t_next, precise = shell.next_event(now)
         if now - self._last_metrics >= self.metrics_period and self._metrics_in_gap(now):
             return True
-        wake = t_next - spin if precise else t_next
+        # (before a Tx trigger, the wake-up also leaves room for what the node does between
+        # waking and its final spin: taking in REF and frames, the step due then, encoding)
+        wake = t_next - spin - self._lead_s if precise else t_next
         t_metrics = self._last_metrics + self.metrics_period
         if t_metrics > now:  # (when already due, it waits for a gap after the coming trigger)
             wake = min(wake, t_metrics)
         wake = min(wake, end)
         timeout = wake - now
         shell.metrics.loop_busy.add(now, now - t_top)
-        if precise and not self._boosted and t_next - now < BOOST_AHEAD_S:
-            # sleep boosted when a Tx trigger is near: the wake-up must not queue behind the
-            # other nodes, which all take in the REF at the start of the cycle
-            self._boost(True)
         if timeout > 2e-3 and self._gc_manual:
             self._idle_gc(now, shell.busy_next(now) - now)
             timeout = wake - clock()
-        if precise and 0 < timeout < MIN_SLEEP_S and wake == t_next - spin:
+        if precise and not self._boosted and t_next - wake < BOOST_AHEAD_S:
+            # sleep boosted when the wake-up is for a Tx trigger: it must not queue behind the
+            # other nodes' steps and the brokers (asleep, the raised priority costs nothing)
+            self._boost(True)
+        if precise and 0 < timeout < MIN_SLEEP_S and wake == t_next - spin - self._lead_s:
             # a sleep this short before a Tx trigger or REF costs a wake-up whose lateness
             # (50-200 us here, sometimes more) is most of it: spin through instead
             timeout = 0.0
         if timeout > 0:
+            if precise and wake == t_next - spin - self._lead_s:
+                self._planned_wake = wake
             self._wait(now, wake, timeout)
         elif precise:
             self._serve_precise(t_next)
         return True
+
+    def _learn_lead(self, t_spin: float) -> None:
+        """Learn how long the node takes from its wake-up for a Tx trigger to its final spin (the
+        OS's wake-up latency and the node's own work then): it wakes earlier by what of it the
+        final spin would not absorb (the 90th percentile of the last 64 less ``spin_s``, at
+        most :data:`MAX_LEAD_S`), so that nine in ten wake-ups reach the trigger in time."""
+        planned, self._planned_wake = self._planned_wake, None
+        if planned is None:
+            return
+        ring = self._pre
+        ring.append(max(0.0, t_spin - planned))
+        self._pre_n += 1
+        if len(ring) >= 16 and self._pre_n % 8 == 0:
+            srt = sorted(ring)
+            # the final spin already absorbs that much: wake early only by what it would not
+            self._lead_s = min(MAX_LEAD_S, max(0.0, srt[int(0.9 * (len(srt) - 1))] - self.spin_s))
 
     def _serve(self, now: float) -> None:
         """Read what is needed and run the shell for ``now``."""
@@ -431,6 +459,8 @@ class RealTimeRunner:
         if tt is not None and tt in self.buses and not self._quiet:
             self._drain(tt)
         self._quiet = False
+        # (boosted, this is the stretch before a Tx trigger: the step due now is the one whose
+        # outputs the slot carries, and runs at the slot's priority too)
         if shell.step_due <= now + 1e-4 or now - self._last_metrics >= self.metrics_period:
             for b in list(self.buses):
                 if b != tt:
@@ -458,12 +488,14 @@ class RealTimeRunner:
         watch = expect is None
         if not watch and not shell.is_master and tt is not None:
             if shell.my_windows:
-                t_ref = expect + self._first_trigger_s - self.spin_s - REF_READ_AHEAD_S
+                t_ref = expect + self._first_trigger_s - self.spin_s - self._lead_s - REF_READ_AHEAD_S
                 if now >= t_ref:
                     watch = True  # the REF is late for it: wake as soon as it comes
                 elif wake > t_ref:
                     wake = t_ref
                     timeout = wake - now
+                if wake >= t_ref and not self._boosted:
+                    self._boost(True)  # (this wake-up places and serves the first Tx trigger)
             else:
                 watch = wake >= expect - 1.5e-3
         if tt is not None and tt in self._fds and watch:
@@ -501,6 +533,7 @@ class RealTimeRunner:
         shell.prepare(t_next)
         t_spin = clock()
         shell.metrics.wake_error.add(t_spin, t_spin - (t_next - self.spin_s))
+        self._learn_lead(t_spin)
         if shell.marks.on:
             shell.marks.mark("wake", planned=t_next - self.spin_s, trigger=t_next)
         if tt is not None and shell.awaiting_own_ref and tt in self.buses:

@@ -44,9 +44,19 @@ def test_the_shipped_plan_has_no_collision_and_puts_every_slot_above_steps_and_b
     rep = cpuplan.check(cfg, build_schedule(cfg), cpus=(0, 1))
     assert rep.realtime and rep.collisions == []
     triggers = [w for w in rep.works if w.kind == "trigger"]
-    others = [w for w in rep.works if w.kind != "trigger"]
+    others = [w for w in rep.works if w.kind != "trigger" and w.process != "bus-dcs"]
     assert {w.process for w in triggers} == {"core", "daq1", "daq2", "act_wf", "act_a8", "act_a125"}
     assert min(t.priority for t in triggers) > max(o.priority for o in others)
+    # the scheduled bus's broker carries the slots: above them
+    dcs = next(w for w in rep.works if w.process == "bus-dcs")
+    assert dcs.priority > max(t.priority for t in triggers)
+
+
+def test_the_scheduled_buss_broker_below_the_slots_is_refused():
+    data = base()
+    data["bus"]["dcs"]["broker_rt_priority"] = 45
+    with pytest.raises(ScheduleError, match=r"broker of bus-dcs \(FIFO 45.*must run above them"):
+        load(data)
 
 
 def test_a_broker_above_the_slots_is_refused_at_load_naming_both():
@@ -55,7 +65,7 @@ def test_a_broker_above_the_slots_is_refused_at_load_naming_both():
     with pytest.raises(ScheduleError) as e:
         load(data)
     msg = str(e.value)
-    assert "CPU plan" in msg and "broker of bus-dcs (FIFO 60" in msg and "Tx enable window of" in msg
+    assert "CPU plan" in msg and "broker of bus-harness (FIFO 60" in msg and "Tx enable window of" in msg
     assert "must be below 50" in msg
 
 
@@ -64,7 +74,9 @@ def test_a_step_at_the_slot_priority_is_refused_and_a_lower_one_on_another_cpu_i
     data["nodes"]["plant"]["rt_priority"] = 50
     with pytest.raises(ScheduleError, match=r"step of plant \(FIFO 50, CPUs [0-9,]+\) can hold CPU"):
         load(data)
-    # the same step on a CPU no scheduled node may use cannot hold a slot's CPU
+    # the same step on a CPU no scheduled node may use cannot hold a slot's CPU (the scheduled
+    # nodes all on the other one: with a step lead of 300 us their stretches do not meet)
+    data["schedule"]["step_lead_us"] = 300.0
     data["nodes"]["plant"]["cpus"] = [1]
     for n in ("core", "daq1", "daq2", "act_wf", "act_a8", "act_a125"):
         data["nodes"][n]["cpus"] = [0]
@@ -75,13 +87,26 @@ def test_a_step_at_the_slot_priority_is_refused_and_a_lower_one_on_another_cpu_i
 
 def test_two_tx_triggers_pinned_to_one_cpu_whose_stretches_overlap_collide():
     data = base()
-    data["schedule"]["spin_us"] = 600.0  # DAQ_SPOOL's stretch (to 1120 us) reaches DAQ_GASPATH's (from 1000)
+    # DAQ_SPOOL's stretch (to 600 + 520 us) reaches into DAQ_GASPATH's, which opens with daq2's
+    # phase-locked step (step_lead_us 1000 before its trigger at 1600 us)
     data["nodes"]["daq1"]["cpus"] = [0]
     data["nodes"]["daq2"]["cpus"] = [0]
-    with pytest.raises(ScheduleError, match="Tx trigger of daq1's DAQ_SPOOL and of daq2's DAQ_GASPATH overlap in time on CPU 0"):
+    with pytest.raises(ScheduleError, match=r"Tx triggers of daq1's DAQ_SPOOL \(-400-1120 us\) and daq2's "
+                                            r"DAQ_GASPATH \(600-2120 us\) overlap in time on CPU 0: 2 stretches"):
         load(data)
     data["nodes"]["daq2"]["cpus"] = [1]  # one CPU each: both can be served
     load(data)
+    # a step lead shorter than the gap between the windows: they no longer meet on one CPU
+    data["nodes"]["daq2"]["cpus"] = [0]
+    data["schedule"]["step_lead_us"] = 400.0
+    load(data)
+
+
+def test_three_stretches_on_two_cpus_collide():
+    data = base()
+    data["schedule"]["step_lead_us"] = 1500.0  # REF, DAQ_SPOOL and DAQ_GASPATH stretches all open at 300 us
+    with pytest.raises(ScheduleError, match="3 stretches at the slot priority, 2 CPU"):
+        load(data)
 
 
 def test_without_realtime_nothing_collides_but_the_utilisation_is_still_planned():
