@@ -53,7 +53,8 @@ def check_observer(d):
     assert np.all(np.linalg.eigvalsh(d.P2) > 0)
     # eq. 11: in the new coordinates the linear error dynamics are [[A11, 0], [A21, A22s]]
     E = cf.T @ d.error_matrix @ cf.T_inv
-    assert np.allclose(E[:q, q:], 0.0, atol=1e-10)
+    # (zero up to rounding, which grows with the size of the model's entries)
+    assert np.allclose(E[:q, q:], 0.0, atol=1e-12 * max(1.0, float(np.abs(d.error_matrix).max())) * n * n)
     assert np.allclose(E[:q, :q], cf.A11)
     assert np.allclose(E[q:, :q], cf.A21)
     assert np.allclose(E[q:, q:], d.A22s)

@@ -132,9 +132,13 @@ def apply(data: dict, mutation) -> None:
         parent = _get(data, path[:-1])
     except (KeyError, IndexError, TypeError):  # an earlier mutation removed or replaced the parent
         return
+    if not isinstance(parent, (dict, list)):  # an earlier swap replaced the table by a value
+        return
     if kind == "remove":
         if isinstance(parent, dict) and path[-1] in parent:
             del parent[path[-1]]
+        return
+    if isinstance(parent, list) and not (isinstance(path[-1], int) and path[-1] < len(parent)):
         return
     _set(data, path, copy.deepcopy(value))
 
