@@ -89,8 +89,12 @@ class TxPlan:
     def open_cycle(self, start: float, cc: int, arm: bool, slip_s: float) -> None:
         """A basic cycle (count ``cc``) began at ``start``: the triggers left of the old one are
         lost; arm this one's (``arm`` False: integration, follow only) and its arbitrating windows."""
+        marks = self.metrics.marks
         for tr in self.triggers:
             self.metrics.lost(tr.t, tr.window.name, None)
+            if marks.on:  # (never served: the next REF came first)
+                marks.mark("lost", win=tr.window.name, cc=(cc - 1) % max(1, self.sched.cycles), planned=tr.t,
+                           late_us=round((start - tr.t) * 1e6), enable_us=round(tr.window.tx_enable_s * 1e6))
         if arm:
             self.triggers = sorted((TxTrigger(start + w.offset_s + slip_s, start + w.offset_s, w)
                                     for w in self.my_windows if w.slots_in(cc)), key=lambda x: x.t)
