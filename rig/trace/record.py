@@ -1,0 +1,227 @@
+"""Record a running rig: the kernel's scheduler events, the nodes' marks and the host probes.
+
+:func:`record` is what ``rig trace`` calls (a library function: no printing, progress through
+``tick``). In order: it checks root and tracefs and that the rig is up; creates a tracefs
+instance of its own (:class:`rig.trace.tracefs.Instance`) and starts it; starts one host probe
+per CPU (:class:`rig.trace.probe.Probes`); writes the instance's marker path into the run
+directory's ``tracing`` file (:data:`rig.runtime.tracemark.TRACE_FILE`) and sends SIGUSR2 to
+every node process (not the brokers or the supervisor), so that each node opens the marker and
+marks its own events; waits ``seconds`` (Ctrl-C ends the wait early, the recording is kept);
+then deletes the file and sends SIGUSR2 again (the nodes close the marker), stops the probes and
+the trace, reads the buffers and removes the instance, in ``finally`` blocks: also on Ctrl-C
+and errors.
+
+A node process is signalled only when it catches SIGUSR2 (``SigCgt`` in ``/proc/PID/status``):
+SIGUSR2's default action would kill a node that has not set its handler up yet.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import time
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+from rig.errors import RigError, UsageError
+from rig.rundir import RunDir, pid_alive
+from rig.runtime.tracemark import TRACE_FILE
+from rig.trace.parse import parse_text
+from rig.trace.probe import Probes
+from rig.trace.timeline import NodeInfo, Recording, Task
+from rig.trace.tracefs import Instance, TraceError, cpus_online, remove_stale, tracefs_root
+
+#: Ring buffer per CPU: this much per second recorded (a busy rig writes ~1 MB/s per CPU), at least MIN.
+BUFFER_KB_PER_S = 3072
+BUFFER_KB_MIN = 8192
+BUFFER_KB_MAX = 1 << 20
+TRACER = "rig-trace"
+
+#: ``tick(elapsed_s, seconds, events)`` while recording (``events``: entries in the buffers so far).
+Tick = Callable[[float, float, int], None]
+
+
+def catches(pid: int, sig: int) -> bool:
+    """``pid`` has a handler for ``sig`` (its ``SigCgt`` mask)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
+
+
+def _tids(pid: int) -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return []
+
+
+def _children(parents: Mapping[int, str]) -> dict[int, str]:
+    """Processes whose parent is one of ``parents`` (pid -> name): pid -> the parent's name."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", "rb") as f:
+                st = f.read()
+            ppid = int(st[st.rindex(b")") + 2:].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid in parents:
+            out[int(d)] = parents[ppid]
+    return out
+
+
+def rig_tasks(procs: Mapping[str, Mapping[str, Any]], supervisor: int | None) -> dict[int, Task]:
+    """The rig's threads by thread id: each process's threads under its name, its children's as
+    ``NAME:child``, the supervisor's as ``supervisor``."""
+    by_pid: dict[int, str] = {}
+    for name, p in procs.items():
+        pid = p.get("pid")
+        if isinstance(pid, int) and pid > 0 and pid_alive(pid):
+            by_pid[pid] = name
+    if supervisor and supervisor > 0:
+        by_pid[supervisor] = "supervisor"
+    tasks: dict[int, Task] = {}
+    for pid, name in _children(by_pid).items():
+        for t in _tids(pid):
+            tasks[t] = Task(f"{name}:child", "rig", name)
+    for pid, name in by_pid.items():
+        for t in _tids(pid):
+            tasks[t] = Task(name, "rig", name)
+    return tasks
+
+
+def node_pids(procs: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
+    out = {}
+    for name, p in procs.items():
+        pid = p.get("pid")
+        if p.get("kind") == "node" and isinstance(pid, int) and pid > 0 and pid_alive(pid):
+            out[name] = pid
+    return out
+
+
+def signal_nodes(pids: Iterable[int]) -> list[int]:
+    """SIGUSR2 to each of ``pids`` that catches it; the pids that were skipped."""
+    skipped = []
+    for pid in pids:
+        if not catches(pid, signal.SIGUSR2):
+            skipped.append(pid)
+            continue
+        try:
+            os.kill(pid, signal.SIGUSR2)
+        except ProcessLookupError:
+            pass
+    return skipped
+
+
+def _write_trace_file(rd: RunDir, marker: os.PathLike) -> None:
+    tmp = rd.path / f".{TRACE_FILE}.{os.getpid()}"
+    tmp.write_text(f"{marker}\n")
+    os.replace(tmp, rd.path / TRACE_FILE)
+
+
+def _check_free(rd: RunDir) -> None:
+    """Refuse a second trace of the same rig (its nodes keep the first one's marker)."""
+    try:
+        held = (rd.path / TRACE_FILE).read_text().strip()
+    except OSError:
+        return
+    if held and os.path.exists(held):
+        raise TraceError(f'rig "{rd.rig}": another rig trace is recording it (marker {held}); '
+                         f"wait for it, or remove {rd.path / TRACE_FILE} if it died")
+
+
+def _wait(seconds: float, inst: Instance, tick: Tick | None) -> float:
+    """Wait ``seconds`` (Ctrl-C ends it early); the time waited."""
+    t0 = time.monotonic()
+    try:
+        while True:
+            el = time.monotonic() - t0
+            if el >= seconds:
+                break
+            if tick is not None:
+                tick(el, seconds, sum(s.entries for s in inst.cpu_stats()))
+            time.sleep(min(0.25, seconds - el))
+    except KeyboardInterrupt:
+        pass
+    return time.monotonic() - t0
+
+
+def buffer_kb(seconds: float) -> int:
+    return int(min(BUFFER_KB_MAX, max(BUFFER_KB_MIN, BUFFER_KB_PER_S * seconds + 4096)))
+
+
+def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: float = 1000.0,
+           environ: Mapping[str, str] | None = None, tick: Tick | None = None,
+           say: Callable[[str], None] | None = None) -> Recording:
+    """Record the running rig of ``rd`` for ``seconds`` (see the module docstring).
+
+    ``tick`` is called while recording, ``say`` with each later phase. Raises
+    :class:`rig.trace.tracefs.TraceError` without root or tracefs, :class:`rig.rundir.NotUp` when
+    the rig is not up.
+    """
+    if not seconds > 0:
+        raise UsageError(f"rig trace --seconds: expected a positive number, got {seconds:g}")
+    root = tracefs_root(environ)
+    sup = rd.supervisor_pid()
+    if sup is None:
+        raise rd.not_up()
+    procs = rd.processes()
+    nodes = node_pids(procs)
+    if not nodes:
+        raise RigError(f'rig "{rd.rig}": no node process is running (state file {rd.state_path})')
+    _check_free(rd)
+    remove_stale(root)
+    cpus = cpus_online()
+    tasks = rig_tasks(procs, sup)
+    infos = {n: NodeInfo(n, pid, tuple(sorted(os.sched_getaffinity(pid)))) for n, pid in nodes.items()}
+    for t in _tids(os.getpid()):
+        tasks[t] = Task(TRACER, "tracer", TRACER)
+    notes: list[str] = []
+    with Instance(root, f"rig-{rd.rig}-{os.getpid()}", buffer_kb(seconds)) as inst:
+        inst.start()
+        inst.write_mark("rig trace ev=start")
+        with Probes(cpus, str(inst.marker_path), hz=probe_hz, max_s=seconds + 120) if probes \
+                else contextlib.nullcontext() as pr:
+            for c, pid in (pr.pids.items() if pr is not None else ()):
+                tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
+            try:
+                _write_trace_file(rd, inst.marker_path)
+                skipped = signal_nodes(nodes.values())
+                waited = _wait(seconds, inst, tick)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    (rd.path / TRACE_FILE).unlink()
+                later = node_pids(rd.processes())
+                signal_nodes(set(nodes.values()) | set(later.values()))
+        inst.write_mark("rig trace ev=stop")
+        inst.stop()
+        if say is not None:
+            say("rig trace: reading the buffers ...")
+        text = inst.read_text()
+        stats = inst.cpu_stats()
+    for t, task in rig_tasks(rd.processes(), sup).items():
+        tasks.setdefault(t, task)
+    names = {pid: n for n, pid in nodes.items()}
+    notes += [f"{names[p]} (pid {p}) does not catch SIGUSR2 yet: it made no marks" for p in skipped]
+    if waited < seconds - 0.05:
+        notes.append(f"interrupted: recorded {waited:.1f} s of {seconds:g} s")
+    dropped = {s.cpu: s.dropped + s.overrun for s in stats if s.dropped or s.overrun}
+    notes += [f"cpu{c}: the buffer dropped {n} events (its record ends early); a larger run needs more "
+              f"memory per CPU" for c, n in dropped.items()]
+    if say is not None:
+        say(f"rig trace: parsing {len(text) >> 20} MB of trace ...")
+    parsed = parse_text(text)
+    marked = {m.node for m in parsed.marks}
+    notes += [f"{n}: no marks in the trace" for n in nodes if n not in marked and nodes[n] not in skipped]
+    return Recording(rd.rig, round(waited, 3), cpus, parsed, tasks, infos, dropped, notes)
+
+
+__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_tasks", "signal_nodes"]

@@ -1,0 +1,351 @@
+"""A recording and what it says, on the trace's clock: who ran on each CPU, what the nodes did.
+
+:class:`Recording` is what ``rig trace`` took (the parsed trace, the rig's tasks by thread id,
+the nodes and the CPUs they may run on); :class:`Timeline` derives from it:
+
+- ``slices[cpu]``: who held the CPU from when to when (:class:`Slice`), from ``sched_switch``
+  (the task before the CPU's first switch held it from the start of the recording);
+- ``states[tid]``: a node thread's state (``running``, ``waiting`` for a CPU, ``sleeping``) over
+  time (:class:`StateSpan`), from ``sched_switch`` (``prev_state`` R: preempted, still waiting)
+  and ``sched_wakeup``;
+- ``nodes[name]``: a node's own events (:class:`NodeTrack`), their times moved from the node's
+  clock (``time.time()``) to the trace's (CLOCK_MONOTONIC) by the node's offset: the median of
+  ``ts - now`` over its marks (the kernel stamps a mark ``ts`` as the node writes it at ``now``);
+- ``stalls[cpu]``: the host probe's late wake-ups (:class:`Stall`): the CPU was not the guest's
+  from ``planned`` to ``planned + late``, unless a guest task at the probe's priority or above
+  held it for most of that time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import statistics
+from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
+
+from rig.trace.parse import Mark, Parsed, Switch, Wakeup
+
+#: The kernel priority the probes run at (SCHED_FIFO 99 prints as 0).
+PROBE_PRIO = 0
+RUNNING, WAITING, SLEEPING = "running", "waiting", "sleeping"
+
+
+@dataclass(frozen=True)
+class Task:
+    """A thread the trace names: ``name`` (the rig process's, e.g. ``daq1``), ``kind`` (``rig``
+    for the rig's processes and their threads and children, ``tracer`` for ``rig trace`` and its
+    probes) and ``process`` (the rig process it belongs to)."""
+
+    name: str
+    kind: str
+    process: str
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    """A node process: its pid (the main thread, the one that serves the slots) and the CPUs it
+    may run on (its affinity when the recording began)."""
+
+    name: str
+    pid: int
+    cpus: tuple[int, ...]
+
+
+@dataclass
+class Recording:
+    """What ``rig trace`` recorded (see the module docstring)."""
+
+    rig: str
+    seconds: float
+    cpus: tuple[int, ...]
+    parsed: Parsed
+    tasks: Mapping[int, Task]
+    nodes: Mapping[str, NodeInfo]
+    #: CPU -> events the buffer dropped (the instance's stats)
+    dropped: Mapping[int, int] = field(default_factory=dict)
+    #: what the user should know (a node that made no marks, dropped events, ...)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
+class Slice:
+    """Task ``pid`` (``comm``, kernel priority ``prio``) held ``cpu`` from ``start`` to ``end``."""
+
+    cpu: int
+    start: float
+    end: float
+    pid: int
+    comm: str
+    prio: int
+
+
+@dataclass(frozen=True, slots=True)
+class StateSpan:
+    """A thread's state from ``start`` to ``end``; ``cpu``: where it runs, or would run."""
+
+    start: float
+    end: float
+    state: str
+    cpu: int
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    start: float
+    end: float
+    due: float
+
+
+@dataclass(frozen=True, slots=True)
+class LateStep:
+    start: float
+    due: float
+    late_us: int
+
+
+@dataclass(frozen=True, slots=True)
+class Slot:
+    """A slot's Tx trigger ``planned`` and its send ``go`` (``go`` None: the slot was lost)."""
+
+    win: str
+    cc: int
+    planned: float
+    go: float | None
+    enable_s: float
+    late_us: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Ref:
+    start: float
+    cc: int
+    master: int
+
+
+@dataclass
+class NodeTrack:
+    """A node's own events on the trace's clock (``offset_s``: trace clock minus node clock)."""
+
+    name: str
+    offset_s: float
+    steps: list[Step] = field(default_factory=list)
+    late_steps: list[LateStep] = field(default_factory=list)
+    slots: list[Slot] = field(default_factory=list)
+    lost: list[Slot] = field(default_factory=list)
+    refs: list[Ref] = field(default_factory=list)
+    wakes: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
+class Stall:
+    """The probe on ``cpu`` woke ``late_us`` late; ``guest_us`` of that a guest task at the
+    probe's priority or above held the CPU; ``host``: the rest dominates (the host had it)."""
+
+    cpu: int
+    start: float
+    end: float
+    late_us: int
+    guest_us: float
+    host: bool
+
+
+# --------------------------------------------------------------------------- builders
+def cpu_slices(switches: Iterable[Switch], cpus: Iterable[int], t0: float, t1: float) -> dict[int, list[Slice]]:
+    """Who held each CPU, from ``t0`` to ``t1`` (the task a CPU's first switch takes off it held
+    it from ``t0``; the last task to come on holds it to ``t1``)."""
+    out: dict[int, list[Slice]] = {c: [] for c in cpus}
+    cur: dict[int, tuple[float, int, str, int]] = {}
+    for s in switches:
+        if s.ts < t0 or s.ts > t1:
+            continue
+        lst = out.setdefault(s.cpu, [])
+        start, pid, comm, prio = cur.get(s.cpu, (t0, s.prev_pid, s.prev_comm, s.prev_prio))
+        if s.ts > start:
+            lst.append(Slice(s.cpu, start, s.ts, pid, comm, prio))
+        cur[s.cpu] = (s.ts, s.next_pid, s.next_comm, s.next_prio)
+    for c, (start, pid, comm, prio) in cur.items():
+        if t1 > start:
+            out[c].append(Slice(c, start, t1, pid, comm, prio))
+    return out
+
+
+def task_states(switches: list[Switch], wakeups: list[Wakeup], tids: Iterable[int],
+                t0: float, t1: float) -> dict[int, list[StateSpan]]:
+    """The states of threads ``tids`` from ``t0`` to ``t1`` (see the module docstring)."""
+    want = set(tids)
+    # (ts, order at one instant: a wake-up before a switch, then the file's order), tid, state, cpu
+    evs: list[tuple[float, int, int, int, str, int]] = []
+    for i, w in enumerate(wakeups):
+        if w.pid in want:
+            evs.append((w.ts, 0, i, w.pid, "woken", w.target_cpu))
+    for i, s in enumerate(switches):
+        if s.prev_pid in want:
+            evs.append((s.ts, 1, 2 * i, s.prev_pid, WAITING if s.preempted else SLEEPING, s.cpu))
+        if s.next_pid in want:
+            evs.append((s.ts, 1, 2 * i + 1, s.next_pid, RUNNING, s.cpu))
+    evs.sort()
+    cur: dict[int, tuple[float, str, int]] = {}
+    out: dict[int, list[StateSpan]] = {t: [] for t in want}
+    for ts, _, _, tid, new, cpu in evs:
+        if tid not in cur:  # the first event says what came before it
+            before = {RUNNING: WAITING, "woken": SLEEPING}.get(new, RUNNING)
+            cur[tid] = (t0, before, cpu)
+        start, state, last_cpu = cur[tid]
+        if new == "woken":
+            if state != SLEEPING:
+                continue
+            new = WAITING
+        if ts > start and ts >= t0:
+            out[tid].append(StateSpan(max(start, t0), min(ts, t1), state, last_cpu))
+        cur[tid] = (ts, new, cpu)
+    for tid, (start, state, cpu) in cur.items():
+        if t1 > start:
+            out[tid].append(StateSpan(max(start, t0), t1, state, cpu))
+    return out
+
+
+def _f(fields: Mapping, key: str, default: float = 0.0) -> float:
+    v = fields.get(key, default)
+    return float(v) if isinstance(v, int | float) else default
+
+
+def node_tracks(marks: Iterable[Mark]) -> dict[str, NodeTrack]:
+    """The nodes' marks, per node, on the trace's clock (see the module docstring)."""
+    by_node: dict[str, list[Mark]] = {}
+    for m in marks:
+        by_node.setdefault(m.node, []).append(m)
+    out = {}
+    for node, ms in by_node.items():
+        off = statistics.median(m.ts - _f(m.fields, "now") for m in ms)
+        tr = NodeTrack(node, off)
+        for m in ms:
+            _add_mark(tr, m.ev, m.fields, off)
+        out[node] = tr
+    return out
+
+
+def _add_mark(tr: NodeTrack, ev: str, f: Mapping, off: float) -> None:
+    if ev == "step":
+        tr.steps.append(Step(_f(f, "start") + off, _f(f, "end") + off, _f(f, "due") + off))
+    elif ev == "late_step":
+        tr.late_steps.append(LateStep(_f(f, "start") + off, _f(f, "due") + off, int(_f(f, "late_us"))))
+    elif ev == "slot":
+        tr.slots.append(Slot(str(f.get("win")), int(_f(f, "cc")), _f(f, "planned") + off, _f(f, "go") + off,
+                             _f(f, "enable_us") / 1e6))
+    elif ev == "lost":
+        tr.lost.append(Slot(str(f.get("win")), int(_f(f, "cc")), _f(f, "planned") + off, None,
+                            _f(f, "enable_us") / 1e6, int(_f(f, "late_us"))))
+    elif ev == "ref":
+        tr.refs.append(Ref(_f(f, "start") + off, int(_f(f, "cc")), int(_f(f, "master"))))
+    elif ev == "wake":
+        tr.wakes.append(_f(f, "planned") + off)
+
+
+# --------------------------------------------------------------------------- the timeline
+def overlap(a: float, b: float, c: float, d: float) -> float:
+    """Length of [a, b] and [c, d] in common (0 when apart)."""
+    return max(0.0, min(b, d) - max(a, c))
+
+
+class Timeline:
+    """The recording's derived views (see the module docstring)."""
+
+    def __init__(self, rec: Recording):
+        self.rec = rec
+        span = rec.parsed.span() or (0.0, 0.0)
+        self.t0, self.t1 = span
+        p = rec.parsed
+        self.slices = cpu_slices(p.switches, rec.cpus, self.t0, self.t1)
+        self._starts = {c: [s.start for s in lst] for c, lst in self.slices.items()}
+        tids = [n.pid for n in rec.nodes.values()]
+        self.states = task_states(p.switches, p.wakeups, tids, self.t0, self.t1)
+        self._state_starts = {t: [s.start for s in lst] for t, lst in self.states.items()}
+        self.nodes = node_tracks(p.marks)
+        self.stalls = self._stalls()
+        #: CPU -> where its record ends (earlier than t1 when the buffer dropped events)
+        self.covered = {c: (p.last_ts.get(c, self.t0) if rec.dropped.get(c) or p.lost_events.get(c) else self.t1)
+                        for c in rec.cpus}
+
+    # ------------------------------------------------------------------ names
+    def name_of(self, pid: int, comm: str = "") -> str:
+        if pid == 0:
+            return "idle"
+        t = self.rec.tasks.get(pid)
+        return t.name if t is not None else (comm or f"pid {pid}")
+
+    def kind_of(self, pid: int) -> str:
+        """``idle``, ``rig`` (a process of the rig), ``tracer`` (rig trace, its probes) or ``other``."""
+        if pid == 0:
+            return "idle"
+        t = self.rec.tasks.get(pid)
+        return t.kind if t is not None else "other"
+
+    def process_of(self, pid: int) -> str | None:
+        t = self.rec.tasks.get(pid)
+        return t.process if t is not None else None
+
+    # ------------------------------------------------------------------ queries
+    def slices_in(self, cpu: int, a: float, b: float) -> list[Slice]:
+        """The slices of ``cpu`` that overlap [a, b]."""
+        lst = self.slices.get(cpu) or []
+        i = max(0, bisect.bisect_right(self._starts.get(cpu, []), a) - 1)
+        out = []
+        while i < len(lst) and lst[i].start < b:
+            if lst[i].end > a:
+                out.append(lst[i])
+            i += 1
+        return out
+
+    def occupant_at(self, cpu: int, t: float) -> Slice | None:
+        lst = self.slices.get(cpu) or []
+        i = bisect.bisect_right(self._starts.get(cpu, []), t) - 1
+        return lst[i] if 0 <= i < len(lst) and lst[i].end >= t else None
+
+    def state_at(self, tid: int, t: float) -> StateSpan | None:
+        lst = self.states.get(tid) or []
+        i = bisect.bisect_right(self._state_starts.get(tid, []), t) - 1
+        return lst[i] if 0 <= i < len(lst) and lst[i].end >= t else None
+
+    def states_in(self, tid: int, a: float, b: float) -> list[StateSpan]:
+        lst = self.states.get(tid) or []
+        i = max(0, bisect.bisect_right(self._state_starts.get(tid, []), a) - 1)
+        out = []
+        while i < len(lst) and lst[i].start < b:
+            if lst[i].end > a:
+                out.append(lst[i])
+            i += 1
+        return out
+
+    def stalls_in(self, cpu: int, a: float, b: float) -> list[Stall]:
+        """The host stalls on ``cpu`` that overlap [a, b]."""
+        return [s for s in self.stalls.get(cpu, ()) if s.host and s.end > a and s.start < b]
+
+    def stall_at(self, cpu: int, t: float) -> Stall | None:
+        for s in self.stalls.get(cpu, ()):
+            if s.start <= t < s.end and s.host:
+                return s
+        return None
+
+    def cycle_s(self) -> float | None:
+        """The basic cycle: the median distance between consecutive REF starts (any node's)."""
+        best: list[float] = []
+        for tr in self.nodes.values():
+            starts = sorted({round(r.start, 6) for r in tr.refs})
+            d = [b - a for a, b in zip(starts, starts[1:]) if b > a]
+            if len(d) > len(best):
+                best = d
+        return statistics.median(best) if best else None
+
+    def _stalls(self) -> dict[int, list[Stall]]:
+        out: dict[int, list[Stall]] = {c: [] for c in self.rec.cpus}
+        for pm in self.rec.parsed.probes:
+            a, b = pm.planned, pm.planned + pm.late_us / 1e6
+            guest = sum(overlap(a, b, s.start, s.end) for s in self.slices_in(pm.probe_cpu, a, b)
+                        if s.prio <= PROBE_PRIO and s.pid != pm.pid and s.pid != 0)
+            out.setdefault(pm.probe_cpu, []).append(Stall(pm.probe_cpu, a, b, pm.late_us, guest * 1e6,
+                                                          guest < 0.5 * (b - a)))
+        return out
+
+
+__all__ = ["LateStep", "NodeInfo", "NodeTrack", "Recording", "Ref", "Slice", "Slot", "Stall", "StateSpan",
+           "Step", "Task", "Timeline", "cpu_slices", "node_tracks", "overlap", "task_states"]
