@@ -34,9 +34,15 @@ from pathlib import Path
 from rig.errors import UsageError
 
 
+def _epilog() -> str:
+    """The docstring's paragraphs after the usage block (argparse prints the usage itself)."""
+    paras = __doc__.split("\n\n")[1:]
+    return "\n\n".join(p for p in paras if p.strip() != "::" and not p.lstrip().startswith("rig trace ["))
+
+
 def add_subparser(sub) -> None:
     p = sub.add_parser("trace", help="record who held the CPUs beside the nodes' own events; explain lost slots",
-                       description=__doc__.split("\n\n")[0], epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+                       description=__doc__.split("\n\n")[0], epilog=_epilog(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--name", metavar="RIG", help="rig name (default: $RIG_NAME, else [rig].name, else 'default')")
     p.add_argument("--config", metavar="FILE", help="configuration file, for its [rig] table (name, run_root)")
@@ -61,14 +67,14 @@ def _out_path(value: str | None, flag: str) -> Path | None:
 class _Status:
     """A live status line on stderr while recording, when stderr is a terminal."""
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
+    def __init__(self, stream=None):
+        self.stream = stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self.shown = False
 
-    def tick(self, elapsed: float, seconds: float, events: int) -> None:
+    def tick(self, elapsed: float, seconds: float, events) -> None:
         if self.tty:
-            self.stream.write(f"\rrig trace: recording {elapsed:4.1f}/{seconds:g} s, {events} events in the buffers ")
+            self.stream.write(f"\rrig trace: recording {elapsed:4.1f}/{seconds:g} s, {events()} events in the buffers ")
             self.stream.flush()
             self.shown = True
 

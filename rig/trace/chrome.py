@@ -86,10 +86,7 @@ def _cpus(w: _Writer) -> None:
 def _processes(w: _Writer) -> dict[str, int]:
     """A track per rig process: its threads' stretches on the CPUs. Returns process name -> pid."""
     tl = w.tl
-    procs: dict[str, int] = {}
-    for tid, task in tl.rec.tasks.items():
-        if task.kind == "rig" and task.name == task.process and (task.process not in procs or tid < procs[task.process]):
-            procs[task.process] = tid  # the main thread's id is the process's pid (the smallest)
+    procs: dict[str, int] = dict(tl.rec.processes)
     for n, info in tl.rec.nodes.items():
         procs[n] = info.pid
     order = sorted(procs, key=lambda n: (n not in tl.rec.nodes, n))

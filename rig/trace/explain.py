@@ -23,7 +23,8 @@ The **cause** is the reason with the most time in the window (the dominant occup
 dominant class: 300 us of the plant beats 200 us of core plus 200 us of a broker); the
 ``culprit`` names it (the node itself for ``self``). ``occupants`` list, per CPU, every task
 that held it inside the window with its time there, as the guest's trace shows it (idle as
-``idle``, pid 0); ``blame_us`` the time per reason.
+``idle``, pid 0); ``blame_us`` the time per reason; ``t`` is the window's start in seconds after
+the recording began (``t0_s``, on CLOCK_MONOTONIC).
 
 A probe stall is the interval ``[planned, planned + late]`` of a probe wake-up that came more
 than ~100 us late, while no guest task at its priority (SCHED_FIFO 99) or above held its CPU for
@@ -99,6 +100,8 @@ class Explanation:
     lost: list[Finding]
     late_steps: list[Finding]
     notes: list[str] = field(default_factory=list)
+    #: the recording's start on the trace's clock (CLOCK_MONOTONIC, s): each finding's ``t`` counts from it
+    t0_s: float = 0.0
 
     def summary(self) -> dict[str, Any]:
         def by(fs: list[Finding], key) -> dict[str, int]:
@@ -111,7 +114,7 @@ class Explanation:
                 "late_steps_by_culprit": by(self.late_steps, lambda f: f"{f.cause}:{f.culprit}")}
 
     def as_json(self) -> dict[str, Any]:
-        return {"seconds": self.seconds, "lost_slots": [f.as_json() for f in self.lost],
+        return {"seconds": self.seconds, "t0_s": self.t0_s, "lost_slots": [f.as_json() for f in self.lost],
                 "late_steps": [f.as_json() for f in self.late_steps], "summary": self.summary(),
                 "notes": list(self.notes)}
 
@@ -232,7 +235,7 @@ def explain(tl: Timeline) -> Explanation:
             late.append(_finding(tl, "late_step", name, ls.due, ls.start, ls.late_us))
     lost.sort(key=lambda f: f.start)
     late.sort(key=lambda f: f.start)
-    return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes))
+    return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes), tl.t0)
 
 
 # --------------------------------------------------------------------------- text

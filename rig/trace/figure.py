@@ -8,7 +8,8 @@ it (:meth:`rig.trace.timeline.Timeline.cycle_s`). Lanes, top to bottom:
   comm; idle is white); a host probe's stall is hatched;
 - one per node: its steps (grey, lower half), its sent slots from Tx trigger to send (green,
   upper half), its lost slots (red cross at the trigger), its late steps (orange triangle);
-- the bus: every Tx enable window of the cycle (green: sent, red: lost), named.
+- the bus: every Tx enable window of the cycle (green: sent, red: lost), named; the REF
+  (the cycle's start) as a dashed line.
 
 Every Tx enable window is shaded across all lanes (the lost ones in red), so a reader sees at
 once what held the CPUs while a slot had to go out.
@@ -27,7 +28,7 @@ _DEFAULT_CYCLE_S = 0.010
 def cycle_window(tl: Timeline, ex: Explanation | None) -> tuple[float, float]:
     """[start, end] of the cycle to draw (see the module docstring)."""
     length = tl.cycle_s() or _DEFAULT_CYCLE_S
-    refs = sorted({round(r.start, 6) for tr in tl.nodes.values() for r in tr.refs})
+    refs = tl.ref_starts()
     worst = ex.worst() if ex is not None else None
     if worst is not None:
         before = [r for r in refs if r <= worst.start]
@@ -75,6 +76,10 @@ def draw_cycle(tl: Timeline, ex: Explanation | None, path: str | Path) -> Path:
     for n in nodes:
         _node_lane(ax, tl, n, y[n], a, b, ms)
     _bus_lane(ax, tl, y["bus"], a, b, ms)
+    for r in tl.ref_starts():
+        if a <= r <= b:
+            ax.axvline(ms(r), color="black", ls="--", lw=0.8)
+            ax.text(ms(r), y["bus"] - 0.55, " REF", fontsize=7, va="top")
     ax.set_yticks([y[n] for n in lanes], lanes)
     ax.set_xlim(0, (b - a) * 1e3)
     ax.set_ylim(-0.6, len(lanes) - 0.4)

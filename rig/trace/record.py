@@ -38,8 +38,8 @@ BUFFER_KB_MIN = 8192
 BUFFER_KB_MAX = 1 << 20
 TRACER = "rig-trace"
 
-#: ``tick(elapsed_s, seconds, events)`` while recording (``events``: entries in the buffers so far).
-Tick = Callable[[float, float, int], None]
+#: ``tick(elapsed_s, seconds, events)`` while recording; ``events()`` counts the entries in the buffers so far.
+Tick = Callable[[float, float, Callable[[], int]], None]
 
 
 def catches(pid: int, sig: int) -> bool:
@@ -78,16 +78,22 @@ def _children(parents: Mapping[int, str]) -> dict[int, str]:
     return out
 
 
-def rig_tasks(procs: Mapping[str, Mapping[str, Any]], supervisor: int | None) -> dict[int, Task]:
-    """The rig's threads by thread id: each process's threads under its name, its children's as
-    ``NAME:child``, the supervisor's as ``supervisor``."""
-    by_pid: dict[int, str] = {}
+def rig_processes(procs: Mapping[str, Mapping[str, Any]], supervisor: int | None) -> dict[str, int]:
+    """The rig's live processes, name -> pid, the supervisor as ``supervisor``."""
+    out: dict[str, int] = {}
+    if supervisor and supervisor > 0:
+        out["supervisor"] = supervisor
     for name, p in procs.items():
         pid = p.get("pid")
         if isinstance(pid, int) and pid > 0 and pid_alive(pid):
-            by_pid[pid] = name
-    if supervisor and supervisor > 0:
-        by_pid[supervisor] = "supervisor"
+            out[name] = pid
+    return out
+
+
+def rig_tasks(procs: Mapping[str, Mapping[str, Any]], supervisor: int | None) -> dict[int, Task]:
+    """The rig's threads by thread id: each process's threads under its name, its children's as
+    ``NAME:child``, the supervisor's as ``supervisor``."""
+    by_pid = {pid: name for name, pid in rig_processes(procs, supervisor).items()}
     tasks: dict[int, Task] = {}
     for pid, name in _children(by_pid).items():
         for t in _tids(pid):
@@ -147,7 +153,7 @@ def _wait(seconds: float, inst: Instance, tick: Tick | None) -> float:
             if el >= seconds:
                 break
             if tick is not None:
-                tick(el, seconds, sum(s.entries for s in inst.cpu_stats()))
+                tick(el, seconds, lambda: sum(s.entries for s in inst.cpu_stats()))
             time.sleep(min(0.25, seconds - el))
     except KeyboardInterrupt:
         pass
@@ -221,7 +227,9 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     parsed = parse_text(text)
     marked = {m.node for m in parsed.marks}
     notes += [f"{n}: no marks in the trace" for n in nodes if n not in marked and nodes[n] not in skipped]
-    return Recording(rd.rig, round(waited, 3), cpus, parsed, tasks, infos, dropped, notes)
+    return Recording(rd.rig, round(waited, 3), cpus, parsed, tasks, infos, dropped=dropped, notes=notes,
+                     processes=rig_processes(procs, sup))
 
 
-__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_tasks", "signal_nodes"]
+__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",
+           "signal_nodes"]

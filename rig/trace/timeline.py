@@ -12,8 +12,11 @@ the nodes and the CPUs they may run on); :class:`Timeline` derives from it:
   clock (``time.time()``) to the trace's (CLOCK_MONOTONIC) by the node's offset: the median of
   ``ts - now`` over its marks (the kernel stamps a mark ``ts`` as the node writes it at ``now``);
 - ``stalls[cpu]``: the host probe's late wake-ups (:class:`Stall`): the CPU was not the guest's
-  from ``planned`` to ``planned + late``, unless a guest task at the probe's priority or above
-  held it for most of that time.
+  from the probe's deadline ``planned`` to the kernel's wake-up of the probe (its
+  ``sched_wakeup``; without one, to ``planned + late``), unless a guest task at the probe's
+  priority or above held it for most of that time. A probe woken on time that ran late waited
+  for a guest task to give the CPU up (on a kernel without preemption, ``preempt=none``, a task
+  inside a system call keeps the CPU until it yields): that delay is the task's, not the host's.
 """
 
 from __future__ import annotations
@@ -27,6 +30,10 @@ from rig.trace.parse import Mark, Parsed, Switch, Wakeup
 
 #: The kernel priority the probes run at (SCHED_FIFO 99 prints as 0).
 PROBE_PRIO = 0
+#: A probe's wake-up this late or later is the host's (when nothing above the probe ran).
+PROBE_WAKE_LATE_S = 50e-6
+#: A wake-up of the probe this long before its deadline still belongs to it (clock rounding).
+PROBE_WAKE_SLACK_S = 20e-6
 RUNNING, WAITING, SLEEPING = "running", "waiting", "sleeping"
 
 
@@ -63,6 +70,8 @@ class Recording:
     nodes: Mapping[str, NodeInfo]
     #: CPU -> events the buffer dropped (the instance's stats)
     dropped: Mapping[int, int] = field(default_factory=dict)
+    #: the rig's processes (nodes, brokers, the supervisor): name -> pid
+    processes: Mapping[str, int] = field(default_factory=dict)
     #: what the user should know (a node that made no marks, dropped events, ...)
     notes: list[str] = field(default_factory=list)
 
@@ -138,8 +147,12 @@ class NodeTrack:
 
 @dataclass(frozen=True, slots=True)
 class Stall:
-    """The probe on ``cpu`` woke ``late_us`` late; ``guest_us`` of that a guest task at the
-    probe's priority or above held the CPU; ``host``: the rest dominates (the host had it)."""
+    """The probe on ``cpu`` was due at ``start`` and came ``late_us`` late. ``end`` is when the
+    kernel woke it (its ``sched_wakeup``): until then the CPU did not serve the probe's timer.
+    ``guest_us`` of [start, end] a guest task at the probe's priority or above held the CPU;
+    ``host``: the rest dominates, and the machine had the CPU (the delay from the wake-up to the
+    probe running is the guest's: a task that did not yield the CPU, e.g. inside the kernel on a
+    kernel without preemption, and counts as that task's)."""
 
     cpu: int
     start: float
@@ -326,24 +339,38 @@ class Timeline:
                 return s
         return None
 
-    def cycle_s(self) -> float | None:
-        """The basic cycle: the median distance between consecutive REF starts (any node's)."""
+    def ref_starts(self) -> list[float]:
+        """The REF starts (the cycles' starts) as the node that marked the most of them saw them."""
         best: list[float] = []
         for tr in self.nodes.values():
             starts = sorted({round(r.start, 6) for r in tr.refs})
-            d = [b - a for a, b in zip(starts, starts[1:]) if b > a]
-            if len(d) > len(best):
-                best = d
-        return statistics.median(best) if best else None
+            if len(starts) > len(best):
+                best = starts
+        return best
+
+    def cycle_s(self) -> float | None:
+        """The basic cycle: the median distance between consecutive REF starts."""
+        starts = self.ref_starts()
+        d = [b - a for a, b in zip(starts, starts[1:]) if b > a]
+        return statistics.median(d) if d else None
 
     def _stalls(self) -> dict[int, list[Stall]]:
+        probes = {pm.pid for pm in self.rec.parsed.probes}
+        woken: dict[int, list[float]] = {p: [] for p in probes}
+        for w in self.rec.parsed.wakeups:
+            if w.pid in woken:
+                woken[w.pid].append(w.ts)
         out: dict[int, list[Stall]] = {c: [] for c in self.rec.cpus}
         for pm in self.rec.parsed.probes:
             a, b = pm.planned, pm.planned + pm.late_us / 1e6
+            ws = woken.get(pm.pid, [])
+            i = bisect.bisect_right(ws, b) - 1
+            if i >= 0 and ws[i] >= a - PROBE_WAKE_SLACK_S:
+                b = max(a, ws[i])  # woken then: the time after is the guest's
             guest = sum(overlap(a, b, s.start, s.end) for s in self.slices_in(pm.probe_cpu, a, b)
                         if s.prio <= PROBE_PRIO and s.pid != pm.pid and s.pid != 0)
-            out.setdefault(pm.probe_cpu, []).append(Stall(pm.probe_cpu, a, b, pm.late_us, guest * 1e6,
-                                                          guest < 0.5 * (b - a)))
+            host = b - a >= PROBE_WAKE_LATE_S and guest < 0.5 * (b - a)
+            out.setdefault(pm.probe_cpu, []).append(Stall(pm.probe_cpu, a, b, pm.late_us, guest * 1e6, host))
         return out
 
 

@@ -1,0 +1,176 @@
+"""``rig trace`` on a running toy rig (``toy_nodes.write_toy_config``: core, daq1, quiet on the
+embedded bus), with slots lost on purpose for two known causes, in one 3 s recording.
+
+A helper process outside the rig (comm ``hog-burn``), pinned to CPU 1 at SCHED_FIFO 50 (above
+the toy nodes, which run SCHED_OTHER), alternates every 200 ms: it spins for 15 ms on CPU 1,
+where daq1 is pinned too (daq1's 10 ms cycle has one slot, so a whole Tx enable window falls
+inside every spin: ``other``, named ``hog-burn``); 100 ms later it stops daq1 (SIGSTOP) for 30 ms
+and continues it (the node did not ask for a CPU: ``self``). It writes each interval on
+CLOCK_MONOTONIC, the trace's clock. Needs root and tracefs; skipped with the reason otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rig.rundir import RunDir
+from toy_nodes import write_toy_config
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+HERE = Path(__file__).resolve().parent
+HOG_CPU = 1
+
+HOG = r"""
+import ctypes, os, signal, sys, time
+libc = ctypes.CDLL(None)
+libc.prctl(15, b"hog-burn", 0, 0, 0)            # PR_SET_NAME: the comm the trace shows
+libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # PR_SET_PDEATHSIG: never outlive the test
+victim, cpu, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+os.sched_setaffinity(0, {cpu})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+signal.signal(signal.SIGTERM, lambda *_: (os.kill(victim, signal.SIGCONT), sys.exit(0)))
+end = time.monotonic() + 40.0
+with open(out, "w", buffering=1) as f:
+    print("ready", flush=True)
+    t = time.monotonic()
+    while time.monotonic() < end:
+        a = time.monotonic()
+        while time.monotonic() - a < 0.015:
+            pass
+        f.write(f"burn {a:.6f} {time.monotonic():.6f}\n")
+        time.sleep(max(0.0, t + 0.100 - time.monotonic()))
+        a = time.monotonic()
+        os.kill(victim, signal.SIGSTOP)
+        time.sleep(0.030)
+        b = time.monotonic()
+        os.kill(victim, signal.SIGCONT)
+        f.write(f"stop {a:.6f} {b:.6f}\n")
+        t += 0.200
+        time.sleep(max(0.0, t - time.monotonic()))
+"""
+
+
+def _env(**extra: str) -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(HERE), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    e.update(extra)
+    return e
+
+
+def rig(*args: str, timeout: float = 150.0, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rig.cli.main", *args], capture_output=True, text=True,
+                          env=_env(**env), timeout=timeout)
+
+
+def _tracefs_or_skip() -> None:
+    if os.geteuid() != 0:
+        pytest.skip("rig trace needs root (tracefs, SCHED_FIFO 99 probes)")
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("needs two CPUs (daq1 and the hog on one, the rest of the rig on the other)")
+    from rig.trace.tracefs import TraceError, tracefs_root
+
+    try:
+        tracefs_root()
+    except TraceError as exc:
+        pytest.skip(f"no tracefs: {exc}")
+
+
+@pytest.fixture
+def toy_up(tmp_path):
+    _tracefs_or_skip()
+    cfg = write_toy_config(tmp_path / "toy.toml")
+    r = rig("up", "--config", str(cfg))
+    assert r.returncode == 0, f"rig up failed: {r.stdout}{r.stderr}"
+    try:
+        yield cfg
+    finally:
+        r = rig("down")
+        assert r.returncode == 0, r.stderr
+
+
+def _intervals(path: Path) -> dict[str, list[tuple[float, float]]]:
+    out: dict[str, list[tuple[float, float]]] = {"burn": [], "stop": []}
+    for line in path.read_text().splitlines():
+        kind, a, b = line.split()
+        out[kind].append((float(a), float(b)))
+    return out
+
+
+def _inside(a: float, b: float, spans: list[tuple[float, float]], margin: float) -> bool:
+    return any(s + margin <= a and b <= e for s, e in spans)
+
+
+def _check_tracks(doc: dict, status: dict) -> None:
+    meta = [e for e in doc["traceEvents"] if e["ph"] == "M"]
+    procs = {e["pid"]: e["args"]["name"] for e in meta if e["name"] == "process_name"}
+    threads = {(e["pid"], e.get("tid")): e["args"]["name"] for e in meta if e["name"] == "thread_name"}
+    for name, row in {**status["nodes"], **status["brokers"]}.items():
+        assert procs.get(row["pid"]) == name, (name, row["pid"], procs)
+    for name, row in status["nodes"].items():
+        assert threads.get((row["pid"], 1)) == "steps" and threads.get((row["pid"], 2)) == "slots", name
+    assert procs.get(status["supervisor_pid"]) == "supervisor"
+    cpus = {t for (p, t), n in threads.items() if n.startswith("cpu") and procs.get(p) == "CPUs"}
+    assert cpus == set(range(len(doc["otherData"]["cpus"])))
+    ran = {e["name"] for e in doc["traceEvents"] if e["ph"] == "X" and procs.get(e["pid"]) == "CPUs"}
+    assert {"daq1", "core", "bus-dcs", "hog-burn"} <= ran, sorted(ran)[:40]
+
+
+def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_node_itself(toy_up, tmp_path):
+    st = json.loads(rig("status", "--json").stdout)
+    daq1 = st["nodes"]["daq1"]["pid"]
+    os.sched_setaffinity(daq1, {HOG_CPU})
+    spans = tmp_path / "hog.txt"
+    hog = subprocess.Popen([sys.executable, "-c", HOG, str(daq1), str(HOG_CPU), str(spans)], stdout=subprocess.PIPE)
+    try:
+        assert hog.stdout.readline().strip() == b"ready"
+        out = tmp_path / "x.json"
+        r = rig("trace", "--seconds", "3", "--explain", "--json", "-o", str(out), timeout=120)
+    finally:
+        hog.send_signal(signal.SIGTERM)
+        hog.wait(10)
+        os.kill(daq1, signal.SIGCONT)
+    assert r.returncode == 0, r.stderr
+    ex = json.loads(r.stdout)
+    doc = json.loads(out.read_text())
+    assert ex["seconds"] >= 2.9 and "lost" in ex["summary"] and "by_cause" in ex["summary"]
+    _check_tracks(doc, json.loads(rig("status", "--json").stdout))
+
+    t0 = doc["otherData"]["t0_s"]
+    iv = _intervals(spans)
+    burnt, stopped = [], []
+    for f in ex["lost_slots"]:
+        if f["node"] != "daq1":
+            continue
+        a = t0 + f["t"]
+        b = a + f["enable_us"] / 1e6
+        if _inside(a, b, iv["burn"], 0.0002):
+            burnt.append(f)
+        elif _inside(a, b, iv["stop"], 0.001):
+            stopped.append(f)
+    assert len(burnt) >= 5, (len(iv["burn"]), ex["summary"])
+    assert len(stopped) >= 5, (len(iv["stop"]), ex["summary"])
+    for f in burnt:
+        assert (f["cause"], f["culprit"]) == ("other", "hog-burn"), f
+        hold = [o for o in f["occupants"] if o["cpu"] == HOG_CPU and o["name"] == "hog-burn"]
+        assert hold and hold[0]["us"] >= 0.9 * f["enable_us"], f
+    for f in stopped:
+        assert (f["cause"], f["culprit"]) == ("self", "daq1"), f
+        assert f["node_state_us"].get("sleeping", 0) >= 0.9 * f["enable_us"], f
+
+    # no tracefs instance and no tracing file left behind (a probe left running fails no_leaks)
+    inst = Path("/sys/kernel/tracing/instances")
+    assert not [d.name for d in inst.iterdir() if d.name.startswith(f"rig-{os.environ['RIG_NAME']}-")]
+    assert not (RunDir.find().path / "tracing").exists()
+
+    # and without tracefs: one error line, exit 2, although the rig is up
+    r = rig("trace", "--seconds", "1", RIG_TRACEFS="/nonexistent")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("error: ") and "tracefs" in r.stderr, r.stderr
