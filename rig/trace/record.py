@@ -2,13 +2,13 @@
 
 :func:`record` is what ``rig trace`` calls (a library function: no printing, progress through
 ``tick``). In order: it checks root and tracefs and that the rig is up; creates a tracefs
-instance of its own (:class:`rig.trace.tracefs.Instance`) and starts it; starts one host probe
-per CPU (:class:`rig.trace.probe.Probes`); writes the instance's marker path into the run
+instance of its own (:class:`rig.trace.tracefs.Instance`); starts one host probe per CPU
+(:class:`rig.trace.probe.Probes`); starts the trace; writes the instance's marker path into the run
 directory's ``tracing`` file (:data:`rig.runtime.tracemark.TRACE_FILE`) and sends SIGUSR2 to
 every node process (not the brokers or the supervisor), so that each node opens the marker and
 marks its own events; waits ``seconds`` (Ctrl-C ends the wait early, the recording is kept);
-then deletes the file and sends SIGUSR2 again (the nodes close the marker), stops the probes and
-the trace, reads the buffers and removes the instance, in ``finally`` blocks: also on Ctrl-C
+then deletes the file and sends SIGUSR2 again (the nodes close the marker), stops the trace and
+the probes, reads the buffers and removes the instance, in ``finally`` blocks: also on Ctrl-C
 and errors.
 
 A node process is signalled only when it catches SIGUSR2 (``SigCgt`` in ``/proc/PID/status``):
@@ -127,6 +127,28 @@ def signal_nodes(pids: Iterable[int]) -> list[int]:
     return skipped
 
 
+def lost_counters(rd: RunDir, nodes: Iterable[str]) -> dict[str, int]:
+    """Each node's ``lost_slots`` counter, as its metrics file says now (nodes without one left out)."""
+    out = {}
+    for n in nodes:
+        v = (rd.metrics(n) or {}).get("lost_slots")
+        if isinstance(v, int):
+            out[n] = v
+    return out
+
+
+def _unmarked(before: Mapping[str, int], after: Mapping[str, int], marked: Mapping[str, int]) -> list[str]:
+    """Notes for nodes whose counter rose by more lost slots than they marked (the metrics files
+    lag up to a write period at either end, so a difference of one or two says nothing)."""
+    out = []
+    for n, a in after.items():
+        counted = a - before.get(n, a)
+        if counted - marked.get(n, 0) > 2:
+            out.append(f"{n}: its metrics count about {counted} lost slots while recording, the trace has "
+                       f"{marked.get(n, 0)} lost marks (the rest were not marked by its runtime)")
+    return out
+
+
 def _write_trace_file(rd: RunDir, marker: os.PathLike) -> None:
     tmp = rd.path / f".{TRACE_FILE}.{os.getpid()}"
     tmp.write_text(f"{marker}\n")
@@ -192,12 +214,14 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
         tasks[t] = Task(TRACER, "tracer", TRACER)
     notes: list[str] = []
     with Instance(root, f"rig-{rd.rig}-{os.getpid()}", buffer_kb(seconds)) as inst:
-        inst.start()
-        inst.write_mark("rig trace ev=start")
+        # the probes first (a Python start on a loaded machine takes a while), then the trace
         with Probes(cpus, str(inst.marker_path), hz=probe_hz, max_s=seconds + 120) if probes \
                 else contextlib.nullcontext() as pr:
             for c, pid in (pr.pids.items() if pr is not None else ()):
                 tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
+            inst.start()
+            inst.write_mark("rig trace ev=start")
+            counted = lost_counters(rd, nodes)
             try:
                 _write_trace_file(rd, inst.marker_path)
                 skipped = signal_nodes(nodes.values())
@@ -207,8 +231,9 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
                     (rd.path / TRACE_FILE).unlink()
                 later = node_pids(rd.processes())
                 signal_nodes(set(nodes.values()) | set(later.values()))
-        inst.write_mark("rig trace ev=stop")
-        inst.stop()
+            inst.write_mark("rig trace ev=stop")
+            inst.stop()
+            counted_end = lost_counters(rd, nodes)
         if say is not None:
             say("rig trace: reading the buffers ...")
         text = inst.read_text()
@@ -227,6 +252,11 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     parsed = parse_text(text)
     marked = {m.node for m in parsed.marks}
     notes += [f"{n}: no marks in the trace" for n in nodes if n not in marked and nodes[n] not in skipped]
+    lost_marks: dict[str, int] = {}
+    for m in parsed.marks:
+        if m.ev == "lost":
+            lost_marks[m.node] = lost_marks.get(m.node, 0) + 1
+    notes += _unmarked(counted, counted_end, lost_marks)
     return Recording(rd.rig, round(waited, 3), cpus, parsed, tasks, infos, dropped=dropped, notes=notes,
                      processes=rig_processes(procs, sup))
 

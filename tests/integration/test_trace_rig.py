@@ -2,12 +2,16 @@
 embedded bus), with slots lost on purpose for two known causes, in one 3 s recording.
 
 A helper process outside the rig (comm ``hog-burn``), pinned to CPU 1 at SCHED_FIFO 50 (above
-the toy nodes, which run SCHED_OTHER), alternates every 200 ms: it spins for 15 ms on CPU 1,
-where daq1 is pinned too (daq1's 10 ms cycle has one slot, so a whole Tx enable window falls
-inside every spin: ``other``, named ``hog-burn``); 100 ms later it stops daq1 (SIGSTOP) for 30 ms
-and continues it (the node did not ask for a CPU: ``self``). It writes each interval on
-CLOCK_MONOTONIC, the trace's clock. Needs root and tracefs; skipped with the reason otherwise.
-"""
+the toy nodes, which run SCHED_OTHER), alternates every 200 ms while ``rig trace`` records (while
+the run directory holds its ``tracing`` file): it spins for 15 ms on CPU 1, where daq1 is pinned
+too (daq1's 10 ms cycle has one slot, so a whole Tx enable window falls inside every spin:
+``other``, named ``hog-burn``); then, 42.5, 85, 127.5 and 170 ms after the spin began (four
+phases of the 10 ms cycle), it stops daq1 (SIGSTOP) for 4 ms and continues it: when a Tx enable
+window falls inside the stop, the node did not ask for a CPU (``self``). Stops are short so that the node serves the missed trigger (and
+marks it lost) in the same cycle: a trigger still pending when the next cycle opens is counted
+lost but not marked (``rig.runtime.tx.TxPlan.open_cycle``), which the trace notes. The hog
+writes each interval on CLOCK_MONOTONIC, the trace's clock. Needs root and tracefs; skipped with
+the reason otherwise."""
 
 from __future__ import annotations
 
@@ -33,26 +37,29 @@ import ctypes, os, signal, sys, time
 libc = ctypes.CDLL(None)
 libc.prctl(15, b"hog-burn", 0, 0, 0)            # PR_SET_NAME: the comm the trace shows
 libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # PR_SET_PDEATHSIG: never outlive the test
-victim, cpu, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+victim, cpu, out, tracing = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 os.sched_setaffinity(0, {cpu})
 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
 signal.signal(signal.SIGTERM, lambda *_: (os.kill(victim, signal.SIGCONT), sys.exit(0)))
-end = time.monotonic() + 40.0
+print("ready", flush=True)
+end = time.monotonic() + 60.0
+while not os.path.exists(tracing) and time.monotonic() < end:  # rig trace records from now on
+    time.sleep(0.005)
 with open(out, "w", buffering=1) as f:
-    print("ready", flush=True)
     t = time.monotonic()
-    while time.monotonic() < end:
+    while os.path.exists(tracing) and time.monotonic() < end:
         a = time.monotonic()
         while time.monotonic() - a < 0.015:
             pass
         f.write(f"burn {a:.6f} {time.monotonic():.6f}\n")
-        time.sleep(max(0.0, t + 0.100 - time.monotonic()))
-        a = time.monotonic()
-        os.kill(victim, signal.SIGSTOP)
-        time.sleep(0.030)
-        b = time.monotonic()
-        os.kill(victim, signal.SIGCONT)
-        f.write(f"stop {a:.6f} {b:.6f}\n")
+        for k in range(1, 5):  # four phases 2.5 ms apart: one of them holds daq1's Tx trigger
+            time.sleep(max(0.0, t + 0.040 * k + 0.0025 * k - time.monotonic()))
+            a = time.monotonic()
+            os.kill(victim, signal.SIGSTOP)
+            time.sleep(0.004)
+            b = time.monotonic()
+            os.kill(victim, signal.SIGCONT)
+            f.write(f"stop {a:.6f} {b:.6f}\n")
         t += 0.200
         time.sleep(max(0.0, t - time.monotonic()))
 """
@@ -128,7 +135,9 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
     daq1 = st["nodes"]["daq1"]["pid"]
     os.sched_setaffinity(daq1, {HOG_CPU})
     spans = tmp_path / "hog.txt"
-    hog = subprocess.Popen([sys.executable, "-c", HOG, str(daq1), str(HOG_CPU), str(spans)], stdout=subprocess.PIPE)
+    tracing = RunDir.find().path / "tracing"
+    hog = subprocess.Popen([sys.executable, "-c", HOG, str(daq1), str(HOG_CPU), str(spans), str(tracing)],
+                           stdout=subprocess.PIPE)
     try:
         assert hog.stdout.readline().strip() == b"ready"
         out = tmp_path / "x.json"
@@ -156,7 +165,7 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
         elif _inside(a, b, iv["stop"], 0.001):
             stopped.append(f)
     assert len(burnt) >= 5, (len(iv["burn"]), ex["summary"])
-    assert len(stopped) >= 5, (len(iv["stop"]), ex["summary"])
+    assert len(stopped) >= 3, (len(iv["stop"]), ex["summary"])
     for f in burnt:
         assert (f["cause"], f["culprit"]) == ("other", "hog-burn"), f
         hold = [o for o in f["occupants"] if o["cpu"] == HOG_CPU and o["name"] == "hog-burn"]
@@ -168,7 +177,7 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
     # no tracefs instance and no tracing file left behind (a probe left running fails no_leaks)
     inst = Path("/sys/kernel/tracing/instances")
     assert not [d.name for d in inst.iterdir() if d.name.startswith(f"rig-{os.environ['RIG_NAME']}-")]
-    assert not (RunDir.find().path / "tracing").exists()
+    assert not tracing.exists()
 
     # and without tracefs: one error line, exit 2, although the rig is up
     r = rig("trace", "--seconds", "1", RIG_TRACEFS="/nonexistent")
