@@ -2,16 +2,17 @@
 embedded bus), with slots lost on purpose for two known causes, in one 3 s recording.
 
 A helper process outside the rig (comm ``hog-burn``), pinned to CPU 1 at SCHED_FIFO 50 (above
-the toy nodes, which run SCHED_OTHER), alternates every 200 ms while ``rig trace`` records (while
-the run directory holds its ``tracing`` file): it spins for 15 ms on CPU 1, where daq1 is pinned
-too (daq1's 10 ms cycle has one slot, so a whole Tx enable window falls inside every spin:
+the toy nodes, which run SCHED_OTHER), works in rounds of 203.7 ms while ``rig trace`` records
+(while the run directory holds its ``tracing`` file): it spins for 9 ms on CPU 1, where daq1 is
+pinned too (daq1's 10 ms cycle has one slot: a whole Tx enable window falls inside most spins:
 ``other``, named ``hog-burn``); then, 42.5, 85, 127.5 and 170 ms after the spin began (four
 phases of the 10 ms cycle), it stops daq1 (SIGSTOP) for 4 ms and continues it: when a Tx enable
-window falls inside the stop, the node did not ask for a CPU (``self``). Stops are short so that the node serves the missed trigger (and
-marks it lost) in the same cycle: a trigger still pending when the next cycle opens is counted
-lost but not marked (``rig.runtime.tx.TxPlan.open_cycle``), which the trace notes. The hog
-writes each interval on CLOCK_MONOTONIC, the trace's clock. Needs root and tracefs; skipped with
-the reason otherwise."""
+window falls inside the stop, the node did not ask for a CPU (``self``). Spins and stops are
+shorter than a cycle so that the node serves the missed trigger (and marks it lost) in its own
+cycle: a trigger still pending when the next cycle opens is counted lost but not marked
+(``rig.runtime.tx.TxPlan.open_cycle``), which the trace notes. The rounds meet the cycle at a
+phase 3.7 ms later each time. The hog writes each interval on CLOCK_MONOTONIC, the trace's
+clock. Needs root and tracefs; skipped with the reason otherwise."""
 
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ with open(out, "w", buffering=1) as f:
     t = time.monotonic()
     while os.path.exists(tracing) and time.monotonic() < end:
         a = time.monotonic()
-        while time.monotonic() - a < 0.015:
+        while time.monotonic() - a < 0.009:
             pass
         f.write(f"burn {a:.6f} {time.monotonic():.6f}\n")
         for k in range(1, 5):  # four phases 2.5 ms apart: one of them holds daq1's Tx trigger
@@ -60,7 +61,7 @@ with open(out, "w", buffering=1) as f:
             b = time.monotonic()
             os.kill(victim, signal.SIGCONT)
             f.write(f"stop {a:.6f} {b:.6f}\n")
-        t += 0.200
+        t += 0.2037  # the phase against the 10 ms cycle moves on by 3.7 ms a round
         time.sleep(max(0.0, t - time.monotonic()))
 """
 
