@@ -22,15 +22,17 @@ import os
 import signal
 import time
 from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from rig.errors import RigError, UsageError
 from rig.rundir import RunDir, pid_alive
 from rig.runtime.tracemark import TRACE_FILE
-from rig.trace.parse import parse_text
+from rig.trace.parse import Parsed, parse_text
 from rig.trace.probe import Probes
 from rig.trace.timeline import NodeInfo, Recording, Task
-from rig.trace.tracefs import Instance, TraceError, cpus_online, remove_stale, tracefs_root
+from rig.trace.tracefs import CpuStats, Instance, TraceError, cpus_online, remove_stale, tracefs_root
 
 #: Ring buffer per CPU: this much per second recorded (a busy rig writes ~1 MB/s per CPU), at least MIN.
 BUFFER_KB_PER_S = 3072
@@ -186,6 +188,64 @@ def buffer_kb(seconds: float) -> int:
     return int(min(BUFFER_KB_MAX, max(BUFFER_KB_MIN, BUFFER_KB_PER_S * seconds + 4096)))
 
 
+@dataclass
+class _Capture:
+    """What the recording phase took from the instance and the nodes."""
+
+    text: str
+    stats: list[CpuStats]
+    waited: float
+    skipped: list[int]
+    lost_before: dict[str, int]
+    lost_after: dict[str, int]
+
+
+def _capture(rd: RunDir, root: Path, nodes: Mapping[str, int], cpus: tuple[int, ...], tasks: dict[int, Task],
+             seconds: float, probes: bool, probe_hz: float, tick: Tick | None,
+             say: Callable[[str], None] | None) -> _Capture:
+    """The recording itself (see the module docstring); the probes' tasks are added to ``tasks``."""
+    with Instance(root, f"rig-{rd.rig}-{os.getpid()}", buffer_kb(seconds)) as inst:
+        # the probes first (a Python start on a loaded machine takes a while), then the trace
+        with Probes(cpus, str(inst.marker_path), hz=probe_hz, max_s=seconds + 120) if probes \
+                else contextlib.nullcontext() as pr:
+            for c, pid in (pr.pids.items() if pr is not None else ()):
+                tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
+            inst.start()
+            inst.write_mark("rig trace ev=start")
+            before = lost_counters(rd, nodes)
+            try:
+                _write_trace_file(rd, inst.marker_path)
+                skipped = signal_nodes(nodes.values())
+                waited = _wait(seconds, inst, tick)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    (rd.path / TRACE_FILE).unlink()
+                later = node_pids(rd.processes())
+                signal_nodes(set(nodes.values()) | set(later.values()))
+            inst.write_mark("rig trace ev=stop")
+            inst.stop()
+            after = lost_counters(rd, nodes)
+        if say is not None:
+            say("rig trace: reading the buffers ...")
+        return _Capture(inst.read_text(), inst.cpu_stats(), waited, skipped, before, after)
+
+
+def _notes(cap: _Capture, nodes: Mapping[str, int], parsed: Parsed, seconds: float) -> list[str]:
+    names = {pid: n for n, pid in nodes.items()}
+    notes = [f"{names[p]} (pid {p}) does not catch SIGUSR2 yet: it made no marks" for p in cap.skipped]
+    if cap.waited < seconds - 0.05:
+        notes.append(f"interrupted: recorded {cap.waited:.1f} s of {seconds:g} s")
+    notes += [f"cpu{s.cpu}: the buffer dropped {s.dropped + s.overrun} events (its record ends early); a longer "
+              f"recording needs more memory per CPU" for s in cap.stats if s.dropped or s.overrun]
+    marked = {m.node for m in parsed.marks}
+    notes += [f"{n}: no marks in the trace" for n, pid in nodes.items() if n not in marked and pid not in cap.skipped]
+    lost_marks: dict[str, int] = {}
+    for m in parsed.marks:
+        if m.ev == "lost":
+            lost_marks[m.node] = lost_marks.get(m.node, 0) + 1
+    return notes + _unmarked(cap.lost_before, cap.lost_after, lost_marks)
+
+
 def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: float = 1000.0,
            environ: Mapping[str, str] | None = None, tick: Tick | None = None,
            say: Callable[[str], None] | None = None) -> Recording:
@@ -212,53 +272,15 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     infos = {n: NodeInfo(n, pid, tuple(sorted(os.sched_getaffinity(pid)))) for n, pid in nodes.items()}
     for t in _tids(os.getpid()):
         tasks[t] = Task(TRACER, "tracer", TRACER)
-    notes: list[str] = []
-    with Instance(root, f"rig-{rd.rig}-{os.getpid()}", buffer_kb(seconds)) as inst:
-        # the probes first (a Python start on a loaded machine takes a while), then the trace
-        with Probes(cpus, str(inst.marker_path), hz=probe_hz, max_s=seconds + 120) if probes \
-                else contextlib.nullcontext() as pr:
-            for c, pid in (pr.pids.items() if pr is not None else ()):
-                tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
-            inst.start()
-            inst.write_mark("rig trace ev=start")
-            counted = lost_counters(rd, nodes)
-            try:
-                _write_trace_file(rd, inst.marker_path)
-                skipped = signal_nodes(nodes.values())
-                waited = _wait(seconds, inst, tick)
-            finally:
-                with contextlib.suppress(FileNotFoundError):
-                    (rd.path / TRACE_FILE).unlink()
-                later = node_pids(rd.processes())
-                signal_nodes(set(nodes.values()) | set(later.values()))
-            inst.write_mark("rig trace ev=stop")
-            inst.stop()
-            counted_end = lost_counters(rd, nodes)
-        if say is not None:
-            say("rig trace: reading the buffers ...")
-        text = inst.read_text()
-        stats = inst.cpu_stats()
+    cap = _capture(rd, root, nodes, cpus, tasks, seconds, probes, probe_hz, tick, say)
     for t, task in rig_tasks(rd.processes(), sup).items():
         tasks.setdefault(t, task)
-    names = {pid: n for n, pid in nodes.items()}
-    notes += [f"{names[p]} (pid {p}) does not catch SIGUSR2 yet: it made no marks" for p in skipped]
-    if waited < seconds - 0.05:
-        notes.append(f"interrupted: recorded {waited:.1f} s of {seconds:g} s")
-    dropped = {s.cpu: s.dropped + s.overrun for s in stats if s.dropped or s.overrun}
-    notes += [f"cpu{c}: the buffer dropped {n} events (its record ends early); a larger run needs more "
-              f"memory per CPU" for c, n in dropped.items()]
     if say is not None:
-        say(f"rig trace: parsing {len(text) >> 20} MB of trace ...")
-    parsed = parse_text(text)
-    marked = {m.node for m in parsed.marks}
-    notes += [f"{n}: no marks in the trace" for n in nodes if n not in marked and nodes[n] not in skipped]
-    lost_marks: dict[str, int] = {}
-    for m in parsed.marks:
-        if m.ev == "lost":
-            lost_marks[m.node] = lost_marks.get(m.node, 0) + 1
-    notes += _unmarked(counted, counted_end, lost_marks)
-    return Recording(rd.rig, round(waited, 3), cpus, parsed, tasks, infos, dropped=dropped, notes=notes,
-                     processes=rig_processes(procs, sup))
+        say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
+    parsed = parse_text(cap.text)
+    dropped = {s.cpu: s.dropped + s.overrun for s in cap.stats if s.dropped or s.overrun}
+    return Recording(rd.rig, round(cap.waited, 3), cpus, parsed, tasks, infos, dropped=dropped,
+                     notes=_notes(cap, nodes, parsed, seconds), processes=rig_processes(procs, sup))
 
 
 __all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",
