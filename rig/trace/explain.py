@@ -23,8 +23,11 @@ The **cause** is the reason with the most time in the window (the dominant occup
 dominant class: 300 us of the plant beats 200 us of core plus 200 us of a broker); the
 ``culprit`` names it (the node itself for ``self``). ``occupants`` list, per CPU, every task
 that held it inside the window with its time there, as the guest's trace shows it (idle as
-``idle``, pid 0); ``blame_us`` the time per reason; ``t`` is the window's start in seconds after
-the recording began (``t0_s``, on CLOCK_MONOTONIC).
+``idle``, pid 0); ``blame_us`` the time per reason; ``node_state_us`` the node's time per state;
+``in_step_us`` its time inside its own steps; ``before_us`` what it waited for in the 1 ms before
+the window (a node that is ``self`` in its window often ran into it with a backlog after waiting
+for a CPU just before); ``t`` is the window's start in seconds after the recording began
+(``t0_s``, on CLOCK_MONOTONIC).
 
 A probe stall is the interval ``[planned, planned + late]`` of a probe wake-up that came more
 than ~100 us late, while no guest task at its priority (SCHED_FIFO 99) or above held its CPU for
@@ -43,6 +46,8 @@ from rig.trace.timeline import RUNNING, SLEEPING, NodeInfo, Timeline, overlap
 
 #: The causes, in the order the summaries list them.
 CAUSES = ("rig", "other", "host", "self", "unknown")
+#: How far before a window ``before_us`` looks.
+LEAD_S = 0.001
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,11 @@ class Finding:
     occupants: tuple[Occupant, ...]
     blame_us: dict[str, float] = field(default_factory=dict)
     state_us: dict[str, float] = field(default_factory=dict)
+    #: the other reasons (not ``self``) in the :data:`LEAD_S` before the window: what the node
+    #: waited for before it (a node that ran into its window with a backlog waited earlier)
+    before_us: dict[str, float] = field(default_factory=dict)
+    #: the time of the window the node spent in its own steps (the step marks)
+    in_step_us: float = 0.0
     window: str | None = None
     cycle: int | None = None
     enable_us: int | None = None
@@ -88,7 +98,9 @@ class Finding:
             d["span_us"] = round((self.end - self.start) * 1e6, 1)
         d.update(cause=self.cause, culprit=self.culprit, occupants=[o.as_json() for o in self.occupants],
                  blame_us={k: round(v, 1) for k, v in self.blame_us.items()},
-                 node_state_us={k: round(v, 1) for k, v in self.state_us.items()})
+                 node_state_us={k: round(v, 1) for k, v in self.state_us.items()},
+                 in_step_us=round(self.in_step_us, 1),
+                 before_us={k: round(v, 1) for k, v in self.before_us.items()})
         return d
 
 
@@ -220,8 +232,13 @@ def _finding(tl: Timeline, what: str, node: str, a: float, b: float, late_us: in
     reasons, states = blame(tl, node, a_in, b_in)
     cause, culprit = _verdict(reasons, node)
     ordered = dict(sorted(reasons.items(), key=lambda kv: -kv[1]))
+    lead, _ = blame(tl, node, max(tl.t0, a_in - LEAD_S), a_in) if a_in > tl.t0 else ({}, {})
+    before = dict(sorted(((k, v) for k, v in lead.items() if not k.startswith("self:") and v >= 1.0),
+                         key=lambda kv: -kv[1])[:3])
+    tr = tl.nodes.get(node)
+    in_step = sum(overlap(a_in, b_in, st.start, st.end) for st in tr.steps) * 1e6 if tr is not None else 0.0
     return Finding(what, node, a, b, a - tl.t0, late_us, cause, culprit, occupants(tl, a_in, b_in),
-                   ordered, states, **kw)
+                   ordered, states, before, in_step, **kw)
 
 
 def explain(tl: Timeline) -> Explanation:
@@ -247,10 +264,21 @@ def _occ_text(f: Finding) -> str:
     return "; ".join(parts)
 
 
+def _self_text(f: Finding) -> str:
+    """What a ``self`` finding's node did: its state in the window, and what it waited for before."""
+    parts = [", ".join(f"{k} {v:.0f}" for k, v in sorted(f.state_us.items(), key=lambda kv: -kv[1]) if v >= 1)]
+    if f.in_step_us >= 1:
+        parts.append(f"in its step {f.in_step_us:.0f}")
+    if f.before_us:
+        parts.append("before it waited for " + ", ".join(f"{k.partition(':')[2]} {v:.0f}" for k, v in f.before_us.items()))
+    return " (" + "; ".join(p for p in parts if p) + ")"
+
+
 def lost_line(f: Finding) -> str:
-    """One lost slot as a line of text."""
+    """One lost slot as a line of text (times in us)."""
+    why = f"{f.cause}: {f.culprit}" + (_self_text(f) if f.cause == "self" else "")
     return (f"{f.t:9.6f} s  {f.node} {f.window} cc {f.cycle}: served {f.late_us} us late (enable {f.enable_us} us)"
-            f"  -> {f.cause}: {f.culprit}   [{_occ_text(f)}]")
+            f"  -> {why}   [{_occ_text(f)}]")
 
 
 def _by_culprit(fs: list[Finding]) -> str:

@@ -101,6 +101,9 @@ def test_a_slot_lost_while_the_plant_held_the_node_s_cpu_is_rig_plant():
     assert f.blame_us == pytest.approx({"rig:plant": 260.0, "rig:bus-harness": 200.0, "rig:core": 60.0})
     occ = {(o.cpu, o.name): o.us for o in f.occupants}
     assert occ == pytest.approx({(0, "plant"): 520.0, (1, "bus-harness"): 400.0, (1, "core"): 120.0})
+    # in the millisecond before the window daq1 waited from 100.000505 on, both CPUs busy
+    assert f.before_us == pytest.approx({"rig:plant": 247.5, "rig:bus-harness": 247.5})
+    assert f.in_step_us == 0.0
 
 
 def test_a_process_outside_the_rig_is_other_and_named_by_its_comm():
@@ -137,9 +140,13 @@ def test_a_node_that_slept_through_its_window_while_the_cpus_were_idle_is_self()
 
 
 def test_a_node_busy_on_its_cpu_is_self_even_with_another_rig_process_on_the_other_cpu():
-    f = one_lost(BUSY.format(probe=""))
+    step = ("         python3-1001  [000] ...1.   100.002550: tracing_mark_write: rig node=daq1 ev=step "
+            "now=1100.002550 start=1100.000200 end=1100.002500 due=1100.000200\n")
+    f = one_lost(BUSY.format(probe=step))
     assert (f.cause, f.culprit) == ("self", "daq1")
     assert f.state_us == pytest.approx({"running": 520.0})
+    assert f.in_step_us == pytest.approx(520.0) and f.before_us == {}
+    assert "-> self: daq1 (running 520; in its step 520)" in render(explain(timeline(BUSY.format(probe=step))))
 
 
 def test_a_probe_that_woke_late_with_nothing_above_it_makes_the_host_the_cause():
