@@ -42,7 +42,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from rig.trace.timeline import RUNNING, SLEEPING, NodeInfo, Timeline, overlap
+from rig.trace.timeline import RUNNING, SLEEPING, Timeline, overlap
 
 #: The causes, in the order the summaries list them.
 CAUSES = ("rig", "other", "host", "self", "unknown")
@@ -149,11 +149,6 @@ def occupants(tl: Timeline, a: float, b: float) -> tuple[Occupant, ...]:
     return tuple(out)
 
 
-def _node_cpus(tl: Timeline, info: NodeInfo | None) -> tuple[int, ...]:
-    cpus = tuple(c for c in (info.cpus if info else ()) if c in tl.rec.cpus)
-    return cpus or tuple(tl.rec.cpus)
-
-
 def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: float) -> list[float]:
     pts = {a, b}
     for c in cpus:
@@ -169,7 +164,7 @@ def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: f
     return sorted(p for p in pts if a <= p <= b)
 
 
-def _waiting_reason(tl: Timeline, node: str, cpus: tuple[int, ...], m: float) -> list[str]:
+def _waiting_reason(tl: Timeline, node: str, tid: int | None, cpus: tuple[int, ...], m: float) -> list[str]:
     """The reasons of a moment ``m`` when the node waited for a CPU (one per CPU, or one ``self``)."""
     occ = [(c, tl.occupant_at(c, m)) for c in cpus]
     if any(o is not None and o.pid == 0 for _, o in occ):
@@ -180,19 +175,21 @@ def _waiting_reason(tl: Timeline, node: str, cpus: tuple[int, ...], m: float) ->
             out.append("host:host")
         elif o is None:
             out.append("unknown:?")
-        elif tl.process_of(o.pid) == node:
+        elif o.pid == tid or tl.process_of(o.pid) == node:
             out.append("self:" + node)
         else:
             out.append(("rig:" if tl.kind_of(o.pid) == "rig" else "other:") + tl.name_of(o.pid, o.comm))
     return out
 
 
-def blame(tl: Timeline, node: str, a: float, b: float) -> tuple[dict[str, float], dict[str, float]]:
+def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -> tuple[dict[str, float], dict[str, float]]:
     """Microseconds of [a, b] per reason (``CAUSE:NAME``), and the node's state there (see the
-    module docstring)."""
-    info = tl.rec.nodes.get(node)
-    tid = info.pid if info is not None else None
-    cpus = _node_cpus(tl, info)
+    module docstring). ``tid``: the node's thread that serves the slots (default: the node's pid
+    when the recording began)."""
+    if tid is None:
+        info = tl.rec.nodes.get(node)
+        tid = info.pid if info is not None else None
+    cpus = tl.rec.node_cpus(node, tid)
     reasons: Counter[str] = Counter()
     states: Counter[str] = Counter()
     pts = _points(tl, tid, cpus, a, b)
@@ -210,7 +207,7 @@ def blame(tl: Timeline, node: str, a: float, b: float) -> tuple[dict[str, float]
         if sp is not None and state in (RUNNING, SLEEPING):
             reasons["host:host" if tl.stall_at(sp.cpu, m) is not None else "self:" + node] += d
             continue
-        got = _waiting_reason(tl, node, cpus, m)
+        got = _waiting_reason(tl, node, tid, cpus, m)
         for r in got:
             reasons[r] += d / len(got)
     return dict(reasons), dict(states)
@@ -225,14 +222,16 @@ def _verdict(reasons: dict[str, float], node: str) -> tuple[str, str]:
     return cause, culprit
 
 
-def _finding(tl: Timeline, what: str, node: str, a: float, b: float, late_us: int, **kw: Any) -> Finding:
+def _finding(tl: Timeline, what: str, node: str, a: float, b: float, late_us: int, tid: int | None,
+             **kw: Any) -> Finding:
     a_in, b_in = max(a, tl.t0), min(b, tl.t1)
     if b_in <= a_in:
         return Finding(what, node, a, b, a - tl.t0, late_us, "unknown", "?", (), **kw)
-    reasons, states = blame(tl, node, a_in, b_in)
+    tid = tid or None
+    reasons, states = blame(tl, node, a_in, b_in, tid)
     cause, culprit = _verdict(reasons, node)
     ordered = dict(sorted(reasons.items(), key=lambda kv: -kv[1]))
-    lead, _ = blame(tl, node, max(tl.t0, a_in - LEAD_S), a_in) if a_in > tl.t0 else ({}, {})
+    lead, _ = blame(tl, node, max(tl.t0, a_in - LEAD_S), a_in, tid) if a_in > tl.t0 else ({}, {})
     before = dict(sorted(((k, v) for k, v in lead.items() if not k.startswith("self:") and v >= 1.0),
                          key=lambda kv: -kv[1])[:3])
     tr = tl.nodes.get(node)
@@ -246,10 +245,10 @@ def explain(tl: Timeline) -> Explanation:
     lost, late = [], []
     for name, tr in tl.nodes.items():
         for s in tr.lost:
-            lost.append(_finding(tl, "lost", name, s.planned, s.planned + s.enable_s, int(s.late_us or 0),
+            lost.append(_finding(tl, "lost", name, s.planned, s.planned + s.enable_s, int(s.late_us or 0), s.pid,
                                  window=s.win, cycle=s.cc, enable_us=round(s.enable_s * 1e6)))
         for ls in tr.late_steps:
-            late.append(_finding(tl, "late_step", name, ls.due, ls.start, ls.late_us))
+            late.append(_finding(tl, "late_step", name, ls.due, ls.start, ls.late_us, ls.pid))
     lost.sort(key=lambda f: f.start)
     late.sort(key=lambda f: f.start)
     return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes), tl.t0)

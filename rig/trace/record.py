@@ -12,7 +12,11 @@ the probes, reads the buffers and removes the instance, in ``finally`` blocks: a
 and errors.
 
 A node process is signalled only when it catches SIGUSR2 (``SigCgt`` in ``/proc/PID/status``):
-SIGUSR2's default action would kill a node that has not set its handler up yet.
+SIGUSR2's default action would kill a node that has not set its handler up yet. While recording,
+the state file is read four times a second, so that a node the supervisor restarts is named in
+the trace and signalled too. After the recording ``rig trace`` lowers its own priority (nice 19):
+reading and explaining the trace takes seconds of CPU, which must not starve the rig's own
+helper processes (the nodes' metrics writers, whose heartbeats the supervisor watches).
 """
 
 from __future__ import annotations
@@ -129,6 +133,49 @@ def signal_nodes(pids: Iterable[int]) -> list[int]:
     return skipped
 
 
+class _Watch:
+    """The rig's node processes while recording. A node the supervisor restarts has a new pid:
+    it is named, given its CPUs, and signalled as soon as it catches SIGUSR2 (a node that starts
+    while the trace runs opens the marker itself; the signal makes sure)."""
+
+    def __init__(self, rd: RunDir, tasks: dict[int, Task]):
+        self.rd, self.tasks = rd, tasks
+        self.nodes: dict[int, str] = {}  #: every node pid seen -> its name
+        self.affinity: dict[int, tuple[int, ...]] = {}
+        self.unsignalled: dict[int, str] = {}  #: node pids that did not catch SIGUSR2 yet
+
+    def add(self, name: str, pid: int) -> None:
+        if pid in self.nodes:
+            return
+        self.nodes[pid] = name
+        try:
+            self.affinity[pid] = tuple(sorted(os.sched_getaffinity(pid)))
+        except OSError:
+            pass
+        self.unsignalled[pid] = name
+
+    def signal_new(self) -> None:
+        for pid in [p for p in self.unsignalled if not signal_nodes([p])]:
+            del self.unsignalled[pid]
+
+    def poll(self) -> None:
+        """Look for restarted nodes (cheap: the state file, and /proc for new processes only)."""
+        procs = self.rd.processes()
+        fresh = {n: p for n, p in procs.items() if isinstance(p.get("pid"), int) and p["pid"] not in self.nodes
+                 and p["pid"] not in self.tasks}
+        if fresh:
+            for t, task in rig_tasks(fresh, None).items():
+                self.tasks.setdefault(t, task)
+            for n, pid in node_pids(fresh).items():
+                self.add(n, pid)
+        self.signal_new()
+
+    def close(self) -> None:
+        """SIGUSR2 to every node seen that still runs (the tracing file is gone: they close the marker)."""
+        self.poll()
+        signal_nodes([p for p in self.nodes if p not in self.unsignalled and pid_alive(p)])
+
+
 def lost_counters(rd: RunDir, nodes: Iterable[str]) -> dict[str, int]:
     """Each node's ``lost_slots`` counter, as its metrics file says now (nodes without one left out)."""
     out = {}
@@ -168,8 +215,8 @@ def _check_free(rd: RunDir) -> None:
                          f"wait for it, or remove {rd.path / TRACE_FILE} if it died")
 
 
-def _wait(seconds: float, inst: Instance, tick: Tick | None) -> float:
-    """Wait ``seconds`` (Ctrl-C ends it early); the time waited."""
+def _wait(seconds: float, inst: Instance, watch: _Watch, tick: Tick | None) -> float:
+    """Wait ``seconds`` (Ctrl-C ends it early), watching the nodes; the time waited."""
     t0 = time.monotonic()
     try:
         while True:
@@ -179,6 +226,7 @@ def _wait(seconds: float, inst: Instance, tick: Tick | None) -> float:
             if tick is not None:
                 tick(el, seconds, lambda: sum(s.entries for s in inst.cpu_stats()))
             time.sleep(min(0.25, seconds - el))
+            watch.poll()
     except KeyboardInterrupt:
         pass
     return time.monotonic() - t0
@@ -195,50 +243,62 @@ class _Capture:
     text: str
     stats: list[CpuStats]
     waited: float
-    skipped: list[int]
+    watch: _Watch
     lost_before: dict[str, int]
     lost_after: dict[str, int]
 
 
-def _capture(rd: RunDir, root: Path, nodes: Mapping[str, int], cpus: tuple[int, ...], tasks: dict[int, Task],
-             seconds: float, probes: bool, probe_hz: float, tick: Tick | None,
-             say: Callable[[str], None] | None) -> _Capture:
-    """The recording itself (see the module docstring); the probes' tasks are added to ``tasks``."""
+def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], seconds: float, probes: bool,
+             probe_hz: float, tick: Tick | None, say: Callable[[str], None] | None) -> _Capture:
+    """The recording itself (see the module docstring); the probes' tasks are added to ``watch.tasks``."""
+    names = sorted(set(watch.nodes.values()))
     with Instance(root, f"rig-{rd.rig}-{os.getpid()}", buffer_kb(seconds)) as inst:
         # the probes first (a Python start on a loaded machine takes a while), then the trace
         with Probes(cpus, str(inst.marker_path), hz=probe_hz, max_s=seconds + 120) if probes \
                 else contextlib.nullcontext() as pr:
             for c, pid in (pr.pids.items() if pr is not None else ()):
-                tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
+                watch.tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
             inst.start()
             inst.write_mark("rig trace ev=start")
-            before = lost_counters(rd, nodes)
+            before = lost_counters(rd, names)
             try:
                 _write_trace_file(rd, inst.marker_path)
-                skipped = signal_nodes(nodes.values())
-                waited = _wait(seconds, inst, tick)
+                watch.signal_new()
+                waited = _wait(seconds, inst, watch, tick)
             finally:
                 with contextlib.suppress(FileNotFoundError):
                     (rd.path / TRACE_FILE).unlink()
-                later = node_pids(rd.processes())
-                signal_nodes(set(nodes.values()) | set(later.values()))
+                watch.close()
             inst.write_mark("rig trace ev=stop")
             inst.stop()
-            after = lost_counters(rd, nodes)
+            after = lost_counters(rd, names)
+        # from here on the work is ours alone: let the rig's own helpers (the nodes' metric
+        # writers, whose heartbeats the supervisor watches) go first
+        _lower_priority()
         if say is not None:
             say("rig trace: reading the buffers ...")
-        return _Capture(inst.read_text(), inst.cpu_stats(), waited, skipped, before, after)
+        return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after)
 
 
-def _notes(cap: _Capture, nodes: Mapping[str, int], parsed: Parsed, seconds: float) -> list[str]:
-    names = {pid: n for n, pid in nodes.items()}
-    notes = [f"{names[p]} (pid {p}) does not catch SIGUSR2 yet: it made no marks" for p in cap.skipped]
+def _lower_priority() -> None:
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, 19)
+
+
+def _notes(cap: _Capture, parsed: Parsed, seconds: float) -> list[str]:
+    notes = [f"{n} (pid {p}) did not catch SIGUSR2 while recording (starting?): it made no marks"
+             for p, n in cap.watch.unsignalled.items()]
+    pids: dict[str, list[int]] = {}
+    for p, n in cap.watch.nodes.items():
+        pids.setdefault(n, []).append(p)
+    notes += [f"{n}: restarted while recording (pids {', '.join(map(str, ps))})" for n, ps in pids.items() if len(ps) > 1]
     if cap.waited < seconds - 0.05:
         notes.append(f"interrupted: recorded {cap.waited:.1f} s of {seconds:g} s")
     notes += [f"cpu{s.cpu}: the buffer dropped {s.dropped + s.overrun} events (its record ends early); a longer "
               f"recording needs more memory per CPU" for s in cap.stats if s.dropped or s.overrun]
     marked = {m.node for m in parsed.marks}
-    notes += [f"{n}: no marks in the trace" for n, pid in nodes.items() if n not in marked and pid not in cap.skipped]
+    silent = {n for n in cap.watch.nodes.values() if n not in marked} - set(cap.watch.unsignalled.values())
+    notes += [f"{n}: no marks in the trace" for n in sorted(silent)]
     lost_marks: dict[str, int] = {}
     for m in parsed.marks:
         if m.ev == "lost":
@@ -269,18 +329,20 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     remove_stale(root)
     cpus = cpus_online()
     tasks = rig_tasks(procs, sup)
-    infos = {n: NodeInfo(n, pid, tuple(sorted(os.sched_getaffinity(pid)))) for n, pid in nodes.items()}
     for t in _tids(os.getpid()):
         tasks[t] = Task(TRACER, "tracer", TRACER)
-    cap = _capture(rd, root, nodes, cpus, tasks, seconds, probes, probe_hz, tick, say)
-    for t, task in rig_tasks(rd.processes(), sup).items():
-        tasks.setdefault(t, task)
+    watch = _Watch(rd, tasks)
+    for n, pid in nodes.items():
+        watch.add(n, pid)
+    infos = {n: NodeInfo(n, pid, watch.affinity.get(pid, ())) for n, pid in nodes.items()}
+    cap = _capture(rd, root, watch, cpus, seconds, probes, probe_hz, tick, say)
     if say is not None:
         say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
     parsed = parse_text(cap.text)
     dropped = {s.cpu: s.dropped + s.overrun for s in cap.stats if s.dropped or s.overrun}
     return Recording(rd.rig, round(cap.waited, 3), cpus, parsed, tasks, infos, dropped=dropped,
-                     notes=_notes(cap, nodes, parsed, seconds), processes=rig_processes(procs, sup))
+                     notes=_notes(cap, parsed, seconds), processes=rig_processes(procs, sup),
+                     affinity=dict(watch.affinity))
 
 
 __all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",

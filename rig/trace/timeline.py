@@ -51,7 +51,8 @@ class Task:
 @dataclass(frozen=True)
 class NodeInfo:
     """A node process: its pid (the main thread, the one that serves the slots) and the CPUs it
-    may run on (its affinity when the recording began)."""
+    may run on (its affinity when the recording began). A node restarted while recording has
+    another pid for its later marks: :attr:`Recording.affinity` holds that one's CPUs."""
 
     name: str
     pid: int
@@ -72,6 +73,17 @@ class Recording:
     dropped: Mapping[int, int] = field(default_factory=dict)
     #: the rig's processes (nodes, brokers, the supervisor): name -> pid
     processes: Mapping[str, int] = field(default_factory=dict)
+    #: pid -> the CPUs it may run on, for every node process seen while recording
+    affinity: Mapping[int, tuple[int, ...]] = field(default_factory=dict)
+
+    def node_cpus(self, node: str, pid: int | None) -> tuple[int, ...]:
+        """The CPUs node process ``pid`` may run on (all the recording's CPUs when unknown)."""
+        got = self.affinity.get(pid) if pid is not None else None
+        info = self.nodes.get(node)
+        if got is None and info is not None and info.pid == pid:
+            got = info.cpus
+        cpus = tuple(c for c in (got or ()) if c in self.cpus)
+        return cpus or tuple(self.cpus)
     #: what the user should know (a node that made no marks, dropped events, ...)
     notes: list[str] = field(default_factory=list)
 
@@ -110,6 +122,7 @@ class LateStep:
     start: float
     due: float
     late_us: int
+    pid: int = 0  #: the node thread that marked it
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +135,7 @@ class Slot:
     go: float | None
     enable_s: float
     late_us: int | None = None
+    pid: int = 0  #: the node thread that marked it (the one that serves the slots)
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,22 +246,22 @@ def node_tracks(marks: Iterable[Mark]) -> dict[str, NodeTrack]:
         off = statistics.median(m.ts - _f(m.fields, "now") for m in ms)
         tr = NodeTrack(node, off)
         for m in ms:
-            _add_mark(tr, m.ev, m.fields, off)
+            _add_mark(tr, m.ev, m.fields, off, m.pid)
         out[node] = tr
     return out
 
 
-def _add_mark(tr: NodeTrack, ev: str, f: Mapping, off: float) -> None:
+def _add_mark(tr: NodeTrack, ev: str, f: Mapping, off: float, pid: int) -> None:
     if ev == "step":
         tr.steps.append(Step(_f(f, "start") + off, _f(f, "end") + off, _f(f, "due") + off))
     elif ev == "late_step":
-        tr.late_steps.append(LateStep(_f(f, "start") + off, _f(f, "due") + off, int(_f(f, "late_us"))))
+        tr.late_steps.append(LateStep(_f(f, "start") + off, _f(f, "due") + off, int(_f(f, "late_us")), pid))
     elif ev == "slot":
         tr.slots.append(Slot(str(f.get("win")), int(_f(f, "cc")), _f(f, "planned") + off, _f(f, "go") + off,
-                             _f(f, "enable_us") / 1e6))
+                             _f(f, "enable_us") / 1e6, None, pid))
     elif ev == "lost":
         tr.lost.append(Slot(str(f.get("win")), int(_f(f, "cc")), _f(f, "planned") + off, None,
-                            _f(f, "enable_us") / 1e6, int(_f(f, "late_us"))))
+                            _f(f, "enable_us") / 1e6, int(_f(f, "late_us")), pid))
     elif ev == "ref":
         tr.refs.append(Ref(_f(f, "start") + off, int(_f(f, "cc")), int(_f(f, "master"))))
     elif ev == "wake":
@@ -270,7 +284,7 @@ class Timeline:
         p = rec.parsed
         self.slices = cpu_slices(p.switches, rec.cpus, self.t0, self.t1)
         self._starts = {c: [s.start for s in lst] for c, lst in self.slices.items()}
-        tids = [n.pid for n in rec.nodes.values()]
+        tids = {n.pid for n in rec.nodes.values()} | {m.pid for m in p.marks}
         self.states = task_states(p.switches, p.wakeups, tids, self.t0, self.t1)
         self._state_starts = {t: [s.start for s in lst] for t, lst in self.states.items()}
         self.nodes = node_tracks(p.marks)
