@@ -7,8 +7,9 @@ microsecond of the window is given to one reason, from the node's own state at t
 ``sched_wakeup``) and what its CPUs did (the CPUs it may run on, its affinity):
 
 - the node was **running** (its own work: a step, a spin, a send that overran) or **sleeping**
-  (it had not asked for a CPU: it slept past its trigger, was stopped, or blocked on its own
-  lock, e.g. the GIL held by another of its threads): ``self``; but ``host`` when a host probe on
+  (it had not asked for a CPU: it slept past its trigger, was stopped, blocked on its own lock,
+  e.g. the GIL held by another of its threads, or waited for a frame that had not come yet):
+  ``self``; but ``host`` when a host probe on
   the node's CPU was stalled at that moment (the guest's trace shows the node on the CPU, or
   its timer firing late, while the machine had taken the CPU away);
 - the node was **waiting** for a CPU (runnable, not running; also when the trace has no event

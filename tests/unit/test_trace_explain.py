@@ -80,8 +80,8 @@ PROBE_BEHIND_MIGRATION = """\
 """
 
 
-def timeline(text: str, cpus=(0, 1)) -> Timeline:
-    rec = Recording("t", 0.004, (0, 1), parse_text(text), TASKS, {"daq1": NodeInfo("daq1", 1001, tuple(cpus))})
+def timeline(text: str, cpus=(0, 1), pid: int = 1001) -> Timeline:
+    rec = Recording("t", 0.004, (0, 1), parse_text(text), TASKS, {"daq1": NodeInfo("daq1", pid, tuple(cpus))})
     return Timeline(rec)
 
 
@@ -147,6 +147,13 @@ def test_a_node_busy_on_its_cpu_is_self_even_with_another_rig_process_on_the_oth
     assert f.state_us == pytest.approx({"running": 520.0})
     assert f.in_step_us == pytest.approx(520.0) and f.before_us == {}
     assert "-> self: daq1 (running 520; in its step 520)" in render(explain(timeline(BUSY.format(probe=step))))
+
+
+def test_a_node_restarted_while_recording_is_followed_by_the_pid_that_marked_the_lost_slot():
+    # the recording began with daq1 at pid 4242; the process that lost the slot (and marked it) is 1001
+    f = one_lost(BUSY.format(probe=""), pid=4242)
+    assert (f.cause, f.culprit) == ("self", "daq1")
+    assert f.state_us == pytest.approx({"running": 520.0})
 
 
 def test_a_probe_that_woke_late_with_nothing_above_it_makes_the_host_the_cause():
