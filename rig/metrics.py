@@ -246,13 +246,13 @@ class WriterProcess:
     closes (the parent exited, even by SIGKILL).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, rt_priority: int = 0) -> None:
         import subprocess
 
         self.dropped = 0
         self.proc = subprocess.Popen([sys.executable, "-S", "-c", _WRITER], stdin=subprocess.PIPE,
                                      stdout=subprocess.DEVNULL, stderr=None, close_fds=True,
-                                     preexec_fn=_writer_setup)
+                                     preexec_fn=lambda: _writer_setup(rt_priority))
         self._fd = self.proc.stdin.fileno()
         os.set_blocking(self._fd, False)
         self._partial = b""
@@ -306,11 +306,22 @@ class WriterProcess:
             self.proc.wait(1.0)
 
 
-def _writer_setup() -> None:
-    """Normal scheduling for the writer (it may block on the disk), and death with its parent."""
+def _writer_setup(rt_priority: int = 0) -> None:
+    """The writer's scheduling, and death with its parent. ``rt_priority`` > 0 (the writer of a
+    real-time node): SCHED_FIFO at that priority, below all of the rig's real-time work but above
+    every normal process, so that a machine whose CPUs the real-time nodes fill does not starve
+    the metrics file, the node's heartbeat (the supervisor would restart the node); blocked on
+    the disk it costs no CPU. Else normal scheduling."""
     try:
         if hasattr(os, "sched_setscheduler"):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            if rt_priority > 0:
+                try:
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+                    rt_priority = -1
+                except OSError:
+                    pass
+            if rt_priority >= 0:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass
     try:

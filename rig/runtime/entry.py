@@ -85,6 +85,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
     args = _parse(argv)
+    # until the trace marks' handler is in place, a `rig trace` that signals this node early
+    # must not end it (SIGUSR2's default action)
+    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
                         format=LOG_FORMAT)
     writer: WriterProcess | None = None
@@ -112,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node = build_node(cfg, args.node)
         _renice(args.node, nc.nice)
         set_timer_slack(1)
-        writer = WriterProcess()
+        writer = WriterProcess(rt_priority=1 if rt_prio else 0)
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None
         shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,

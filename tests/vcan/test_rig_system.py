@@ -183,13 +183,23 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
         assert cmd.returncode == 0, f"rig cmd setpoint refused or failed: {cmd.stdout.strip()} {cmd.stderr.strip()}"
         target = base * (1 + STEP_FRACTION)
         reached = None
-        deadline = time.monotonic() + 90.0
+        last = None
+        # the rig's whole time base runs TIME_SCALE x slower: 240 s here are 12 s of the rig's
+        # time, several settling times of the pressure-ratio loop
+        deadline = time.monotonic() + 240.0
         while time.monotonic() < deadline:
             window = pi_t_samples(dcs, gaspath, 3.0)
-            if window and statistics.mean(window) >= base + 0.5 * (target - base):
-                reached = statistics.mean(window)
+            if window:
+                last = statistics.mean(window)
+            if window and last >= base + 0.5 * (target - base):
+                reached = last
                 break
-        assert reached is not None, f"PI_T did not rise towards {target:.4f} from {base:.4f} within 90 s"
+        if reached is None:
+            st = run(rig_cmd("status", "--json"), timeout_s=120.0)
+            info = json.loads(st.stdout) if st.returncode == 0 else {}
+            mem, lost = info.get("membership"), {n: v.get("lost_slots") for n, v in (info.get("nodes") or {}).items()}
+        assert reached is not None, (f"PI_T did not rise towards {target:.4f} from {base:.4f} within 240 s "
+                                     f"(last 3 s mean {last}; membership {mem}; lost slots {lost})")
         assert reached <= base + 2.0 * (target - base), f"PI_T overshot: {reached:.4f} for a step from {base:.4f} to {target:.4f}"
         print(f"whole rig on vcan0/vcan1: PI_T {base:.4f} -> {reached:.4f} (target {target:.4f})")
     finally:
