@@ -3,9 +3,7 @@
 It sleeps on absolute deadlines (``time.time()``, the clock of the embedded bus's timestamps),
 wakes on REF, spins the last ``spin_us`` before a Tx trigger, sends, and writes the metrics
 file. What it does to keep a Python process on time (measured by :mod:`rig.schedule_bench`): a
-timer slack of 1 ns; the frames of a trigger encoded before the final spin; a wake-up early by
-the time it has been taking from waking to its final spin (learned: the OS's latency and the
-node's own work then); under SCHED_FIFO (the supervisor's ``[nodes.*].rt_priority``), the
+timer slack of 1 ns; the frames of a trigger encoded before the final spin; under SCHED_FIFO (the supervisor's ``[nodes.*].rt_priority``), the
 slot priority (``[supervisor].slot_rt_priority``, see :mod:`rig.cpuplan`) for a sleep that
 ends within 1.5 ms of a Tx trigger and until it is served, so that the node does not queue
 behind the other nodes' steps and the harness; under SCHED_FIFO, a CPU idle-latency request (``[supervisor].cpu_latency_us``, Linux
@@ -46,8 +44,6 @@ _INF = math.inf
 REF_READ_AHEAD_S = 300e-6
 #: before a Tx trigger, a sleep shorter than this is spun through
 MIN_SLEEP_S = 300e-6
-#: the longest extra lead the runner learns for the work between a wake-up and its final spin
-MAX_LEAD_S = 1e-3
 #: How long a send may wait while the bus holds senders back, by kind of frame.
 _SEND_TIMEOUT_S = {"babble": 0.0, "slot": 0.002, "ref": 0.002}
 
@@ -140,11 +136,6 @@ class RealTimeRunner:
         self._gc_full = self._gc_mid = clock()
         self._boosted = False
         self._slot_priority = slot_priority
-        #: extra lead of a wake-up for a Tx trigger, learned (:meth:`_learn_lead`)
-        self._lead_s = 0.0
-        self._pre: deque[float] = deque(maxlen=64)
-        self._pre_n = 0
-        self._planned_wake: float | None = None
         self.read_priority()
         for b in self.buses:
             self._attach(b)
@@ -408,9 +399,7 @@ class RealTimeRunner:
         t_next, precise = shell.next_event(now)
         if now - self._last_metrics >= self.metrics_period and self._metrics_in_gap(now):
             return True
-        # (before a Tx trigger, the wake-up also leaves room for what the node does between
-        # waking and its final spin: taking in REF and frames, the step due then, encoding)
-        wake = t_next - spin - self._lead_s if precise else t_next
+        wake = t_next - spin if precise else t_next
         t_metrics = self._last_metrics + self.metrics_period
         if t_metrics > now:  # (when already due, it waits for a gap after the coming trigger)
             wake = min(wake, t_metrics)
@@ -424,33 +413,15 @@ class RealTimeRunner:
             # sleep boosted when the wake-up is for a Tx trigger: it must not queue behind the
             # other nodes' steps and the brokers (asleep, the raised priority costs nothing)
             self._boost(True)
-        if precise and 0 < timeout < MIN_SLEEP_S and wake == t_next - spin - self._lead_s:
+        if precise and 0 < timeout < MIN_SLEEP_S and wake == t_next - spin:
             # a sleep this short before a Tx trigger or REF costs a wake-up whose lateness
             # (50-200 us here, sometimes more) is most of it: spin through instead
             timeout = 0.0
         if timeout > 0:
-            if precise and wake == t_next - spin - self._lead_s:
-                self._planned_wake = wake
             self._wait(now, wake, timeout)
         elif precise:
             self._serve_precise(t_next)
         return True
-
-    def _learn_lead(self, t_spin: float) -> None:
-        """Learn how long the node takes from its wake-up for a Tx trigger to its final spin (the
-        OS's wake-up latency and the node's own work then): it wakes earlier by what of it the
-        final spin would not absorb (the 90th percentile of the last 64 less ``spin_s``, at
-        most :data:`MAX_LEAD_S`), so that nine in ten wake-ups reach the trigger in time."""
-        planned, self._planned_wake = self._planned_wake, None
-        if planned is None:
-            return
-        ring = self._pre
-        ring.append(max(0.0, t_spin - planned))
-        self._pre_n += 1
-        if len(ring) >= 16 and self._pre_n % 8 == 0:
-            srt = sorted(ring)
-            # the final spin already absorbs that much: wake early only by what it would not
-            self._lead_s = min(MAX_LEAD_S, max(0.0, srt[int(0.9 * (len(srt) - 1))] - self.spin_s))
 
     def _serve(self, now: float) -> None:
         """Read what is needed and run the shell for ``now``."""
@@ -488,7 +459,7 @@ class RealTimeRunner:
         watch = expect is None
         if not watch and not shell.is_master and tt is not None:
             if shell.my_windows:
-                t_ref = expect + self._first_trigger_s - self.spin_s - self._lead_s - REF_READ_AHEAD_S
+                t_ref = expect + self._first_trigger_s - self.spin_s - REF_READ_AHEAD_S
                 if now >= t_ref:
                     watch = True  # the REF is late for it: wake as soon as it comes
                 elif wake > t_ref:
@@ -533,7 +504,6 @@ class RealTimeRunner:
         shell.prepare(t_next)
         t_spin = clock()
         shell.metrics.wake_error.add(t_spin, t_spin - (t_next - self.spin_s))
-        self._learn_lead(t_spin)
         if shell.marks.on:
             shell.marks.mark("wake", planned=t_next - self.spin_s, trigger=t_next)
         if tt is not None and shell.awaiting_own_ref and tt in self.buses:

@@ -108,7 +108,11 @@ def up(toy_config):
 def test_up_status_logs_down(up, toy_config):
     name = os.environ["RIG_NAME"]
     assert f'rig "{name}" up in' in up.stdout and "membership 2/2" in up.stdout
-    st = wait_members(["core", "daq1"], 30, "core and daq1 in the membership")
+    wait_members(["core", "daq1"], 30, "core and daq1 in the membership")
+    # the broker publishes the load of the last second, once a second: its first figure may
+    # cover a second before the nodes were sending
+    st = wait_for(lambda s: isinstance(s["bus_load_pct"]["dcs"], float) and s["bus_load_pct"]["dcs"] > 0.0, 10,
+                  "a dcs bus load")
     assert set(st["membership"]) == {"core", "daq1"}
     assert st["rig"] == name and st["phase"] == "up"
     assert set(st["nodes"]) == {"core", "daq1", "quiet"}
