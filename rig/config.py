@@ -110,6 +110,7 @@ def num(default: Any = dataclasses.MISSING, *, check=None, expect: str | None = 
 POSITIVE = dict(check=positive, expect="a positive number")
 NON_NEGATIVE = dict(check=non_negative, expect="a number >= 0")
 UNIT = dict(check=unit_interval, expect="a number in [0, 1]")
+CPU_LIST = dict(check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v), expect="a list of CPU numbers 0..1023")
 
 
 # --------------------------------------------------------------------------- conversion
@@ -292,8 +293,7 @@ class BusConfig:
     #: and for the scheduled bus at least slot_rt_priority + 5: it carries the slots).
     broker_rt_priority: int = num(-1, check=lambda v: -1 <= v <= 99, expect="an integer -1..99")
     #: Embedded bus only: the CPUs its broker may run on (empty: any).
-    broker_cpus: list[int] = num([], check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v),
-                                 expect="a list of CPU numbers 0..1023")
+    broker_cpus: list[int] = num([], **CPU_LIST)
     name: str = field(default="", metadata={"derived": True})
     dbc_path: Path = field(default=Path(), metadata={"derived": True})
 
@@ -340,8 +340,7 @@ class NodeConfig:
     #: scheduling). Its Tx triggers run at [supervisor].slot_rt_priority.
     rt_priority: int = num(0, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
     #: CPUs the process may run on (empty: any); the CPU plan (``rig schedule check``) checks them.
-    cpus: list[int] = num([], check=lambda v: all(isinstance(c, int) and 0 <= c < 1024 for c in v),
-                          expect="a list of CPU numbers 0..1023")
+    cpus: list[int] = num([], **CPU_LIST)
     #: Planned execution time of one step in microseconds, for the CPU plan when no measured TETs
     #: are given (``rig schedule check --tet FILE``); 0: unknown.
     tet_budget_us: float = num(0.0, **NON_NEGATIVE)

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.errors import ConfigError
+from rig.schedule import folded_overlap
 
 #: A CPU planned beyond this utilisation (steps, spins and brokers) is refused: what is left is
 #: the margin for the kernel, the supervisor, the operator's tools and the wake-up errors.
@@ -151,13 +152,12 @@ def works(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
           cpus: tuple[int, ...] | None = None) -> tuple[list[Work], list[str]]:
     """The rig's CPU work from the configuration ``cfg`` and its schedule ``sched``; the second
     item: processes whose step time is unknown."""
-    from rig.processes import broker_priority
-    from rig.processes import bus_backend
+    from rig.processes import broker_priority, bus_backend
 
     allc = frozenset(cpus if cpus is not None else machine_cpus())
     realtime = bool(cfg.supervisor.realtime)
-    measured = (tets or {}).get("nodes", {}) if tets else {}
-    brokers_measured = (tets or {}).get("brokers", {}) if tets else {}
+    measured = (tets or {}).get("nodes", {})
+    brokers_measured = (tets or {}).get("brokers", {})
     out: list[Work] = []
     unknown: list[str] = []
 
@@ -186,11 +186,11 @@ def works(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
                 if (w.kind == "exclusive" and w.owner == name) or (w.kind == "reference" and name in sched.masters)]
         if not mine:
             continue
-        slot_prio = slot_priority(cfg, nc.rt_priority) if realtime else 0
+        slot_prio = slot_priority(cfg.supervisor.slot_rt_priority, nc.rt_priority) if realtime else 0
         lead = max(sched.spin_s, min(BOOST_AHEAD_S, sched.step_lead_s))
         stretches = tuple((w.name, w.offset_s - lead, w.offset_s + w.tx_enable_s) for w in mine)
-        per_cycle = sum(sched.spin_s + TRIGGER_WORK_S for _ in mine)
-        out.append(Work(name, "trigger", slot_prio, cs, per_cycle / sched.cycle_s, stretches))
+        out.append(Work(name, "trigger", slot_prio, cs, len(mine) * (sched.spin_s + TRIGGER_WORK_S) / sched.cycle_s,
+                        stretches))
     for b in used_buses:
         if bus_backend(cfg, b) != "rigbus":
             continue
@@ -203,18 +203,10 @@ def works(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
     return out, unknown
 
 
-def slot_priority(cfg: Any, node_priority: int) -> int:
-    """The SCHED_FIFO priority of a node's Tx triggers (as :mod:`rig.runtime.realtime` sets it)."""
-    own = int(cfg.supervisor.slot_rt_priority)
-    return own if own > 0 else min(98, max(int(node_priority) + 6, 26))
-
-
-def _overlap(a0: float, a1: float, b0: float, b1: float, period: float) -> bool:
-    """Whether [a0, a1) and [b0, b1) meet, folded onto one basic cycle."""
-    for shift in (-period, 0.0, period):
-        if min(a1, b1 + shift) - max(a0, b0 + shift) > 0:
-            return True
-    return False
+def slot_priority(configured: int, node_priority: int) -> int:
+    """The SCHED_FIFO priority of a node's Tx triggers: ``[supervisor].slot_rt_priority``
+    (``configured``), or for 0 the node's own priority + 6 (at least 26)."""
+    return int(configured) if configured > 0 else min(98, max(int(node_priority) + 6, 26))
 
 
 def check(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
@@ -270,7 +262,7 @@ def _crowded_stretches(triggers: list[Work], cycle: float, ref: str) -> list[str
     out: list[str] = []
     seen: set[tuple[str, ...]] = set()
     for s0, *_ in spans:
-        active = [x for x in spans if _overlap(s0, s0 + 1e-9, x[0], x[1], cycle)]
+        active = [x for x in spans if folded_overlap(s0, 1e-9, x[0], x[1] - x[0], cycle) > 0]
         masters_ref = [x for x in active if x[3] == ref]
         if len(masters_ref) > 1:  # one time master at a time sends REF: count one of them
             active = [x for x in active if x[3] != ref] + masters_ref[:1]

@@ -114,6 +114,13 @@ class ScheduleConfig:
 
 
 # --------------------------------------------------------------------------- the built matrix
+def folded_overlap(a0: float, alen: float, b0: float, blen: float, period: float) -> float:
+    """Seconds that [a0, a0 + alen) and [b0, b0 + blen) share, folded onto one ``period``."""
+    tot = 0.0
+    for shift in (-period, 0.0, period):
+        tot += max(0.0, min(a0 + alen, b0 + shift + blen) - max(a0, b0 + shift))
+    return tot
+
 
 
 @dataclass(frozen=True)
@@ -260,13 +267,7 @@ class Schedule:
         out: dict[str, float] = {}
         lo = min(400e-6, self.step_lead_s)
         n = int(round((self.step_lead_s - lo) / 50e-6))
-
-        def overlap(a0: float, alen: float, b0: float, blen: float, p: float) -> float:
-            tot = 0.0
-            for shift in (-p, 0.0, p):
-                tot += max(0.0, min(a0 + alen, b0 + shift + blen) - max(a0, b0 + shift))
-            return tot
-
+        overlap = folded_overlap
         for node in self.owners():
             p = self.step_periods.get(node)
             if not p:

@@ -84,10 +84,14 @@ class ShellMetrics:
     def count(self, key: str, n: int = 1) -> None:
         self.counts[key] += n
 
-    def lost(self, t: float, window: str, late_s: float | None) -> None:
-        """A slot was lost (its trigger at ``t``)."""
+    def lost(self, t: float, window: str, late_s: float, *, cc: int, enable_s: float, served: bool = True) -> None:
+        """A slot was lost: its trigger at ``t`` was served ``late_s`` late (``served`` False:
+        never served, the next cycle opened ``late_s`` after it), beyond its Tx enable."""
         self.counts["lost_slots"] += 1
-        self.lost_recent.append(LostSlot(t, window, late_s))
+        self.lost_recent.append(LostSlot(t, window, late_s if served else None))
+        if self.marks.on:
+            self.marks.mark("lost", win=window, cc=cc, planned=t, late_us=round(late_s * 1e6),
+                            enable_us=round(enable_s * 1e6))
 
     def sent(self, bus: str) -> None:
         self.counts["tx_frames"] += 1

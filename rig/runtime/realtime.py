@@ -30,7 +30,7 @@ from collections.abc import Callable
 
 import can
 
-from rig.cpuplan import BOOST_AHEAD_S
+from rig.cpuplan import BOOST_AHEAD_S, slot_priority
 from rig.errors import RigError
 from rig.metrics import WriterProcess, dumps, write_json_atomic, write_text_atomic
 from rig.runtime.frames import Out
@@ -150,7 +150,7 @@ class RealTimeRunner:
             pass
         #: priority for the stretch before a Tx trigger: above the steps of every node and the
         #: brokers that share its CPUs ([supervisor].slot_rt_priority; 0: own priority + 6)
-        self._rt_boost = self._slot_priority if self._slot_priority > 0 else min(98, max(self._rt_base + 6, 26))
+        self._rt_boost = slot_priority(self._slot_priority, self._rt_base)
 
     @property
     def rt_priority(self) -> int:

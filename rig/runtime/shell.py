@@ -448,6 +448,7 @@ class NodeShell:
                 log.error("%s: step raised:\n%s", self.name, traceback.format_exc())
             else:
                 self._limit("step_error", now, "%s: step raised %s: %s", self.name, type(exc).__name__, exc)
+        tet = 0.0
         if self.realtime:
             tet = time.perf_counter() - t0
             self.metrics.tet.add(now, tet)
@@ -456,8 +457,7 @@ class NodeShell:
                 self.metrics.count("overruns")
         self.metrics.count("steps")
         if self.marks.on:
-            self.marks.mark("step", start=now, end=now + (time.perf_counter() - t0 if self.realtime else 0.0),
-                            due=self.step_due)
+            self.marks.mark("step", start=now, end=now + tet, due=self.step_due)
         self.last_step_t = now
         self.step_due += p
         if result:

@@ -89,12 +89,9 @@ class TxPlan:
     def open_cycle(self, start: float, cc: int, arm: bool, slip_s: float) -> None:
         """A basic cycle (count ``cc``) began at ``start``: the triggers left of the old one are
         lost; arm this one's (``arm`` False: integration, follow only) and its arbitrating windows."""
-        marks = self.metrics.marks
-        for tr in self.triggers:
-            self.metrics.lost(tr.t, tr.window.name, None)
-            if marks.on:  # (never served: the next REF came first)
-                marks.mark("lost", win=tr.window.name, cc=(cc - 1) % max(1, self.sched.cycles), planned=tr.t,
-                           late_us=round((start - tr.t) * 1e6), enable_us=round(tr.window.tx_enable_s * 1e6))
+        for tr in self.triggers:  # (never served: the next REF came first)
+            self.metrics.lost(tr.t, tr.window.name, start - tr.t, cc=(cc - 1) % max(1, self.sched.cycles),
+                              enable_s=tr.window.tx_enable_s, served=False)
         if arm:
             self.triggers = sorted((TxTrigger(start + w.offset_s + slip_s, start + w.offset_s, w)
                                     for w in self.my_windows if w.slots_in(cc)), key=lambda x: x.t)
@@ -200,11 +197,7 @@ class TxPlan:
             self.metrics.count("silenced_slots")
             return False
         if now - tr.t > w.tx_enable_s + 1e-9:
-            self.metrics.lost(tr.t, w.name, now - tr.t)
-            marks = self.metrics.marks
-            if marks.on:
-                marks.mark("lost", win=w.name, cc=cc, planned=tr.t, late_us=round((now - tr.t) * 1e6),
-                           enable_us=round(w.tx_enable_s * 1e6))
+            self.metrics.lost(tr.t, w.name, now - tr.t, cc=cc, enable_s=w.tx_enable_s)
             self.limit("lost", now, "%s: slot %s lost (Tx trigger served %.0f us late, Tx enable %.0f us)",
                        self.name, w.name, (now - tr.t) * 1e6, w.tx_enable_s * 1e6)
             self._prepared = None
