@@ -42,12 +42,12 @@ def subcommand_modules() -> list[str]:
     return sorted(names)
 
 
-def subcommand_table() -> dict[str, str]:
-    """Subcommand name -> its module (the rig's own and the installed profiles'), none imported."""
-    table = {name: f"rig.cli.{name}" for name in subcommand_modules()}
-    for name, mod in profile.cli_module_names().items():
-        table.setdefault(name, mod)
-    return dict(sorted(table.items()))
+def subcommand_module(name: str) -> str | None:
+    """The module of subcommand ``name`` (the rig's own first; the installed profiles' entry
+    points are read only for a name the rig does not have), not imported; None: no such one."""
+    if name in subcommand_modules():
+        return f"rig.cli.{name}"
+    return profile.cli_module_names().get(name)
 
 
 def subcommands() -> list[ModuleType]:
@@ -58,8 +58,9 @@ def subcommands() -> list[ModuleType]:
 
 
 def build_parser(only: str | None = None) -> OneLineParser:
-    """The ``rig`` parser; ``only``: with that subcommand's parser alone (the others are not
-    imported, so that a short command such as ``rig status`` does not load the whole rig)."""
+    """The ``rig`` parser; ``only``: the module of one subcommand (:func:`subcommand_module`),
+    whose parser alone it gets (the others are not imported, so that a short command such as
+    ``rig status`` does not load the whole rig)."""
     parser = OneLineParser(
         prog="rig",
         description="vce-hil-rig: a software hardware-in-the-loop rig for distributed engine control over CAN.",
@@ -68,22 +69,20 @@ def build_parser(only: str | None = None) -> OneLineParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     if only is not None:
-        own = only in subcommand_modules()  # (the profiles' entry points are read only if needed)
-        importlib.import_module(f"rig.cli.{only}" if own else subcommand_table()[only]).add_subparser(sub)
+        importlib.import_module(only).add_subparser(sub)
         return parser
     for mod in subcommands():
         mod.add_subparser(sub)
     return parser
 
 
-def _command_of(argv: list[str]) -> str | None:
-    """The subcommand named in ``argv`` when it is a known one (options before it: only --debug)."""
+def _command_module(argv: list[str]) -> str | None:
+    """The module of the subcommand named in ``argv`` when it is a known one (options before it:
+    only --debug)."""
     for a in argv:
         if a == "--debug":
             continue
-        if a.startswith("-"):
-            return None
-        return a if a in subcommand_modules() or a in subcommand_table() else None
+        return None if a.startswith("-") else subcommand_module(a)
     return None
 
 
@@ -91,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        parser = build_parser(_command_of(argv))
+        parser = build_parser(_command_module(argv))
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
             parser.print_help(sys.stderr)

@@ -269,6 +269,23 @@ def _add_mark(tr: NodeTrack, ev: str, f: Mapping, off: float, pid: int) -> None:
 
 
 # --------------------------------------------------------------------------- the timeline
+def _spans_in(spans: list, starts: list[float], a: float, b: float) -> list:
+    """The spans (sorted by ``start``, whose starts are ``starts``) that overlap [a, b]."""
+    i = max(0, bisect.bisect_right(starts, a) - 1)
+    out = []
+    while i < len(spans) and spans[i].start < b:
+        if spans[i].end > a:
+            out.append(spans[i])
+        i += 1
+    return out
+
+
+def _span_at(spans: list, starts: list[float], t: float):
+    """The span (sorted by ``start``, whose starts are ``starts``) holding ``t``, or None."""
+    i = bisect.bisect_right(starts, t) - 1
+    return spans[i] if 0 <= i < len(spans) and spans[i].end >= t else None
+
+
 def overlap(a: float, b: float, c: float, d: float) -> float:
     """Length of [a, b] and [c, d] in common (0 when apart)."""
     return max(0.0, min(b, d) - max(a, c))
@@ -314,34 +331,16 @@ class Timeline:
     # ------------------------------------------------------------------ queries
     def slices_in(self, cpu: int, a: float, b: float) -> list[Slice]:
         """The slices of ``cpu`` that overlap [a, b]."""
-        lst = self.slices.get(cpu) or []
-        i = max(0, bisect.bisect_right(self._starts.get(cpu, []), a) - 1)
-        out = []
-        while i < len(lst) and lst[i].start < b:
-            if lst[i].end > a:
-                out.append(lst[i])
-            i += 1
-        return out
+        return _spans_in(self.slices.get(cpu) or [], self._starts.get(cpu, []), a, b)
 
     def occupant_at(self, cpu: int, t: float) -> Slice | None:
-        lst = self.slices.get(cpu) or []
-        i = bisect.bisect_right(self._starts.get(cpu, []), t) - 1
-        return lst[i] if 0 <= i < len(lst) and lst[i].end >= t else None
+        return _span_at(self.slices.get(cpu) or [], self._starts.get(cpu, []), t)
 
     def state_at(self, tid: int, t: float) -> StateSpan | None:
-        lst = self.states.get(tid) or []
-        i = bisect.bisect_right(self._state_starts.get(tid, []), t) - 1
-        return lst[i] if 0 <= i < len(lst) and lst[i].end >= t else None
+        return _span_at(self.states.get(tid) or [], self._state_starts.get(tid, []), t)
 
     def states_in(self, tid: int, a: float, b: float) -> list[StateSpan]:
-        lst = self.states.get(tid) or []
-        i = max(0, bisect.bisect_right(self._state_starts.get(tid, []), a) - 1)
-        out = []
-        while i < len(lst) and lst[i].start < b:
-            if lst[i].end > a:
-                out.append(lst[i])
-            i += 1
-        return out
+        return _spans_in(self.states.get(tid) or [], self._state_starts.get(tid, []), a, b)
 
     def stalls_in(self, cpu: int, a: float, b: float) -> list[Stall]:
         """The host stalls on ``cpu`` that overlap [a, b]."""
