@@ -447,6 +447,24 @@ class RigBus(can.BusABC):
                 return None, True
             self._connected.wait(0.5 if left is None else min(left, 0.5))
 
+    def recv_pending(self) -> list[Message]:
+        """Every frame the broker has sent so far, at once and without waiting: the batch form
+        of ``recv(0)`` (one read of the socket for all of them, not a ``select`` and a read per
+        frame). The broker has applied the acceptance filters already, as :meth:`recv` relies on."""
+        self._drain()
+        out: list[Message] = []
+        if not self._rx_lock.acquire(blocking=False):
+            return out
+        try:
+            nxt = self._next
+            while True:
+                msg = nxt()
+                if msg is None:
+                    return out
+                out.append(msg)
+        finally:
+            self._rx_lock.release()
+
     # ------------------------------------------------------------------ send
     def _drain(self) -> None:
         """Move whatever the broker has sent into the local queue (never blocks)."""

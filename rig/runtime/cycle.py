@@ -360,6 +360,9 @@ class CycleSync:
     def prepare(self, t: float) -> bool:
         """Encode the REF due at ``t`` ahead of time; False when no REF of ours is due then."""
         if self.ref_due is not None and self.ref_due == t and self.is_master:
+            prep = self._prepared_ref
+            if prep is not None and prep.t == t:
+                return True  # encoded already (before the sleep); its content is checked at the send
             built = self._ref_frame(t, False)
             self._prepared_ref = PreparedRef(t, built) if built is not None else None
             return True

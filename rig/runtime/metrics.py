@@ -97,11 +97,6 @@ class ShellMetrics:
         self.counts["tx_frames"] += 1
         self.tx_by_bus[bus] = self.tx_by_bus.get(bus, 0) + 1
 
-    @property
-    def tx_attempts(self) -> int:
-        """Frames sent or refused so far (a change tells the runner a send happened)."""
-        return self.counts["tx_frames"] + self.counts["tx_errors"]
-
     def rt_metrics(self) -> dict[str, float]:
         """The figures a node receives through its ``rt_metrics`` hook (see :class:`rig.node.Node`)."""
         return {"overruns": self.counts["overruns"], "tet_max_us": self.tet_block.value * 1e6}

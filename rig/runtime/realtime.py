@@ -135,6 +135,8 @@ class RealTimeRunner:
         self._gc_manual = False
         self._gc_full = self._gc_mid = clock()
         self._boosted = False
+        #: something was sent on the scheduled bus in this turn (its local queue may have grown)
+        self._sent_tt = False
         self._slot_priority = slot_priority
         self.read_priority()
         for b in self.buses:
@@ -242,6 +244,11 @@ class RealTimeRunner:
         if bus is None:
             return
         try:
+            pending = getattr(bus, "recv_pending", None)
+            if pending is not None:
+                for msg in pending():
+                    shell.on_frame(b, msg)
+                return
             for _ in range(10_000):
                 msg = bus.recv(0.0)
                 if msg is None:
@@ -291,6 +298,8 @@ class RealTimeRunner:
         shell = self.shell
         bus = self.buses.get(b)
         t = self.clock()
+        if b == shell.tt_bus:
+            self._sent_tt = True
         if bus is None:
             for out in outs:
                 shell.record_send(out, t, ok=False)
@@ -418,6 +427,10 @@ class RealTimeRunner:
             # (50-200 us here, sometimes more) is most of it: spin through instead
             timeout = 0.0
         if timeout > 0:
+            if precise and wake == t_next - spin:
+                # this sleep ends at the spin before a Tx trigger or REF: encode its frames now,
+                # so the wake-up goes straight to the spin and the send
+                shell.prepare(t_next)
             self._wait(now, wake, timeout)
         elif precise:
             self._serve_precise(t_next)
@@ -436,11 +449,11 @@ class RealTimeRunner:
             for b in list(self.buses):
                 if b != tt:
                     self._drain(b)
-        sent = shell.metrics.tx_attempts
+        self._sent_tt = False
         shell.run(now, emit=self._emit)
         self._flush()
-        if tt is not None and tt in self.buses and shell.metrics.tx_attempts != sent:
-            self._drain(tt)  # a send may have moved received frames into a local queue
+        if self._sent_tt and tt in self.buses:
+            self._drain(tt)  # a send on it may have moved received frames into its local queue
 
     def _wait(self, now: float, wake: float, timeout: float) -> None:
         """Sleep until ``wake`` (``timeout`` from ``now``), woken early by a stop request and,

@@ -187,6 +187,9 @@ class TxPlan:
         """Encode the frames of the Tx trigger at ``t`` ahead of time."""
         if not self.triggers or self.triggers[0].t != t:
             return
+        prep = self._prepared
+        if prep is not None and prep.t == t and prep.version == self._buf_version:
+            return  # encoded already (before the sleep) and nothing new since
         self._prepared = PreparedSlot(t, self._buf_version, self._slot_frames(self.triggers[0].window, cc, t))
 
     def fire(self, now: float, cc: int, silenced: bool, outs: list[Out]) -> bool:
