@@ -344,6 +344,9 @@ class NodeConfig:
     #: Planned execution time of one step in microseconds, for the CPU plan when no measured TETs
     #: are given (``rig schedule check --tet FILE``); 0: unknown.
     tet_budget_us: float = num(0.0, **NON_NEGATIVE)
+    #: Keep a warm standby process for this node: initialised and blocked (no CPU), it takes the
+    #: node's place in milliseconds when the node dies (see :mod:`rig.standby`).
+    standby: bool = False
     #: Keyword arguments for the node's ``from_config`` (the node class checks them).
     args: dict[str, Any] = num({})
     name: str = field(default="", metadata={"derived": True})

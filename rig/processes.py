@@ -113,6 +113,8 @@ class NodeProcess(ManagedProcess):
     module: str = "rig.runtime"
     heartbeat: bool = True
     node_id: int = 0
+    #: a warm standby process is kept for it ([nodes.NAME].standby, with restart on)
+    standby: bool = False
 
     @property
     def scheduled(self) -> bool:
@@ -124,6 +126,10 @@ class NodeProcess(ManagedProcess):
             sys.executable, "-m", self.module,
             "--config", str(ctx.config_path), "--name", ctx.rig, "--node", self.name,
         ]
+
+    def standby_argv(self, ctx: LaunchContext) -> list[str]:
+        """The command line of its warm standby (see :mod:`rig.standby`)."""
+        return [*self.argv(ctx), "--standby"]
 
 
 @dataclass(frozen=True)
@@ -201,6 +207,7 @@ def node_processes(cfg: RigConfig) -> list[NodeProcess]:
             rt_priority=nc.rt_priority if cfg.supervisor.realtime else 0,
             cpus=tuple(nc.cpus),
             node_id=nc.node_id,
+            standby=nc.standby and nc.restart,
         )
         for name, nc in cfg.nodes.items()
     ]

@@ -93,6 +93,28 @@ def child_setup(nice: int, parent: int, rt_priority: int = 0, cpus: Sequence[int
     return setup
 
 
+def popen_logged(p: Proc, argv: list[str], env: Mapping[str, str], cwd: Path, note: str,
+                 stdin: int = subprocess.DEVNULL) -> subprocess.Popen:
+    """Start ``argv`` for ``p`` (its CPU plan and priority applied, in a session of its own, dying
+    with the supervisor), its output appended to ``p``'s log after a start line with ``note``.
+    Raises OSError when it cannot start."""
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime())
+    with open(p.log_path, "ab") as logf:
+        logf.write(f"{LOG_MARK} start {p.name} {note} at {stamp}: {' '.join(argv)}\n".encode())
+        logf.flush()
+        return subprocess.Popen(
+            argv,
+            stdin=stdin,
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            env=dict(env),
+            cwd=str(cwd),
+            start_new_session=True,
+            preexec_fn=child_setup(p.spec.nice, os.getpid(), p.spec.rt_priority, p.spec.cpus),
+            close_fds=True,
+        )
+
+
 # --------------------------------------------------------------------------- one process
 @dataclass(frozen=True)
 class ExitEvent:
@@ -176,27 +198,20 @@ class Proc:
         """Start the process, its output appended to its log; None, or why it could not start
         (the process is then ``failed``)."""
         now = time.time()
-        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(now))
-        with open(self.log_path, "ab") as logf:
-            logf.write(f"{LOG_MARK} start {self.name} (restart {self.restarts}) at {stamp}: {' '.join(argv)}\n".encode())
-            logf.flush()
-            try:
-                self.popen = subprocess.Popen(
-                    argv,
-                    stdin=subprocess.DEVNULL,
-                    stdout=logf,
-                    stderr=subprocess.STDOUT,
-                    env=dict(env),
-                    cwd=str(cwd),
-                    start_new_session=True,
-                    preexec_fn=child_setup(self.spec.nice, os.getpid(), self.spec.rt_priority, self.spec.cpus),
-                    close_fds=True,
-                )
-            except OSError as exc:
-                self.popen = None
-                self.state = "failed"
-                self.reason = f"cannot start {argv[0]}: {exc}"
-                return self.reason
+        try:
+            popen = popen_logged(self, argv, env, cwd, f"(restart {self.restarts})")
+        except OSError as exc:
+            self.popen = None
+            self.state = "failed"
+            self.reason = f"cannot start {argv[0]}: {exc}"
+            return self.reason
+        self.took_over(popen, now)
+        return None
+
+    def took_over(self, popen: subprocess.Popen, now: float) -> None:
+        """``popen`` is now this process (just started, or a warm standby told to take over at
+        wall time ``now``): it starts afresh."""
+        self.popen = popen
         self.started_wall = now
         self.started_mono = time.monotonic()
         self.state = "starting" if self.spec.heartbeat or isinstance(self.spec, BrokerProcess) else "running"
@@ -206,7 +221,6 @@ class Proc:
         self.suspended = False
         self.resumed_wall = 0.0
         self.reason = ""
-        return None
 
     def record_exit(self, rc: int, how: str | None = None) -> ExitEvent:
         """Record the exit (``last_exit``) and clear what only a live process has."""

@@ -79,6 +79,7 @@ def node_row(snap: Snapshot, name: str, p: Mapping[str, Any]) -> dict[str, Any]:
         "tx_frames": num(tx.get("frames")) if tx is not None else None,
         "tx_errors": num(tx.get("errors")) if tx is not None else None,
         "bus_reconnects": num(m.get("bus_reconnects")),
+        "standby": p.get("standby"),
     }
 
 

@@ -71,6 +71,7 @@ from rig.processes import (
     rig_processes,
     write_effective_config,
 )
+from rig.standby import START_DELAY_S, Standby, StandbyPool, start_standby
 from rig.proctable import CONFIG_ERROR_EXIT, Proc, RestartPolicy, parse_signal, signal_name
 from rig.readiness import MEMBER_WINDOW_S, Readiness
 from rig.rundir import (
@@ -178,6 +179,7 @@ class Supervisor:
         self._old_handlers: dict[int, Any] = {}
         self._old_wakeup: int = -1
         self.ctx: LaunchContext | None = None
+        self.standbys = StandbyPool(self._start_standby)
 
     # ------------------------------------------------------------------ paths
     @property
@@ -255,10 +257,28 @@ class Supervisor:
             time.sleep(0.02)
 
     # ------------------------------------------------------------------ spawning
+    def _env(self) -> dict[str, str]:
+        return dict(self.env, RIG_NAME=self.rig, RIG_RUN_ROOT=str(self.run_dir.parent), PYTHONUNBUFFERED="1")
+
+    def _start_standby(self, p: Proc) -> Standby:
+        assert self.ctx is not None and isinstance(p.spec, NodeProcess)
+        sb = start_standby(p, p.spec.standby_argv(self.ctx), self._env(), self.run_dir)
+        log.info("%s: warm standby pid %d starting", p.name, sb.pid)
+        self._dirty = True
+        return sb
+
     def _spawn(self, p: Proc) -> None:
         assert self.ctx is not None
-        env = dict(self.env, RIG_NAME=self.rig, RIG_RUN_ROOT=str(self.run_dir.parent), PYTHONUNBUFFERED="1")
-        error = p.spawn(p.spec.argv(self.ctx), env, self.run_dir)
+        sb = self.standbys.take(p.name)
+        if sb is not None:
+            if sb.go():
+                p.took_over(sb.popen, time.time())
+                self._dirty = True
+                log.info("started %s pid %d: its warm standby took over", p.name, p.pid)
+                self.standbys.schedule(p.name, time.monotonic())
+                return
+            sb.stop()  # it died just now: start afresh
+        error = p.spawn(p.spec.argv(self.ctx), self._env(), self.run_dir)
         self._dirty = True
         if error is not None:
             log.error("%s: %s", p.name, error)
@@ -283,6 +303,8 @@ class Supervisor:
             self._watchdog(now)
             self._escalate(now)
             self._restart_due(now)
+            if self.standbys.tick(self.procs, now):
+                self._dirty = True
             if not ready_sent:
                 report = self.readiness.check(list(self.procs.values()), now)
                 if report is not None:
@@ -298,6 +320,11 @@ class Supervisor:
         self._ready_report = report
         self.phase = "up" if report["ok"] else "failed"
         self._dirty = True
+        if report["ok"]:  # the standbys start once the rig is up, one after another
+            now = time.monotonic()
+            wanted = [p for p in self.procs.values() if isinstance(p.spec, NodeProcess) and p.spec.standby]
+            for i, p in enumerate(wanted):
+                self.standbys.schedule(p.name, now, START_DELAY_S * (1 + i))
         self._write_state(force=True)
         if on_ready is not None:
             on_ready(report)
@@ -336,6 +363,9 @@ class Supervisor:
         if isinstance(p.spec, BrokerProcess) and self._adopt(p):
             return
         line = self.policy.after_crash(p, ev, now)
+        if p.state == "restarting" and p.name in self.standbys.by_node and self.standbys.by_node[p.name].poll_ready():
+            p.next_start = now  # a warm standby is waiting: no backoff (the crash is still counted)
+            line = f"{p.name} {p.reason}; its warm standby takes over now"
         if p.state == "failed":
             log.error("%s", line)
         else:
@@ -465,6 +495,7 @@ class Supervisor:
                 "metrics": str(p.metrics_path) if p.metrics_path else None,
             }
             if isinstance(p.spec, NodeProcess):
+                entry["standby"] = self.standbys.describe(name) if p.spec.standby else None
                 entry["node_id"] = p.spec.node_id
                 entry["scheduled"] = p.spec.scheduled
                 nc = self.cfg.nodes.get(name)
@@ -673,6 +704,7 @@ class Supervisor:
             pass
         nodes = [p for p in self.procs.values() if p.spec.kind != "broker"]
         brokers = [p for p in self.procs.values() if p.spec.kind == "broker"]
+        self.standbys.stop_all()
         self._stop_group(nodes)
         self._stop_group(brokers)
         for p in brokers:  # a broker killed by SIGKILL cannot remove its own socket and pid file

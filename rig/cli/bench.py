@@ -5,6 +5,7 @@
     rig bench [--quick] [--json FILE] [--soak SECONDS] [--config FILE] [--cycles MS,MS,...] [--markdown FILE]
     rig bench bus [--quick] [--json FILE]
     rig bench schedule [--quick] [--json FILE] [--config FILE]
+    rig bench restart [--kills N] [--json FILE] [--config FILE]
 
 The bare ``rig bench`` runs everything (:mod:`rig.bench`): the schedule check's bus-limited
 minimum basic cycle, the lockstep harness's speed, the broker's latency and throughput (the
@@ -24,6 +25,9 @@ process, which is the floor of any broker), with the ratios.
 
 ``schedule``: the runtime alone (:mod:`rig.bench.schedule`): the scheduled nodes as bench nodes
 that only fill their slots, slot offset error against a bare sleep loop over 60 s (10 s quick).
+
+``restart``: :mod:`rig.bench.restart`: SIGKILL to each node in turn, the time until its first
+frame in its slot again, with every node restarted cold and then taken over by its warm standby.
 
 Each sub-benchmark is one entry of :data:`BENCHMARKS` (``name -> (help, add_arguments, run)``),
 so more can be added beside them.
@@ -75,11 +79,30 @@ def _schedule_run(args) -> int:
     return 0
 
 
+def _restart_args(p) -> None:
+    p.add_argument("--kills", type=int, default=20, help="SIGKILLs per mode, to the nodes in turn (default 20)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
+    p.add_argument("--config", metavar="FILE", help="configuration of the rig (default: $RIG_CONFIG or config/rig.toml)")
+
+
+def _restart_run(args) -> int:
+    from rig.bench import restart
+
+    out = _json_path(args, "rig bench restart")
+    res = restart.run(args.kills, args.config)
+    print(restart.report(res))
+    if out is not None:
+        out.write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
 #: name -> (help, add_arguments(parser), run(args) -> int)
 BENCHMARKS = {
     "bus": ("the embedded CAN bus: ping-pong latency and lossless throughput to 3 receivers", _bus_args, _bus_run),
     "schedule": ("the runtime's slot timing with bench nodes, against a bare sleep loop", _schedule_args,
                  _schedule_run),
+    "restart": ("a node's time off the bus after SIGKILL: restarted cold and by its warm standby", _restart_args,
+                _restart_run),
 }
 
 

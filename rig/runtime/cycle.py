@@ -307,6 +307,12 @@ class CycleSync:
         self._send_ref(now, planned, gap=True, outs=outs)
         self.ref_due = planned + s.cycle_s
 
+    def begin(self, now: float) -> None:
+        """Listening starts at ``now``: a potential master waits its full takeover time from here."""
+        self.t0 = now
+        if self.potential_master and not self.is_master:
+            self.watch_due = now + self.sched.takeover_s(self.rank)
+
     def watch(self, now: float, outs: list[Out]) -> None:
         """The watch trigger: no REF came in time."""
         s = self.sched

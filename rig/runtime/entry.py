@@ -49,6 +49,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--node", required=True, help="node name ([nodes.NAME])")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--log-level", default=os.environ.get("RIG_LOG_LEVEL", "INFO"))
+    p.add_argument("--standby", action="store_true",
+                   help="a warm standby: initialise, then wait for the supervisor's word on standard input (rig.standby)")
     return p.parse_args(argv)
 
 
@@ -116,6 +118,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         _renice(args.node, nc.nice)
         set_timer_slack(1)
         writer = WriterProcess(rt_priority=1 if rt_prio else 0)
+        took_over = None
+        if args.standby:
+            from rig.standby import await_takeover
+
+            gc.collect()  # (the settling below then has only what the takeover builds to look at)
+            gc.freeze()
+            # (nothing is logged while it waits: the node's log is shared with the node it stands
+            # in for, whose last line must stay its own; the supervisor's log says it is ready)
+            if not await_takeover(args.node):
+                return 0
+            took_over = time.perf_counter()
+            log.info("%s: standby pid %d takes over", args.node, os.getpid())
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None
         shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
@@ -139,8 +153,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         shell.marks.run_dir = rd
         signal.signal(signal.SIGUSR2, shell.marks.refresh)
         shell.marks.refresh()
-        log.info("%s: running (node id %d, %g Hz, buses %s%s%s)", args.node, nc.node_id, nc.rate_hz,
-                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt)
+        since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else ""
+        log.info("%s: running (node id %d, %g Hz, buses %s%s%s%s)", args.node, nc.node_id, nc.rate_hz,
+                 ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt, since)
         runner.run(args.duration)
         dump = os.environ.get("RIG_RUNTIME_DUMP")
         if dump:

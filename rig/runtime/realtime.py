@@ -388,6 +388,7 @@ class RealTimeRunner:
         """Run until :meth:`request_stop` (or for ``duration_s`` seconds)."""
         clock = self.clock
         end = clock() + duration_s if duration_s is not None else _INF
+        self.shell.begin(clock())
         self.write_metrics(clock())
         self._running = True
         self._quiet = False

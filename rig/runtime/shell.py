@@ -154,6 +154,17 @@ class NodeShell:
         #: that caches :meth:`next_event` asks again. Cleared by the driver.
         self.timing_changed = False
 
+    def begin(self, now: float) -> None:
+        """The driver starts serving the shell at ``now`` (after its buses are open): what counts
+        from the start counts from here, so that a node that took long to get ready (a busy
+        machine, a warm standby's takeover) neither claims the time master role for a REF it
+        could not have heard nor starts with its steps overdue."""
+        if self.cycle is not None and not self.cycle.synced:
+            self.cycle.begin(now)
+        if self.last_step_t == -_INF:
+            self.t0 = now
+            self.step_due = now + self.period
+
     # =================================================================== views
     @property
     def my_slots(self) -> dict[str, Window]:

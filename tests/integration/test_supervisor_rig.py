@@ -177,6 +177,44 @@ def test_node_death_is_detected_and_restarted_with_backoff(up):
     assert st["nodes"]["core"]["last_exit"]["signal"] == "SIGKILL"
 
 
+def test_a_warm_standby_takes_a_dead_nodes_place_and_is_replaced(tmp_path):
+    cfg = write_toy_config(tmp_path / "toy.toml", backoff=(2.0,), standby=("core", "daq1"))
+    r = rig("up", "--config", str(cfg))
+    assert r.returncode == 0, f"rig up failed: {r.stdout}{r.stderr}"
+    try:
+        st = wait_for(lambda s: all(s["nodes"][n]["standby"]["ready"] for n in ("core", "daq1")), 60,
+                      "both standbys ready")
+        assert st["nodes"]["quiet"]["standby"] is None  # not configured
+        old, spare = st["nodes"]["daq1"]["pid"], st["nodes"]["daq1"]["standby"]["pid"]
+        assert isinstance(spare, int) and spare != old and pid_alive(spare)
+        t_kill = time.monotonic()
+        os.kill(old, signal.SIGKILL)
+        st = wait_for(lambda s: s["nodes"]["daq1"]["pid"] == spare and s["nodes"]["daq1"]["state"] == "running",
+                      30, "daq1's standby running in its place")
+        # no backoff (2 s configured) before the standby took over: it was told at once
+        assert time.monotonic() - t_kill < 2.0 + 3.0
+        row = st["nodes"]["daq1"]
+        assert row["restarts"] == 1 and row["last_exit"]["signal"] == "SIGKILL"
+        wait_members(["daq1"], 30, "daq1 back in the membership")
+        st = wait_for(lambda s: s["nodes"]["daq1"]["standby"]["ready"], 60, "a new standby for daq1")
+        assert st["nodes"]["daq1"]["standby"]["pid"] not in (old, spare)
+        logs = rig("logs", "daq1", "-n", "200").stdout
+        assert "a warm standby" in logs and "takes over" in logs and "ms after the takeover" in logs
+        spares = [st["nodes"][n]["standby"]["pid"] for n in ("core", "daq1")]
+    finally:
+        force_down()
+    for pid in spares:  # unused standbys go down with the rig
+        assert not pid_alive(pid)
+
+
+def test_a_standby_without_the_supervisor_socket_is_one_error_line(toy_config):
+    p = subprocess.run([sys.executable, "-m", "rig.runtime", "--config", str(toy_config), "--node", "daq1",
+                        "--standby"], capture_output=True, text=True, env=env(), timeout=60, stdin=subprocess.DEVNULL)
+    assert p.returncode == 2
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "--standby needs the supervisor's socket" in err[0], p.stderr
+
+
 def test_stop_continue_is_not_a_death_but_a_hang_is(up):
     r = rig("kill", "daq1", "-s", "STOP")
     assert r.returncode == 0, r.stderr

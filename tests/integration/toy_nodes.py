@@ -73,8 +73,10 @@ TOY_DBC = (Path(__file__).resolve().parents[1] / "fixtures" / "toy_supervised.db
 
 def write_toy_config(path: Path, *, grace_s: float = 1.0, backoff: Sequence[float] = (0.5, 1.0),
                      watchdog_s: float = 3.0, up_timeout_s: float = 60.0, max_restarts: int = 5,
-                     extra_nodes: str = "", daq1_messages: Sequence[str] = ("TOY_DAQ",)) -> Path:
-    """Write the toy rig's configuration (and its DBC, ``toy.dbc`` beside it) to ``path``."""
+                     extra_nodes: str = "", daq1_messages: Sequence[str] = ("TOY_DAQ",),
+                     standby: Sequence[str] = ()) -> Path:
+    """Write the toy rig's configuration (and its DBC, ``toy.dbc`` beside it) to ``path``;
+    the nodes named in ``standby`` keep a warm standby."""
     dbc = path.parent / "toy.dbc"
     dbc.write_text(TOY_DBC)
     dcs = dbc
@@ -96,6 +98,7 @@ buses = ["dcs"]
 rate_hz = 100.0
 node_id = 1
 args = {{ messages = ["TOY_CORE"], law = "toy-smc" }}
+standby = {"true" if "core" in standby else "false"}
 
 [nodes.daq1]
 impl = "toy_nodes:Talker"
@@ -103,6 +106,7 @@ buses = ["dcs"]
 rate_hz = 100.0
 node_id = 2
 args = {{ messages = [{", ".join(_q(m) for m in daq1_messages)}] }}
+standby = {"true" if "daq1" in standby else "false"}
 
 [nodes.quiet]
 impl = "toy_nodes:Quiet"

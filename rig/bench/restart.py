@@ -1,0 +1,238 @@
+"""``rig bench restart``: how long a node is off the bus after it dies, restarted cold and taken
+over by its warm standby (:mod:`rig.standby`), measured in the same run.
+
+The rig is brought up twice from the configuration: once with every restartable node's
+``standby`` off (each restart is a fresh process) and once with it on. In each, ``--kills``
+SIGKILLs go to the nodes in turn; each is timed from the kill to the node's first frame on the
+bus again: a scheduled node's first frame in its own window of the scheduled bus (its slot),
+any other node's first frame of a message the DBC files name it the sender of. The frames are
+read by a listener on every bus (bus timestamps, the clock the kill is stamped with). A kill of
+the time master also times the REF gap: the longest pause between two REFs on the bus around
+it, in basic cycles (the backup master's takeover).
+
+Before each kill the benchmark waits until the node sends again and, with standbys, until its
+standby is ready, so every kill finds the rig whole.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from collections.abc import Sequence
+
+from rig.bench.configs import bench_run_root, raw_with_paths, write_config
+from rig.bench.progress import Progress
+from rig.bench.session import RigSession
+from rig.errors import RigError, UsageError
+
+
+# --------------------------------------------------------------------------- what to listen for
+def node_frames(cfg: Any) -> dict[str, set[tuple[str, int]]]:
+    """node -> {(bus, frame id)} whose arrival says the node is back: a scheduled node's slot
+    messages on the scheduled bus, any other node's messages by the DBC's senders."""
+    from rig.dbc import load_dbc
+    from rig.schedule import build_schedule
+
+    sched = build_schedule(cfg)
+    out: dict[str, set[tuple[str, int]]] = {n: set() for n in cfg.nodes}
+    on_schedule = set()
+    if sched is not None:
+        for w in sched.windows:
+            if w.kind == "exclusive" and w.owner in out:
+                on_schedule.add(w.owner)
+                out[w.owner].update((sched.bus, sl.frame_id) for sl in w.slots)
+    for b, bc in cfg.bus.items():
+        for m in load_dbc(bc.dbc).messages:
+            for s in m.senders or ():
+                if s in out and s not in on_schedule:
+                    out[s].add((b, m.frame_id))
+    return {n: ids for n, ids in out.items() if ids}
+
+
+class Listener:
+    """The timestamps of every frame on every bus of a running rig, by ``(bus, frame id)`` (the
+    last 20,000 of each: 40 s of a 500 Hz message)."""
+
+    def __init__(self, cfg: Any, rig: str):
+        from rig.bus import open_bus
+
+        self.frames: dict[tuple[str, int], deque[float]] = {}
+        self._lock = threading.Lock()
+        self._stop = False
+        self._buses = {b: open_bus(b, cfg, rig=rig) for b in cfg.bus}
+        self._threads = [threading.Thread(target=self._read, args=(b, bus), daemon=True)
+                         for b, bus in self._buses.items()]
+        for t in self._threads:
+            t.start()
+
+    def _read(self, b: str, bus: Any) -> None:
+        while not self._stop:
+            try:
+                msg = bus.recv(0.1)
+            except Exception:  # noqa: BLE001 - a bus going down at the end ends its reader
+                return
+            if msg is not None and not msg.is_error_frame:
+                key = (b, msg.arbitration_id)
+                with self._lock:
+                    q = self.frames.get(key)
+                    if q is None:
+                        q = self.frames[key] = deque(maxlen=20_000)
+                    q.append(msg.timestamp)
+
+    def first_after(self, t: float, ids: set[tuple[str, int]]) -> float | None:
+        """The first frame of ``ids`` stamped after ``t`` (None: none yet)."""
+        with self._lock:
+            hits = [next((x for x in self.frames.get(k, ()) if x > t), None) for k in ids]
+        hits = [h for h in hits if h is not None]
+        return min(hits) if hits else None
+
+    def longest_gap(self, t0: float, t1: float, ident: tuple[str, int]) -> float:
+        """The longest pause between two frames ``ident`` in [t0, t1]."""
+        with self._lock:
+            ts = [t for t in self.frames.get(ident, ()) if t0 <= t <= t1]
+        return max((b - a for a, b in zip(ts, ts[1:])), default=0.0)
+
+    def close(self) -> None:
+        self._stop = True
+        for t in self._threads:
+            t.join(1.0)
+        for bus in self._buses.values():
+            bus.shutdown()
+
+
+# --------------------------------------------------------------------------- one mode
+@dataclass
+class Mode:
+    """The kills of one mode (``cold`` or ``standby``)."""
+
+    name: str
+    restart_ms: list[float] = field(default_factory=list)
+    by_node: dict[str, list[float]] = field(default_factory=dict)
+    ref_gap_cycles: list[float] = field(default_factory=list)
+    missed: list[str] = field(default_factory=list)
+
+
+def variant(cfg: Any, standby: bool, directory: Path) -> Path:
+    raw = raw_with_paths(cfg)
+    raw.setdefault("rig", {})["run_root"] = bench_run_root(cfg)
+    for name, nc in raw.get("nodes", {}).items():
+        nc["standby"] = bool(standby and cfg.nodes[name].restart)
+    return write_config(raw, directory / f"restart-{'standby' if standby else 'cold'}.toml",
+                        f"{Path(cfg.path).resolve()} with standby = {str(standby).lower()}")
+
+
+def _wait(pred, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > end:
+            raise RigError(f"rig bench restart: {what} not within {timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def _ready(sess: RigSession, node: str, standby: bool) -> bool:
+    row = sess.status()["nodes"][node]
+    if row.get("state") != "running" or not row.get("pid"):
+        return False
+    return not standby or bool((row.get("standby") or {}).get("ready"))
+
+
+def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[str], prog: Progress) -> Mode:
+    ids = node_frames(cfg)
+    from rig.schedule import build_schedule
+
+    sched = build_schedule(cfg)
+    ref_id = (sched.bus, sched.ref.frame_id) if sched is not None else None
+    mode = Mode("standby" if standby else "cold")
+    sess = RigSession(config, f"bench{os.getpid()}-{mode.name}")
+    prog.start(f"{mode.name}: rig up")
+    sess.up()
+    listener = None
+    try:
+        listener = Listener(sess.cfg, sess.rig)
+        for i in range(kills):
+            node = nodes[i % len(nodes)]
+            _wait(lambda n=node: _ready(sess, n, standby), 90, f"{node} running{' with a ready standby' if standby else ''}")
+            st = sess.status()
+            pid, master = st["nodes"][node]["pid"], st.get("time_master")
+            time.sleep(0.3)  # a few cycles of the whole rig before the kill
+            t_kill = time.time()
+            os.kill(pid, signal.SIGKILL)
+            end = time.monotonic() + 30.0
+            back = None
+            while back is None and time.monotonic() < end:
+                time.sleep(0.02)
+                back = listener.first_after(t_kill, ids[node])
+            if back is None:
+                mode.missed.append(node)
+            else:
+                ms = (back - t_kill) * 1e3
+                mode.restart_ms.append(ms)
+                mode.by_node.setdefault(node, []).append(ms)
+                if node == master and ref_id is not None:
+                    gap = listener.longest_gap(t_kill - 0.1, back + 0.2, ref_id)
+                    mode.ref_gap_cycles.append(gap / sched.cycle_s)
+            prog.update(f"[{i + 1}/{kills}] {node}: {'not back in 30 s' if back is None else f'{ms:.0f} ms'}", force=True)
+        prog.done(f"{len(mode.restart_ms)} of {kills} back")
+    finally:
+        if listener is not None:
+            listener.close()
+        sess.down()
+        sess.remove()
+    return mode
+
+
+# --------------------------------------------------------------------------- the benchmark
+def _stats(v: Sequence[float]) -> dict[str, Any]:
+    if not v:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    s = sorted(v)
+    return {"p50": round(s[(len(s) - 1) // 2], 1), "p99": round(s[min(len(s) - 1, round(0.99 * (len(s) - 1)))], 1),
+            "max": round(s[-1], 1), "n": len(s)}
+
+
+def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict[str, Any]:
+    from rig.config import load_config
+
+    if kills < 1:
+        raise UsageError(f"rig bench restart: --kills must be at least 1, got {kills}")
+    cfg = load_config(config)
+    nodes = [n for n, nc in cfg.nodes.items() if nc.restart and nc.autostart and n in node_frames(cfg)]
+    if not nodes:
+        raise UsageError(f"rig bench restart: {cfg.path}: no restartable node that sends anything")
+    prog = Progress(quiet=quiet, prefix="restart ")
+    res: dict[str, Any] = {"config": str(Path(cfg.path).resolve()), "kills": kills, "nodes": nodes}
+    with tempfile.TemporaryDirectory(prefix="rigbench-restart-") as d:
+        for standby in (False, True):
+            m = run_mode(cfg, variant(cfg, standby, Path(d)), standby, kills, nodes, prog)
+            res[m.name] = {"restart_ms": _stats(m.restart_ms), "ref_gap_cycles": _stats(m.ref_gap_cycles),
+                           "by_node": {n: _stats(v) for n, v in m.by_node.items()}, "missed": m.missed,
+                           "samples_ms": [round(x, 1) for x in m.restart_ms]}
+    c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
+    res["ratio_p50_cold_to_standby"] = round(c / s, 1) if c and s else None
+    return res
+
+
+def report(res: dict[str, Any]) -> str:
+    lines = [f"rig bench restart: {res['kills']} SIGKILLs per mode over {', '.join(res['nodes'])} "
+             f"({res['config']}); kill to the node's first frame in its slot (or on its bus)", "",
+             f"{'mode':10s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'n':>4s}  {'REF gap (cycles) max':>20s}  missed"]
+    for mode, goal in (("cold", 3000.0), ("standby", 50.0)):
+        r = res[mode]["restart_ms"]
+        g = res[mode]["ref_gap_cycles"]
+        lines.append(f"{mode:10s} {r['p50'] or 0:8.1f} {r['p99'] or 0:8.1f} {r['max'] or 0:8.1f} {r['n']:4d}  "
+                     f"{(g['max'] if g['n'] else float('nan')):20.2f}  {len(res[mode]['missed'])}"
+                     f"   goal max <= {goal:g} ms: {'met' if r['max'] is not None and r['max'] <= goal and not res[mode]['missed'] else 'NOT met'}")
+    lines.append(f"ratio p50 cold / standby: {res['ratio_p50_cold_to_standby']}")
+    lines.append("")
+    lines.append(f"{'node':10s} {'cold p50':>9s} {'cold max':>9s} {'standby p50':>12s} {'standby max':>12s}")
+    for n in res["nodes"]:
+        a, b = res["cold"]["by_node"].get(n) or {}, res["standby"]["by_node"].get(n) or {}
+        lines.append(f"{n:10s} {a.get('p50') or 0:9.1f} {a.get('max') or 0:9.1f} {b.get('p50') or 0:12.1f} {b.get('max') or 0:12.1f}")
+    return "\n".join(lines)

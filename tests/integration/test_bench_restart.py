@@ -1,0 +1,44 @@
+"""``rig bench restart`` on the toy rig: each mode kills the nodes in turn and times their return."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from toy_nodes import write_toy_config
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+
+HERE = Path(__file__).resolve().parent
+
+
+def test_restart_bench_times_cold_and_standby_restarts(tmp_path):
+    cfg = write_toy_config(tmp_path / "toy.toml", backoff=(0.5,))
+    out = tmp_path / "restart.json"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-m", "rig.cli.main", "bench", "restart", "--kills", "2", "--config", str(cfg),
+                        "--json", str(out)], capture_output=True, text=True, env=env, timeout=280)
+    assert p.returncode == 0, p.stdout + p.stderr
+    res = json.loads(out.read_text())
+    assert res["nodes"] == ["core", "daq1"]  # quiet sends nothing: nothing to time it by
+    for mode in ("cold", "standby"):
+        r = res[mode]
+        assert r["missed"] == [], (mode, r)
+        assert r["restart_ms"]["n"] == 2 and set(r["by_node"]) == {"core", "daq1"}
+        assert all(0.0 < x < 30_000.0 for x in r["samples_ms"])
+        assert r["ref_gap_cycles"]["n"] >= 1  # core, the time master, was killed (daq1 may have been since)
+        assert 0.0 < r["ref_gap_cycles"]["max"] < 50.0
+    # a cold start includes the configured 0.5 s backoff; a standby is told at once
+    assert min(res["cold"]["samples_ms"]) >= 500.0
+    assert "ratio p50 cold / standby" in p.stdout and "standby" in p.stdout
+
+
+def test_restart_bench_refuses_no_kills():
+    p = subprocess.run([sys.executable, "-m", "rig.cli.main", "bench", "restart", "--kills", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--kills must be at least 1" in p.stderr
