@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from rig.bench.configs import bench_run_root, raw_with_paths, write_config
 from rig.bench.progress import Progress
 from rig.bench.session import RigSession
-from rig.errors import RigError, UsageError
+from rig.errors import UsageError
 
 
 # --------------------------------------------------------------------------- what to listen for
@@ -49,7 +49,7 @@ def node_frames(cfg: Any) -> dict[str, set[tuple[str, int]]]:
                 on_schedule.add(w.owner)
                 out[w.owner].update((sched.bus, sl.frame_id) for sl in w.slots)
     for b, bc in cfg.bus.items():
-        for m in load_dbc(bc.dbc).messages:
+        for m in load_dbc(bc.dbc_path).messages:
             for s in m.senders or ():
                 if s in out and s not in on_schedule:
                     out[s].add((b, m.frame_id))
@@ -117,6 +117,8 @@ class Mode:
     by_node: dict[str, list[float]] = field(default_factory=dict)
     ref_gap_cycles: list[float] = field(default_factory=list)
     missed: list[str] = field(default_factory=list)
+    #: the run directory, kept when a kill went wrong (its logs say why)
+    run_dir: str | None = None
 
 
 def variant(cfg: Any, standby: bool, directory: Path) -> Path:
@@ -128,12 +130,13 @@ def variant(cfg: Any, standby: bool, directory: Path) -> Path:
                         f"{Path(cfg.path).resolve()} with standby = {str(standby).lower()}")
 
 
-def _wait(pred, timeout_s: float, what: str) -> None:
+def _wait(pred, timeout_s: float) -> bool:
     end = time.monotonic() + timeout_s
     while not pred():
         if time.monotonic() > end:
-            raise RigError(f"rig bench restart: {what} not within {timeout_s:g} s")
+            return False
         time.sleep(0.05)
+    return True
 
 
 def _ready(sess: RigSession, node: str, standby: bool) -> bool:
@@ -156,9 +159,14 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
     listener = None
     try:
         listener = Listener(sess.cfg, sess.rig)
+        prog.done(f"up in {sess.up_s} s")
+        prog.start(f"{mode.name}: SIGKILL each node in turn")
         for i in range(kills):
             node = nodes[i % len(nodes)]
-            _wait(lambda n=node: _ready(sess, n, standby), 90, f"{node} running{' with a ready standby' if standby else ''}")
+            if not _wait(lambda n=node: _ready(sess, n, standby), 90):
+                mode.missed.append(f"{node}: not running{' with a ready standby' if standby else ''} within 90 s")
+                prog.update(f"[{i + 1}/{kills}] {node}: {mode.missed[-1]}", force=True)
+                continue
             st = sess.status()
             pid, master = st["nodes"][node]["pid"], st.get("time_master")
             time.sleep(0.3)  # a few cycles of the whole rig before the kill
@@ -170,7 +178,7 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
                 time.sleep(0.02)
                 back = listener.first_after(t_kill, ids[node])
             if back is None:
-                mode.missed.append(node)
+                mode.missed.append(f"{node}: no frame in its slot within 30 s of the kill")
             else:
                 ms = (back - t_kill) * 1e3
                 mode.restart_ms.append(ms)
@@ -184,6 +192,9 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
         if listener is not None:
             listener.close()
         sess.down()
+    if mode.missed:  # the logs say why
+        mode.run_dir = str(sess.run_dir)
+    else:
         sess.remove()
     return mode
 
@@ -213,6 +224,7 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict
             m = run_mode(cfg, variant(cfg, standby, Path(d)), standby, kills, nodes, prog)
             res[m.name] = {"restart_ms": _stats(m.restart_ms), "ref_gap_cycles": _stats(m.ref_gap_cycles),
                            "by_node": {n: _stats(v) for n, v in m.by_node.items()}, "missed": m.missed,
+                           "run_dir_kept": m.run_dir,
                            "samples_ms": [round(x, 1) for x in m.restart_ms]}
     c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
     res["ratio_p50_cold_to_standby"] = round(c / s, 1) if c and s else None
@@ -230,6 +242,11 @@ def report(res: dict[str, Any]) -> str:
                      f"{(g['max'] if g['n'] else float('nan')):20.2f}  {len(res[mode]['missed'])}"
                      f"   goal max <= {goal:g} ms: {'met' if r['max'] is not None and r['max'] <= goal and not res[mode]['missed'] else 'NOT met'}")
     lines.append(f"ratio p50 cold / standby: {res['ratio_p50_cold_to_standby']}")
+    for mode in ("cold", "standby"):
+        for m in res[mode]["missed"]:
+            lines.append(f"{mode}: {m}")
+        if res[mode]["run_dir_kept"]:
+            lines.append(f"{mode}: run directory kept for its logs: {res[mode]['run_dir_kept']}")
     lines.append("")
     lines.append(f"{'node':10s} {'cold p50':>9s} {'cold max':>9s} {'standby p50':>12s} {'standby max':>12s}")
     for n in res["nodes"]:

@@ -16,7 +16,7 @@ import can
 
 from rig.errors import RigError, UsageError
 from rig.metrics import WriterProcess
-from rig.runtime.osrt import drop_realtime, request_cpu_latency, set_realtime, set_timer_slack
+from rig.runtime.osrt import background, drop_realtime, request_cpu_latency, set_realtime, set_timer_slack
 from rig.runtime.realtime import RealTimeRunner
 from rig.runtime.shell import NodeShell
 from rig.schedule import build_schedule
@@ -104,6 +104,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # imports, the DBC and the node's set-up take most of a second of CPU, which at a real-time
     # priority would hold up the running nodes on that CPU), then take the priority back to run
     rt_prio = drop_realtime()
+    if args.standby:
+        background(True)  # its start-up takes only the CPU nobody else wants
     try:
         cfg = load_config(args.config)
         rig = rig_name(args.name or os.environ.get("RIG_NAME") or cfg.rig.name)
@@ -129,6 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not await_takeover(args.node):
                 return 0
             took_over = time.perf_counter()
+            background(False)
             log.info("%s: standby pid %d takes over", args.node, os.getpid())
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None

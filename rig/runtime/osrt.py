@@ -44,6 +44,21 @@ def drop_realtime() -> int:
         return 0
 
 
+def background(on: bool) -> bool:
+    """``on``: run this process under SCHED_IDLE (only when no other process wants the CPU: a warm
+    standby's start-up must not slow the tools beside a running rig); off: normal scheduling
+    again. False when the change is refused."""
+    policy = getattr(os, "SCHED_IDLE" if on else "SCHED_OTHER", None)
+    if policy is None:
+        return False
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+        return True
+    except (OSError, ValueError) as exc:
+        log.info("scheduling policy %s refused (%s)", "SCHED_IDLE" if on else "SCHED_OTHER", exc)
+        return False
+
+
 #: Linux's PM QoS device: while a process holds it open with a value written, no CPU enters an
 #: idle state whose exit latency is above that many microseconds.
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"

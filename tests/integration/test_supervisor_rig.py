@@ -182,7 +182,7 @@ def test_a_warm_standby_takes_a_dead_nodes_place_and_is_replaced(tmp_path):
     r = rig("up", "--config", str(cfg))
     assert r.returncode == 0, f"rig up failed: {r.stdout}{r.stderr}"
     try:
-        st = wait_for(lambda s: all(s["nodes"][n]["standby"]["ready"] for n in ("core", "daq1")), 60,
+        st = wait_for(lambda s: all(s["nodes"][n]["standby"]["ready"] for n in ("core", "daq1")), 180,
                       "both standbys ready")
         assert st["nodes"]["quiet"]["standby"] is None  # not configured
         old, spare = st["nodes"]["daq1"]["pid"], st["nodes"]["daq1"]["standby"]["pid"]
@@ -196,7 +196,7 @@ def test_a_warm_standby_takes_a_dead_nodes_place_and_is_replaced(tmp_path):
         row = st["nodes"]["daq1"]
         assert row["restarts"] == 1 and row["last_exit"]["signal"] == "SIGKILL"
         wait_members(["daq1"], 30, "daq1 back in the membership")
-        st = wait_for(lambda s: s["nodes"]["daq1"]["standby"]["ready"], 60, "a new standby for daq1")
+        st = wait_for(lambda s: s["nodes"]["daq1"]["standby"]["ready"], 180, "a new standby for daq1")
         assert st["nodes"]["daq1"]["standby"]["pid"] not in (old, spare)
         logs = rig("logs", "daq1", "-n", "200").stdout
         assert "a warm standby" in logs and "takes over" in logs and "ms after the takeover" in logs

@@ -66,26 +66,34 @@ def wait_for(pred, timeout_s: float, what: str) -> dict:
     return st
 
 
-def shipped_config(tmp_path: Path, **supervisor) -> Path:
-    """The shipped configuration with [supervisor] keys replaced (file names made absolute)."""
+def shipped_config(tmp_path: Path, standby: bool = False, **supervisor) -> Path:
+    """The shipped configuration with [supervisor] keys replaced (file names made absolute) and
+    every node's ``standby`` set as given."""
     data = absolutise_paths(tomllib.loads(CONFIG.read_text()), CONFIG.parent)
     data["supervisor"].update(supervisor)
+    for nc in data["nodes"].values():
+        nc["standby"] = standby
     p = tmp_path / "rig.toml"
     p.write_text(dump_toml(data))
     return p
 
 
-def test_killing_any_node_is_detected_and_restarted(tmp_path):
+@pytest.mark.parametrize("standby", [False, True], ids=["cold", "warm-standby"])
+def test_killing_any_node_is_detected_and_restarted(tmp_path, standby):
     # seven Python node processes on a machine shared with other work: allow them time to come up
-    cfg = shipped_config(tmp_path, up_timeout_s=120.0)
+    cfg = shipped_config(tmp_path, standby, up_timeout_s=120.0)
     r = rig("up", "--config", str(cfg), "--bus", "rigbus")
     assert r.returncode == 0, r.stdout + r.stderr
+    spares: list[int] = []
     try:
         st = status()
         nodes = list(st["nodes"])
         assert set(nodes) >= {"core", "daq1", "daq2", "act_wf", "act_a8", "act_a125", "plant"}
         scheduled = [n for n in nodes if st["nodes"][n]["scheduled"]]
         for name in nodes:
+            if standby:  # each node's standby is up and waiting before its node dies
+                wait_for(lambda s, name=name: (s["nodes"][name]["standby"] or {}).get("ready"), 120,
+                         f"{name}'s warm standby ready")
             before = status()["nodes"][name]
             assert before["state"] == "running", (name, before)
             os.kill(before["pid"], signal.SIGKILL)
@@ -94,14 +102,26 @@ def test_killing_any_node_is_detected_and_restarted(tmp_path):
             row = st["nodes"][name]
             assert row["pid"] != before["pid"]
             assert row["last_exit"]["signal"] == "SIGKILL", row
+            if standby:  # the standby took its place, and its own last line is not the dead node's
+                assert row["pid"] == before["standby"]["pid"], (name, before["standby"], row)
+                spares.append(row["pid"])
+            else:
+                assert before["standby"] is None
             if name in scheduled:
                 # back on the bus: the time master hears it in its slot again
                 wait_for(lambda s, name=name: s["membership"].get(name) is True, 120, f"{name} back in the membership")
         st = status()
         assert all(st["nodes"][n]["restarts"] == 1 for n in nodes), {n: st["nodes"][n]["restarts"] for n in nodes}
+        if standby:  # and each has a new one again
+            st = wait_for(lambda s: all((s["nodes"][n]["standby"] or {}).get("ready") for n in nodes), 120,
+                          "a new standby for every node")
+            spares += [st["nodes"][n]["standby"]["pid"] for n in nodes]
         assert st["phase"] == "up" and st["time_master"] in scheduled
         run_dir = Path(st["run_dir"])
     finally:
         down = force_down()
     assert down.returncode == 0, down.stderr
     assert sorted(p.name for pat in ("*.sock", "*.pid", "supervisor.json") for p in run_dir.glob(pat)) == []
+    from rig.supervisor import pid_alive
+
+    assert [p for p in spares if pid_alive(p)] == []
