@@ -12,7 +12,9 @@ Watching
     that exits with code 2 (a configuration error) before it ever ran is ``failed`` at once.
     The watchdog restarts a node whose heartbeat, the mtime of ``RUN_DIR/metrics/NODE.json``, is
     older than ``watchdog_s`` (a node that has not written one ``up_timeout_s`` after its start
-    counts as hung too).
+    counts as hung too). A node with ``standby = true`` has a warm standby (:mod:`rig.standby`),
+    started once the rig is up and again after each takeover: a death, a hang or a restart
+    request hands the node over to it at once, without the backoff.
 
 Files in the run directory
     ``supervisor.pid``  the supervisor's pid, locked with ``flock`` for as long as it runs (the
@@ -35,7 +37,8 @@ Control protocol
     supervisor detects and restarts). :class:`rig.control.Control` is the client.
 
 Rooms
-    :mod:`rig.proctable` (one process, the restart policy), :mod:`rig.readiness` (membership
+    :mod:`rig.proctable` (one process, the restart policy), :mod:`rig.standby` (the warm
+    standbys), :mod:`rig.readiness` (membership
     and the ``rig up`` report), :mod:`rig.control` (the control socket), :mod:`rig.rundir` (the
     run directory's files), :mod:`rig.rigctl` (up / down / status / control for callers).
 """
