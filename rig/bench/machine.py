@@ -58,7 +58,8 @@ def machine_busy_s() -> float | None:
 
 def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
     """Pids of SCHED_FIFO / SCHED_RR user processes on the machine (other work that preempts
-    ours; kernel threads are left out)."""
+    ours; kernel threads are left out, and so are the children of ``exclude``: a real-time
+    node's metrics writer runs SCHED_FIFO 1)."""
     out = []
     for d in os.listdir("/proc"):
         if not d.isdigit() or int(d) in exclude:
@@ -66,7 +67,8 @@ def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
         try:
             with open(f"/proc/{d}/stat", "rb") as f:
                 parts = f.read().rsplit(b")", 1)[1].split()
-            if int(parts[38]) in (1, 2) and int(d) != 2 and int(parts[1]) != 2:  # not kernel threads
+            ppid = int(parts[1])
+            if int(parts[38]) in (1, 2) and int(d) != 2 and ppid != 2 and ppid not in exclude:  # not kernel threads
                 out.append(int(d))
         except (OSError, IndexError, ValueError):
             continue
