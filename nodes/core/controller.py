@@ -131,6 +131,25 @@ class Controller:
             self.alloc.set_fhat(self._fhat_wanted())
         self._bumpless(u_now)
 
+    def resume(self, y: Sequence[float], r: Sequence[float], u_now: Sequence[float]) -> None:
+        """Go on after a hold (the law was not run while the demand ``u_now`` was held): the
+        observer restarts at x-hat = y; the law keeps its state, its integrator above all (it holds
+        the integral of the tracking error that the plant really had, the fault's share
+        included), and the command starts at ``u_now`` through the decaying offset. A
+        :meth:`reset` would instead rebuild the integrator from ``u_now`` through the model and
+        F-hat: with an actuator that does less than F-hat says (A8 locked, F-hat 0.4) that
+        integrator is wrong, and the loop runs away after every hold."""
+        y = self._vec(y, self.n, "y")
+        r = self._vec(r, self.n, "r")
+        u_now = self._vec(u_now, self.m, "u_now")
+        self.observer.reset(y)
+        if self._fhat_source == "observer":
+            self.alloc.set_fhat(self._fhat_wanted())
+        u_first = self.law.command(y, r, self.active_alloc)
+        self.bias = [a - b for a, b in zip(u_now, u_first)]
+        self._bias_on = any(abs(b) > 0.0 for b in self.bias)
+        self.u, self.y, self.r = list(u_now), y, r
+
     def set_law(self, name: str) -> None:
         """Switch to law ``name`` (lqr | smc | ca | asmc), bumplessly from the last command."""
         if name not in LAWS:

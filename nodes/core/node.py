@@ -336,8 +336,9 @@ class CoreNode(Node):
         self._refresh_law_status()
 
     def _resume(self, t: float) -> None:
-        """Back from degraded_hold: restart the controller bumplessly from the held demand."""
-        self.ctrl.reset(self.y_norm(), self.r_norm(), self.u)
+        """Back from degraded_hold: the controller goes on bumplessly from the held demand, with
+        the state it had when the hold began (:meth:`Controller.resume`)."""
+        self.ctrl.resume(self.y_norm(), self.r_norm(), self.u)
         self.mode = "normal"
         self.t_ctrl = t
         self.good_since = None
