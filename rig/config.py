@@ -377,6 +377,11 @@ class SupervisorConfig:
     #: it is served: above every step and broker that may share its CPU, so that a slot does not
     #: wait for other work (the CPU plan checks it at load). 0: the node's own priority + 6.
     slot_rt_priority: int = num(50, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
+    #: SCHED_FIFO priority of the supervisor itself when ``realtime`` is on (0: normal): below all
+    #: the rig's real-time work, above the tools, so that it sees a node's death at once on a busy
+    #: machine (a warm standby takes over only when it is told). Its children start at normal
+    #: scheduling (SCHED_RESET_ON_FORK) and take their own priorities.
+    supervisor_rt_priority: int = num(1, check=lambda v: 0 <= v <= 99, expect="an integer 0..99")
     #: CPU idle-state exit latency in microseconds that each real-time node asks of Linux's PM QoS
     #: (``/dev/cpu_dma_latency``, as cyclictest does) while it runs; 0: idle CPUs poll instead of
     #: halting; -1: no request.

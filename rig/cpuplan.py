@@ -249,6 +249,12 @@ def check(cfg: Any, sched: Any, tets: Mapping[str, Any] | None = None,
                                       f"{t.process}'s {win} ({t.label()}): its priority must be below {t.priority}")
     if sched is not None:
         rep.collisions.extend(_crowded_stretches(triggers, sched.cycle_s, sched.ref_window.name))
+    sup = int(cfg.supervisor.supervisor_rt_priority)
+    below = [w for w in ws if w.kind != "trigger" and 0 < w.priority <= sup]
+    if sup and below:
+        rep.collisions.append(f"[supervisor].supervisor_rt_priority {sup} must be below the rig's real-time work "
+                              f"(FIFO {min(w.priority for w in below)} for {below[0].label()}): the supervisor "
+                              f"would hold a CPU from it while it writes its state")
     return rep
 
 

@@ -736,6 +736,16 @@ class Supervisor:
 
 
 # --------------------------------------------------------------------------- daemon entry
+def own_priority(prio: int) -> None:
+    """Run the supervisor under SCHED_FIFO ``prio``, its children starting at normal scheduling
+    (each then takes the priority of the CPU plan); refused: it runs at normal priority."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(prio))
+        log.info("supervisor at SCHED_FIFO %d", prio)
+    except (OSError, AttributeError, ValueError) as exc:
+        log.info("supervisor: SCHED_FIFO %d refused (%s): normal scheduling", prio, exc)
+
+
 def setup_logging(stream) -> None:
     """Log the supervisor's lines to ``stream`` (the daemon's log file, or stderr in the foreground)."""
     h = logging.StreamHandler(stream)
@@ -777,6 +787,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         only = parse_only(args.only, cfg) if args.only else None
+        if cfg.supervisor.realtime and cfg.supervisor.supervisor_rt_priority:
+            own_priority(cfg.supervisor.supervisor_rt_priority)
         sup = Supervisor(cfg, args.name, only=only, bus_override=args.bus)
         code = sup.run(on_ready=tell)
     except RigError as exc:

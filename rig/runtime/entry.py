@@ -132,6 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return 0
             took_over = time.perf_counter()
             background(False)
+            if rt_prio:  # what is left to do takes milliseconds: at the node's priority, not behind the tools
+                set_realtime(rt_prio)
             log.info("%s: standby pid %d takes over", args.node, os.getpid())
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None

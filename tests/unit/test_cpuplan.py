@@ -168,3 +168,30 @@ def test_a_bench_result_becomes_the_tet_file_that_schedule_check_reads(tmp_path,
     assert "bus-harness" in rep.unknown
     assert main(["schedule", "check", "--config", str(RIG_TOML), "--tet", str(f)]) == 0
     assert f"step times from {f}" in capsys.readouterr().out
+
+
+def test_a_supervisor_at_or_above_the_rigs_real_time_work_is_refused():
+    data = base()
+    data["supervisor"]["supervisor_rt_priority"] = 30  # the plant's and the actuators' steps
+    with pytest.raises(ScheduleError, match=r"supervisor_rt_priority 30 must be below the rig's real-time work"):
+        load(data)
+    data["supervisor"]["supervisor_rt_priority"] = 1
+    assert load(data).supervisor.supervisor_rt_priority == 1
+
+
+def test_the_supervisor_runs_at_its_priority_and_its_children_start_at_normal_scheduling():
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        pytest.skip("the test process itself is not under normal scheduling")
+    code = ("import os, subprocess, sys\n"
+            "from rig.supervisor import own_priority\n"
+            "own_priority(1)\n"
+            "me = os.sched_getscheduler(0)\n"
+            "child = subprocess.run([sys.executable, '-c', 'import os; print(os.sched_getscheduler(0))'],"
+            " capture_output=True, text=True).stdout.strip()\n"
+            "print(me, os.sched_getparam(0).sched_priority, child)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    me, prio, child = out.stdout.split()
+    if int(me) & ~os.SCHED_RESET_ON_FORK == os.SCHED_OTHER:
+        pytest.skip(f"SCHED_FIFO not permitted here: {out.stderr.strip()}")
+    assert int(me) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO and int(prio) == 1
+    assert int(child) == os.SCHED_OTHER
