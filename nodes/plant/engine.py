@@ -3,7 +3,9 @@
 :class:`EngineModel` is what the plant needs of an engine: ``reset()``, ``step(dt, u_norm) -> x``
 and ``outputs()`` in engineering units. :class:`LinearEngine` is the paper's eq. 45; a
 component-level model can replace it by naming another ``module:Class`` in
-``[plant.engine].model`` (the class needs a ``from_params(EngineParams)`` class method).
+``[plant.engine].model`` (the class needs a ``from_params(EngineParams)`` class method), or an
+FMU with ``model = "fmu"`` (:mod:`nodes.plant.fmu`). An engine may also have ``failure`` (None,
+or why it stopped: the plant then reports an engine fault) and ``info()`` (for the status).
 """
 
 from __future__ import annotations
@@ -195,8 +197,13 @@ class LinearEngine:
         }
 
 
-def build_engine(p: EngineParams) -> EngineModel:
-    """The engine model named by ``[plant.engine].model``."""
+def build_engine(p: EngineParams, step_s: float = 0.001) -> EngineModel:
+    """The engine model named by ``[plant.engine].model``: ``module:Class``, or ``"fmu"`` (an FMU
+    stepped at the plant's ``step_s``, :class:`nodes.plant.fmu.engine.FmuEngine`)."""
+    if p.model == "fmu":
+        from nodes.plant.fmu.engine import FmuEngine
+
+        return FmuEngine(p, step_s)
     mod, _, cls = p.model.partition(":")
     try:
         klass = getattr(importlib.import_module(mod), cls)
@@ -209,3 +216,25 @@ def build_engine(p: EngineParams) -> EngineModel:
     if not isinstance(model, EngineModel):
         raise ConfigError(f"plant.engine.model: {p.model} does not implement EngineModel (reset, step, x, outputs)")
     return model
+
+
+def engine_fault(engine: EngineModel) -> str | None:
+    """Why the engine stopped (its ``failure``), or None while it runs (and for engines without one)."""
+    return getattr(engine, "failure", None)
+
+
+def engine_fault_rows(engine: EngineModel, t: float | None) -> list[dict]:
+    """The engine's failure as a row of the plant's ``status()["faults"]`` (bit 0 of FAULT_MASK)."""
+    why = engine_fault(engine)
+    if why is None:
+        return []
+    return [{"fault": "engine_model", "code": 0, "target": "engine", "target_code": None, "live": True,
+             "effective": True, "start_s": getattr(engine, "failed_at_s", None), "reason": why, "t_s": t}]
+
+
+def engine_info(engine: EngineModel) -> dict:
+    """The engine's ``info()`` (an FMU: file, FMI version, step cost), else its class."""
+    info = getattr(engine, "info", None)
+    if callable(info):
+        return info()
+    return {"model": f"{type(engine).__module__}:{type(engine).__name__}"}

@@ -32,6 +32,7 @@ files, lockstep runs), with the same names, units and checks.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 from collections.abc import Mapping, Sequence
 
@@ -39,7 +40,7 @@ import numpy as np
 
 from nodes.calibration import HarnessCalibration, calibration
 from nodes.plant.actuators import PistonOverride, ServoActuator
-from nodes.plant.engine import EngineModel, build_engine
+from nodes.plant.engine import EngineModel, build_engine, engine_fault, engine_fault_rows, engine_info
 from nodes.plant.insertion import FaultTable, PlantFault
 from nodes.plant.params import ACTUATORS, DRIVE_MESSAGES, LVDT_MESSAGES, STATUS_MESSAGE, PlantParams
 from nodes.plant.sensors import LvdtChannel, SensorChannel, SensorEffects
@@ -107,7 +108,7 @@ class PlantNode(Node):
         #: The runtime's figures (its ``rt_metrics`` hook): step overruns and the largest step
         #: execution time (us) of the last second.
         self.runtime_figures: dict[str, float] = {"overruns": 0, "tet_max_us": 0}
-        self.engine: EngineModel = build_engine(p.engine)
+        self.engine: EngineModel = build_engine(p.engine, p.step_s)
         self.actuators = {a: ServoActuator(a, p.actuators[a]) for a in ACTUATORS}
         s = p.sensors
         self.channels: dict[str, SensorChannel] = {
@@ -134,6 +135,7 @@ class PlantNode(Node):
         plant = getattr(cfg, "plant", None)
         if plant is None:
             raise ConfigError("plant: expected a [plant] section (registered by the profile, nodes.profile)")
+        plant = replace(plant, engine=plant.engine.resolved(cfg.path))  # an FMU's path is relative to the file
         return cls(name, plant, seed=args.get("seed"), noise=args.get("noise"), catalogue=catalogue_for_config(cfg))
 
     def reseed(self, seed: int) -> None:
@@ -392,9 +394,10 @@ class PlantNode(Node):
     def _status_frame(self) -> Tx:
         live = self.faults.live()
         rt = self.runtime_figures
+        failed = engine_fault(self.engine) is not None
         sig = {
-            "ACTIVE_FAULTS": min(len(live), 255),
-            "FAULT_MASK": self.faults.mask(),
+            "ACTIVE_FAULTS": min(len(live) + failed, 255),
+            "FAULT_MASK": self.faults.mask() | failed,
             "OVERRUNS": int(rt.get("overruns", 0)) % 256,
             "TET_MAX_US": min(max(float(rt.get("tet_max_us", 0.0)), 0.0), 2550.0),
         }
@@ -485,9 +488,10 @@ class PlantNode(Node):
             "engine": self.engine.outputs(),
             "actuators": acts,
             "raw": {k: dict(v) for k, v in self.last_frames.items()},
-            "faults": self.active_faults(),
-            "active_faults": len(live),
-            "fault_mask": self.faults.mask(),
+            "faults": self.active_faults() + engine_fault_rows(self.engine, self.t),
+            "active_faults": len(live) + (engine_fault(self.engine) is not None),
+            "fault_mask": self.faults.mask() | (engine_fault(self.engine) is not None),
+            "engine_model": engine_info(self.engine),
             "faults_expired": self.faults.expired,
             "refused_test_cmds": self.test_cmd["refused"],
             "test_cmd": dict(self.test_cmd),

@@ -13,8 +13,10 @@ Shapes and ranges are checked at load time (a ConfigError names the key). Cross-
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
+from nodes.plant.fmu.mapping import FmuVariable, check_static
 from rig.config import NON_NEGATIVE, POSITIVE, num
 from rig.errors import ScheduleError
 
@@ -40,7 +42,20 @@ class EngineParams:
 
     #: ``module:Class`` of the engine model (an :class:`nodes.plant.engine.EngineModel` with a
     #: ``from_params(EngineParams)`` class method); the swap point for a component-level model.
+    #: ``"fmu"``: the FMU named by ``fmu``, mapped by the ``fmu_*`` keys (nodes.plant.fmu.mapping).
     model: str = "nodes.plant.engine:LinearEngine"
+    #: The FMU file (model = "fmu"), relative to the configuration file.
+    fmu: str = ""
+    #: The FMU's communication step: "plant" (the plant's step) or "default_experiment".
+    fmu_step: str = "plant"
+    fmu_inputs: dict[str, FmuVariable] = num({})
+    fmu_outputs: dict[str, FmuVariable] = num({})
+    fmu_parameters: dict[str, float] = num({})
+    fmu_x0: list[str] = num([])
+    #: The FMU file resolved against the configuration's folder, and the configuration file as
+    #: shown in messages (set by :meth:`resolved`, not read from TOML).
+    fmu_path: str = field(default="", metadata={"derived": True})
+    config_file: str = field(default="", metadata={"derived": True})
     #: One normalised unit as a fraction of the design value (ERRATA item 11: 0.1 = 1.85 %).
     unit_fraction: float = num(0.185, **POSITIVE)
     #: A (2 x 2) and B (2 x 3) of eq. 45: x = [dn_h, dpi_t], u = [dWf, dA8, dA125].
@@ -67,8 +82,9 @@ class EngineParams:
             raise where.child("a").error("a 2 x 2 matrix of finite numbers (eq. 45)", self.a)
         if not _matrix_ok(self.b, 2, 3):
             raise where.child("b").error("a 2 x 3 matrix of finite numbers (eq. 45: columns Wf, A8, A125)", self.b)
-        if ":" not in self.model:
-            raise where.child("model").error('"module:Class"', self.model)
+        if ":" not in self.model and self.model != "fmu":
+            raise where.child("model").error('"module:Class" or "fmu"', self.model)
+        check_static(self, where)
         if len(self.t_gas_dx) != 2:
             raise where.child("t_gas_dx").error("2 numbers (one per state)", self.t_gas_dx)
         if len(self.t_gas_du) != 3:
@@ -77,6 +93,15 @@ class EngineParams:
     def design(self, actuator: str) -> float:
         """Design value of an actuator's engineering quantity (kg/s or m2)."""
         return {"wf": self.wf_design_kg_s, "a8": self.a8_design_m2, "a125": self.a125_design_m2}[actuator]
+
+    def resolved(self, config_path) -> EngineParams:
+        """A copy whose ``fmu`` is resolved against the folder of ``config_path`` (the file loaded)."""
+        if not self.fmu:
+            return self
+        from rig.config import display_path
+
+        base = Path(config_path).resolve().parent
+        return replace(self, fmu_path=str((base / self.fmu).resolve()), config_file=display_path(Path(config_path)))
 
 
 @dataclass(frozen=True)
