@@ -223,13 +223,16 @@ def engine_fault(engine: EngineModel) -> str | None:
     return getattr(engine, "failure", None)
 
 
-def engine_fault_rows(engine: EngineModel, t: float | None) -> list[dict]:
-    """The engine's failure as a row of the plant's ``status()["faults"]`` (bit 0 of FAULT_MASK)."""
+def engine_fault_rows(engine: EngineModel, t0: float | None) -> list[dict]:
+    """The engine's failure as a row of the plant's ``status()["faults"]`` (bit 0 of FAULT_MASK);
+    ``t0`` is the plant's time of the engine's time 0 (its first step)."""
     why = engine_fault(engine)
     if why is None:
         return []
+    at = getattr(engine, "failed_at_s", None)
+    start = t0 + at if t0 is not None and at is not None else None
     return [{"fault": "engine_model", "code": 0, "target": "engine", "target_code": None, "live": True,
-             "effective": True, "start_s": getattr(engine, "failed_at_s", None), "reason": why, "t_s": t}]
+             "effective": True, "start_s": start, "reason": why}]
 
 
 def engine_info(engine: EngineModel) -> dict:

@@ -488,7 +488,7 @@ class PlantNode(Node):
             "engine": self.engine.outputs(),
             "actuators": acts,
             "raw": {k: dict(v) for k, v in self.last_frames.items()},
-            "faults": self.active_faults() + engine_fault_rows(self.engine, self.t),
+            "faults": self.active_faults() + engine_fault_rows(self.engine, self._t0),
             "active_faults": len(live) + (engine_fault(self.engine) is not None),
             "fault_mask": self.faults.mask() | (engine_fault(self.engine) is not None),
             "engine_model": engine_info(self.engine),

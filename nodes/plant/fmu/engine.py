@@ -198,11 +198,14 @@ class _Instance:
     def __init__(self, info: FmuInfo, messages: _Messages):
         self.info = info
         self.dir = tempfile.mkdtemp(prefix="rig-fmu-")
+        cwd = os.getcwd()
         try:
             self.slave = self._instantiate(info, messages)
         except BaseException:
             shutil.rmtree(self.dir, ignore_errors=True)
             raise
+        finally:
+            os.chdir(cwd)  # fmpy changes into the binaries' folder, and stays there when loading fails
         self._finalizer = weakref.finalize(self, _cleanup, self.slave, self.dir)
         #: The instance pointer, as the raw functions take it.
         self.component = ctypes.c_void_p(self.slave.component)
@@ -413,7 +416,7 @@ class FmuEngine:
     def _fail(self, what: str, status: int) -> str:
         msg = self.messages.last
         self.failed_at_s = self._k * self._h
-        self.failure = (f"FMU {self.fmu.shown}: {what} at t = {self._k * self._h:.6g} s returned "
+        self.failure = (f"FMU {self.fmu.shown}: {what} at t = {self._k * self._h:.6g} s (FMU time) returned "
                         f"{_label(status)}{': ' + msg if msg else ''}; the engine holds its last outputs")
         log.error("plant engine failed: %s", self.failure)
         return self.failure

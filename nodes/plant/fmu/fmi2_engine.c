@@ -120,7 +120,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
     if (t - inst->model.time > tol || inst->model.time - t > tol)
         return fail(inst, fmi2Error, "fmi2DoStep: communication point %.9g s, the model is at %.9g s", t, inst->model.time);
     if (!engine_inputs_ok(&inst->model, msg, sizeof msg))
-        return fail(inst, fmi2Error, "fmi2DoStep at t = %.6g s: %s", t, msg);
+        return fail(inst, fmi2Error, "fmi2DoStep: %s", msg);
     engine_step(&inst->model, t, h);
     return fmi2OK;
 }

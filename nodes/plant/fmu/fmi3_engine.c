@@ -151,7 +151,7 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 t, fmi3Float64 h, fmi3B
     if (t - inst->model.time > tol || inst->model.time - t > tol)
         return fail(inst, fmi3Error, "fmi3DoStep: communication point %.9g s, the model is at %.9g s", t, inst->model.time);
     if (!engine_inputs_ok(&inst->model, msg, sizeof msg))
-        return fail(inst, fmi3Error, "fmi3DoStep at t = %.6g s: %s", t, msg);
+        return fail(inst, fmi3Error, "fmi3DoStep: %s", msg);
     engine_step(&inst->model, t, h);
     *lastSuccessfulTime = inst->model.time;
     return fmi3OK;
