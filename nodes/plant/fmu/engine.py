@@ -308,6 +308,10 @@ class FmuEngine:
         self._out = (ctypes.c_double * len(out_keys))()
         self._n_in_c, self._n_out_c = ctypes.c_size_t(n_in), ctypes.c_size_t(len(out_keys))
         self._out_map = tuple((k, info.outputs[k][1], info.outputs[k][2]) for k in out_keys)
+        self._out_keys = tuple(out_keys)
+        #: every mapped output has scale 1 and offset 0 (the values are taken as they are)
+        self._identity = all(sc == 1.0 and off == 0.0 for _, sc, off in self._out_map)
+        self._complete = set(out_keys) >= {"p_in_kpa", "p_out_kpa", "t_gas_k"}
         self._h = info.step_s
         self._h_c = ctypes.c_double(info.step_s)
         self.instance: _Instance | None = None
@@ -351,6 +355,14 @@ class FmuEngine:
             raise err("fmu", f"{info.shown}: cannot start the FMU: {exc}{why}") from None
         self._k = 0
         self._t = 0.0
+        inst, n_in, n_out = self.instance, self._n_in_c, self._n_out_c
+        c = inst.component
+        fmi3 = info.fmi == 3
+        self._set_args = (c, self._in_vr, n_in, self._in) + ((n_in,) if fmi3 else ())
+        self._get_args = (c, self._out_vr, n_out, self._out) + ((n_out,) if fmi3 else ())
+        self._do_tail = (self._h_c, *inst.flag_refs)
+        #: FMI 3's terminateSimulation flag (None for FMI 2)
+        self._terminate = inst.flags[1] if fmi3 else None
         st = self._get_outputs()
         if st > 1:
             raise err("fmu", f"{info.shown}: reading its outputs after initialisation returned {_label(st)}"
@@ -372,46 +384,44 @@ class FmuEngine:
     def step(self, dt: float, u_norm: Sequence[float]) -> np.ndarray:
         """Advance by ``dt`` (the plant's step) with ``u_norm`` held; the new normalised state."""
         if self.failure is None:
-            self._u = (float(u_norm[0]), float(u_norm[1]), float(u_norm[2]))
-            self._load_inputs(self._u)
+            u = self._u = (float(u_norm[0]), float(u_norm[1]), float(u_norm[2]))
+            buf = self._in
+            for i, (d, k, sc, off) in enumerate(self._in_map):
+                buf[i] = sc * (d + u[i] * k) + off
             t0 = time.perf_counter_ns()
-            st = self._advance()
+            why = self._advance()
             ns = time.perf_counter_ns() - t0
             self.do_step_calls += 1
             self.do_step_ns += ns
             if ns > self.do_step_max_ns:
                 self.do_step_max_ns = ns
-            if st is None:
+            if why is None:
                 self._y = self._engineering()
         return self.x
 
     def _advance(self) -> str | None:
         """Set the inputs, run the FMU steps of one plant step, read the outputs; a failure's reason."""
         inst = self.instance
-        c, fmi3 = inst.component, self.fmu.fmi == 3
-        st = inst.set(c, self._in_vr, self._n_in_c, self._in, self._n_in_c) if fmi3 else \
-            inst.set(c, self._in_vr, self._n_in_c, self._in)
+        st = inst.set(*self._set_args)
         if st > 1:
             return self._fail("set inputs", st)
-        h, flags = self._h_c, inst.flag_refs
+        do, c, tail, h, k = inst.do, inst.component, self._do_tail, self._h, self._k
         for _ in range(self.fmu.substeps):
-            st = inst.do(c, ctypes.c_double(self._k * self._h), h, *flags)
-            if fmi3 and st <= 1 and inst.flags[1].value:
-                return self._fail("doStep (terminateSimulation)", 3)
+            st = do(c, ctypes.c_double(k * h), *tail)
             if st > 1:
                 return self._fail("doStep", st)
-            self._k += 1
-        self._t = self._k * self._h
-        st = self._get_outputs()
+            if self._terminate is not None and self._terminate.value:
+                return self._fail("doStep (terminateSimulation)", 3)
+            k += 1
+            self._k = k
+        self._t = k * h
+        st = inst.get(*self._get_args)
         if st > 1:
             return self._fail("get outputs", st)
         return None
 
     def _get_outputs(self) -> int:
-        inst = self.instance
-        if self.fmu.fmi == 2:
-            return inst.get(inst.component, self._out_vr, self._n_out_c, self._out)
-        return inst.get(inst.component, self._out_vr, self._n_out_c, self._out, self._n_out_c)
+        return self.instance.get(*self._get_args)
 
     def _fail(self, what: str, status: int) -> str:
         msg = self.messages.last
@@ -423,7 +433,13 @@ class FmuEngine:
 
     # ----------------------------------------------------------------- outputs
     def _engineering(self) -> dict[str, float]:
-        y = {k: sc * v + off for (k, sc, off), v in zip(self._out_map, self._out)}
+        vals = self._out[:]
+        if self._identity:
+            y = dict(zip(self._out_keys, vals))
+        else:
+            y = {k: sc * v + off for (k, sc, off), v in zip(self._out_map, vals)}
+        if self._complete:
+            return y
         p = self.params
         if "p_out_kpa" not in y:
             y["p_out_kpa"] = p.p_out_design_kpa
