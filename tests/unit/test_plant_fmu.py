@@ -5,6 +5,7 @@ checks in `rig config check`, bad FMUs at start and an FMU that fails mid-run.""
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 import tomllib
 import zipfile
@@ -250,3 +251,23 @@ def test_a_dostep_error_mid_run_is_a_plant_fault_and_the_plant_keeps_running(fmu
     plant.step(10.0 + 2200 * 0.002, [])
     assert plant.engine.outputs() == held  # the outputs hold; the FMU is not called again
     assert sum("plant engine failed" in r.getMessage() for r in caplog.records) == 1
+
+
+# --------------------------------------------------------------------------- rig fmu
+def test_rig_fmu_build_writes_a_valid_fmu_and_a_config_that_loads(tmp_path, capsys):
+    out = tmp_path / "b" / "engine.fmu"
+    assert main(["fmu", "build", "--fmi", "3", "-o", str(out), "--config", str(CONFIG)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith("engine.fmu: FMI 3.0 co-simulation, fmpy validate: no problems"), lines
+    assert "rig-fmu.toml" in lines[1] and validate_fmu(str(out)) == []
+    assert check(out.with_name("rig-fmu.toml"), capsys) == (0, "ok")
+    assert main(["fmu", "bench", "--config", str(out.with_name("rig-fmu.toml")), "-n", "2000", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["fmi_version"] == "3.0" and res["fmu_step_us"]["best"] > 0 and res["python_step_us"]["best"] > 0
+
+
+def test_rig_fmu_build_without_a_compiler_is_one_error_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-cc")
+    assert main(["fmu", "build", "-o", str(tmp_path / "e.fmu")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: rig fmu build: no C compiler (no-such-cc not found)") and "\n" not in err
