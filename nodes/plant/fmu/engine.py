@@ -206,7 +206,9 @@ class _Instance:
             raise
         finally:
             os.chdir(cwd)  # fmpy changes into the binaries' folder, and stays there when loading fails
-        self._finalizer = weakref.finalize(self, _cleanup, self.slave, self.dir)
+        #: set when a call failed: FMI allows only freeInstance (and reset) after an error
+        self.failed = [False]
+        self._finalizer = weakref.finalize(self, _cleanup, self.slave, self.dir, self.failed)
         #: The instance pointer, as the raw functions take it.
         self.component = ctypes.c_void_p(self.slave.component)
 
@@ -270,8 +272,8 @@ def _raw(slave, name: str):
     return f
 
 
-def _cleanup(slave, folder: str) -> None:
-    for call in (slave.terminate, slave.freeInstance):
+def _cleanup(slave, folder: str, failed: list[bool]) -> None:
+    for call in ((slave.freeInstance,) if failed[0] else (slave.terminate, slave.freeInstance)):
         try:
             call()
         except Exception:  # a failed FMU may refuse to terminate: free it anyway
@@ -425,6 +427,7 @@ class FmuEngine:
 
     def _fail(self, what: str, status: int) -> str:
         msg = self.messages.last
+        self.instance.failed[0] = True
         self.failed_at_s = self._k * self._h
         self.failure = (f"FMU {self.fmu.shown}: {what} at t = {self._k * self._h:.6g} s (FMU time) returned "
                         f"{_label(status)}{': ' + msg if msg else ''}; the engine holds its last outputs")
