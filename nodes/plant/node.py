@@ -394,7 +394,7 @@ class PlantNode(Node):
     def _status_frame(self) -> Tx:
         live = self.faults.live()
         rt = self.runtime_figures
-        failed = engine_fault(self.engine) is not None
+        failed = int(engine_fault(self.engine) is not None)  # FAULT_MASK bit 0: the engine model failed
         sig = {
             "ACTIVE_FAULTS": min(len(live) + failed, 255),
             "FAULT_MASK": self.faults.mask() | failed,

@@ -195,7 +195,7 @@ class ActiveFaults:
         return out
 
     def _plant_detail(self, f: Mapping[str, Any]) -> str:
-        d = ""
+        d = str(f["reason"]) if f.get("reason") else ""  # a fault the plant raised itself says why
         if f.get("live") and not f.get("effective"):
             d = "intermittent: off"
         elif not f.get("live"):
@@ -273,6 +273,8 @@ class ActiveFaults:
         if st is None:
             return None
         names = [s.name for s in self.catalogue.faults() if st.mask >> s.code & 1]
+        known = {s.code for s in self.catalogue.faults()}
+        names += [f"bit {b}" for b in range(32) if st.mask >> b & 1 and b not in known]  # the plant's own (its status says)
         return {"t": st.t, "fault_mask": st.mask, "active_faults": st.active,
                 "faults": sorted(set(names), key=names.index)}
 

@@ -91,7 +91,8 @@ def test_the_fmu_plant_runs_live_and_a_failing_dostep_is_a_plant_fault(fmu_up):
     assert "doStep" in why and "fuel flow >= 0" in why
     fs = wait_for(lambda: (lambda s: s if s["plant_status"]["fault_mask"] & 1 else None)(
         json.loads(ok(rig("fault", "status", "--json")))), 10, "PLANT_STATUS FAULT_MASK bit 0")
-    assert any(r["fault"] == "engine_model" and r["target"] == "engine" for r in fs["faults"])
+    assert any(r["fault"] == "engine_model" and r["target"] == "engine" and r["detail"] == why for r in fs["faults"])
+    assert "bit 0" in fs["plant_status"]["faults"]
     st = json.loads(ok(rig("status", "--json")))
     assert any(f.get("fault") == "engine_model" and f.get("reason") == why and f["source"] == "node"
                for f in st["faults"] if f["node"] == "plant")
