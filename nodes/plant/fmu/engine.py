@@ -230,7 +230,8 @@ class _Instance:
             cb.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
             addLoggerProxy(ctypes.byref(cb))
             slave.instantiate(callbacks=cb)
-            self.set, self.get, self.do = (_raw(slave, f"fmi2{n}") for n in ("SetReal", "GetReal", "DoStep"))
+            lib = ctypes.PyDLL(self._library(info))  # the library fmpy loaded (dlopen gives its handle again)
+            self.set, self.get, self.do = (_raw(lib, f"fmi2{n}") for n in ("SetReal", "GetReal", "DoStep"))
             self.flag_refs = (ctypes.c_int(1),)  # noSetFMUStatePriorToCurrentCommunicationPoint
         else:
             from fmpy.fmi3 import FMU3Slave
@@ -238,12 +239,20 @@ class _Instance:
             slave = FMU3Slave(guid=md.instantiationToken, unzipDirectory=self.dir, modelIdentifier=ident,
                               instanceName="plant_engine")
             slave.instantiate(logMessage=lambda env, status, cat, msg: messages(status, msg))
-            self.set, self.get, self.do = (_raw(slave, f"fmi3{n}") for n in ("SetFloat64", "GetFloat64", "DoStep"))
+            lib = ctypes.PyDLL(self._library(info))
+            self.set, self.get, self.do = (_raw(lib, f"fmi3{n}") for n in ("SetFloat64", "GetFloat64", "DoStep"))
             #: noSetFMUStatePriorToCurrentPoint, then eventHandlingNeeded, terminateSimulation,
             #: earlyReturn, lastSuccessfulTime (outputs)
             self.flags = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
             self.flag_refs = (ctypes.c_bool(True), *(ctypes.byref(f) for f in self.flags))
         return slave
+
+    def _library(self, info: FmuInfo) -> str:
+        import fmpy
+
+        plat = fmpy.platform if info.fmi == 2 else fmpy.platform_tuple
+        ident = info.md.coSimulation.modelIdentifier
+        return os.path.join(self.dir, "binaries", plat, ident + fmpy.sharedLibraryExtension)
 
     def initialise(self, params: Sequence[tuple[int, float]], vrs: list[int], values: list[float]) -> None:
         """Set parameters, enter and leave initialisation at t = 0 with the inputs at ``values``."""
@@ -263,10 +272,12 @@ class _Instance:
         self._finalizer()
 
 
-def _raw(slave, name: str):
-    """A fresh ctypes function of the FMU's library, without argument conversion: the hot path
-    passes ctypes objects prepared once (half the cost per call of fmpy's typed functions)."""
-    f = slave.dll[name]
+def _raw(lib: ctypes.PyDLL, name: str):
+    """A ctypes function of the FMU's library without argument conversion (the hot path passes
+    ctypes objects prepared once: half the cost per call of fmpy's typed functions), through
+    ``PyDLL``: the call keeps the GIL, so that a step of a few microseconds never hands the
+    interpreter to another thread of the node's process and waits for it to come back."""
+    f = lib[name]
     f.restype = ctypes.c_int
     f.argtypes = None
     return f
