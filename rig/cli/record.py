@@ -3,13 +3,19 @@
     rig record run.log                 every bus of the rig, candump -L format
     rig record run.blf dcs --duration 10
     rig record run.asc dcs harness
+    rig record run.mf4                 ASAM MDF 4 bus logging (needs asammdf: pip install -e '.[mdf]')
 
-``.log`` (candump -L; canplayer, python-can and cantools read it), ``.asc``, ``.blf``, and
-``.mf4`` where asammdf is installed. Fault injections and clearances (TEST_CMD frames) are
-stamped as ``# ...`` comment lines in ``.log`` files and as events or markers in the other
-formats; a bus reconnect (a broker restart) is stamped as a gap. The file is flushed every
-0.5 s and closed cleanly on Ctrl-C or SIGTERM; a killed recorder leaves a file readable up to
-its last flush. A status line on stderr shows frames, rate and elapsed time.
+``.log`` is exactly what ``candump -L`` writes, frame lines only (canplayer, log2asc,
+python-can's ``can.LogReader`` and ``can.player``, and ``cantools decode`` read it); the rig's
+events (start, stop, fault injections and clearances from TEST_CMD frames, gaps, marks) go
+beside it to ``run.events.jsonl``, one JSON object per line with the frames' timestamps, or,
+with ``--events-inline``, into the .log as ``# (T) rig ...`` comment lines (can-utils skips
+them, python-can's reader does not). ``.asc`` and ``.blf`` hold their events as event lines and
+markers; ``.mf4`` (CAN_DataFrame bus logging, as python-can's MF4 writer makes it) has its
+events in ``run.events.jsonl``. A bus reconnect (a broker restart) is stamped as a gap. The file
+is flushed every 0.5 s and closed cleanly on Ctrl-C or SIGTERM; a killed recorder leaves a
+.log, .asc or .blf readable up to its last flush (an .mf4 is written when the recording stops).
+A status line on stderr shows frames, rate and elapsed time.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("-n", dest="count", type=int, metavar="COUNT", help="stop after COUNT frames")
     p.add_argument("--flush-interval", type=float, default=0.5, metavar="S", help="flush to disk this often (default 0.5 s)")
+    p.add_argument("--events-inline", action="store_true",
+                   help="write the events into the .log as '# (T) rig ...' comment lines, not beside it in FILE.events.jsonl")
     p.add_argument("-q", "--quiet", action="store_true", help="no status line")
     p.add_argument("--wait", action="store_true",
                    help="watch the embedded bus even when the rig is not up yet (no 'not up' error)")
@@ -46,6 +54,9 @@ def _check_args(args) -> None:
         raise UsageError(f"rig record: -n: expected a count >= 1, got {args.count}")
     if not (math.isfinite(args.flush_interval) and args.flush_interval >= 0):
         raise UsageError(f"rig record: --flush-interval: expected seconds >= 0, got {args.flush_interval:g}")
+    if args.events_inline and not str(args.file).lower().endswith(".log"):
+        raise UsageError(f"rig record: --events-inline: only for a .log file, got {args.file} (.asc and .blf always "
+                         f"hold their events, .mf4 has them in FILE.events.jsonl)")
 
 
 def _targets(args, cfg, rig) -> list:
@@ -141,7 +152,7 @@ def run(args) -> int:
     from rig.faults import catalogue_for_config
 
     rec = Recorder(args.file, codecs=codecs, run_dir=run_dir, flush_interval_s=args.flush_interval,
-                   catalogue=catalogue_for_config(cfg))
+                   catalogue=catalogue_for_config(cfg), events_inline=args.events_inline)
     progress = monitor.Progress(sys.stderr, "recording", force=False)
     sig = _buses.Signals().__enter__()
     try:

@@ -3,6 +3,8 @@ they describe (see :mod:`rig.recorder`)."""
 
 from __future__ import annotations
 
+import json
+import math
 import shlex
 from dataclasses import dataclass, field
 from typing import Any
@@ -67,6 +69,28 @@ def parse_event(text: str, t: float) -> Event | None:
         if sep:
             fields[k] = v
     return Event(t, words[0], fields)
+
+
+def event_json(ev: Event) -> str:
+    """One line of an events file: ``{"t": 1797623147.260486, "kind": "fault-inject", "fields":
+    {"fault": "loe", ...}}`` (``t`` in seconds on the frames' clock, to the microsecond)."""
+    return json.dumps({"t": round(ev.t, 6), "kind": ev.kind, "fields": dict(ev.fields)}, separators=(", ", ": "))
+
+
+def parse_event_json(line: str) -> Event | None:
+    """The event of one events-file line, or None for a line that is not one (torn, foreign)."""
+    try:
+        obj = json.loads(line)
+    except ValueError:
+        return None
+    if not isinstance(obj, dict):
+        return None
+    t, kind, fields = obj.get("t"), obj.get("kind"), obj.get("fields", {})
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        return None
+    if not isinstance(kind, str) or not kind or not isinstance(fields, dict):
+        return None
+    return Event(float(t), kind, {str(k): str(v) for k, v in fields.items()})
 
 
 # --------------------------------------------------------------------------- fault intervals

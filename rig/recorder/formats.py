@@ -1,4 +1,5 @@
-"""Recording formats by file suffix: ``.log``, ``.asc``, ``.blf`` and ``.mf4``."""
+"""Recording formats by file suffix: ``.log``, ``.asc``, ``.blf`` and ``.mf4``, and the events
+file beside a recording whose format keeps no events (``run.log`` -> ``run.events.jsonl``)."""
 
 from __future__ import annotations
 
@@ -7,11 +8,20 @@ from pathlib import Path
 from rig.errors import UsageError
 
 SUFFIXES = (".log", ".asc", ".blf", ".mf4")
+#: Formats whose events go beside the file (``.log`` unless ``--events-inline``; ``.mf4`` always).
+SIDECAR_FORMATS = (".log", ".mf4")
+EVENTS_SUFFIX = ".events.jsonl"
 
 
 def suffix(path: Path) -> str:
     """The lower-case suffix of ``path`` (``.log``, ``.asc``, ...)."""
     return path.suffix.lower()
+
+
+def events_path(path: str | Path) -> Path:
+    """The events file of the recording ``path``: ``run.log`` -> ``run.events.jsonl``."""
+    p = Path(path)
+    return p.with_name(p.stem + EVENTS_SUFFIX) if p.suffix else p.with_name(p.name + EVENTS_SUFFIX)
 
 
 def check_suffix(path: str | Path) -> str:
@@ -24,5 +34,6 @@ def check_suffix(path: str | Path) -> str:
         try:
             import asammdf  # noqa: F401
         except ImportError:
-            raise UsageError(f"{p}: .mf4 needs the asammdf package (pip install asammdf); use .log, .asc or .blf") from None
+            raise UsageError(f"{p}: .mf4 needs the asammdf package (pip install -e '.[mdf]', or pip install asammdf); "
+                             "use .log, .asc or .blf") from None
     return s

@@ -13,8 +13,8 @@ from collections.abc import Iterator
 import can
 
 from rig.errors import RigError, UsageError
-from rig.recorder.events import EVENT_PREFIX, Event, parse_event
-from rig.recorder.formats import check_suffix
+from rig.recorder.events import EVENT_PREFIX, Event, parse_event, parse_event_json
+from rig.recorder.formats import SIDECAR_FORMATS, check_suffix, events_path
 
 
 @dataclass
@@ -172,9 +172,52 @@ def _iter_blf(path: Path, counters: dict) -> Iterator[can.Message | Event]:
 
 
 def _iter_mf4(path: Path, counters: dict) -> Iterator[can.Message | Event]:
-    side = Path(str(path) + ".events.log")
-    events = list(e for e in _iter_log(side, counters) if isinstance(e, Event)) if side.is_file() else []
-    yield from _by_time(list(can.LogReader(str(path))), events)
+    """An .mf4 file through python-can's MF4 reader (asammdf); its bus channels count from 1."""
+    from can.io.mf4 import MF4Reader
+
+    reader = MF4Reader(str(path))
+    try:
+        frames = list(reader)
+    finally:
+        reader.stop()
+    for m in frames:
+        if isinstance(m.channel, int):
+            m.channel -= 1  # as python-can's .asc and .blf readers give them
+    yield from frames
+
+
+def read_events_file(path: Path, counters: dict | None = None) -> list[Event]:
+    """The events of an events file (``run.events.jsonl``), in time order; lines that are not
+    events (a torn last line after a crash) are counted in ``counters["bad"]``."""
+    events = []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if not line.strip():
+                continue
+            ev = parse_event_json(line)
+            if ev is None:
+                if counters is not None:
+                    counters["bad"] = counters.get("bad", 0) + 1
+                continue
+            events.append(ev)
+    return sorted(events, key=lambda e: e.t)
+
+
+def _with_events_file(items: Iterator[can.Message | Event], path: Path, counters: dict) -> Iterator[can.Message | Event]:
+    """``items`` merged by time with the events of the recording's events file, if it has one."""
+    side = events_path(path)
+    if not side.is_file():
+        yield from items
+        return
+    events = read_events_file(side, counters)
+    i = 0
+    for item in items:
+        t = item.t if isinstance(item, Event) else item.timestamp
+        while i < len(events) and events[i].t <= t:
+            yield events[i]
+            i += 1
+        yield item
+    yield from events[i:]
 
 
 def iter_recording(path: str | Path, counters: dict | None = None) -> Iterator[can.Message | Event]:
@@ -191,7 +234,16 @@ def iter_recording(path: str | Path, counters: dict | None = None) -> Iterator[c
     it = {".log": _iter_log, ".asc": _iter_asc, ".blf": _iter_blf, ".mf4": _iter_mf4}[fmt]
     names: dict[int, str] = {}
     try:
-        for item in it(p, counters):
+        items = it(p, counters)
+        if fmt in SIDECAR_FORMATS:
+            items = _with_events_file(items, p, counters)
+            if fmt == ".mf4" and events_path(p).is_file():
+                # the channel map, before the frames: their times come back from MDF rounded to
+                # the microsecond, and may fall just before the event that named their channel
+                for ev in read_events_file(events_path(p)):
+                    if ev.kind == "channels":
+                        names.update({int(v) - 1: k for k, v in ev.fields.items() if v.isdigit()})
+        for item in items:
             if isinstance(item, Event):
                 if item.kind == "channels":
                     for k, v in item.fields.items():

@@ -17,9 +17,9 @@ from collections.abc import Callable, Mapping
 
 import can
 
-from rig.errors import RigError
-from rig.recorder.events import Event
-from rig.recorder.formats import check_suffix
+from rig.errors import RigError, UsageError
+from rig.recorder.events import Event, event_json
+from rig.recorder.formats import check_suffix, events_path
 from rig.recorder.stamps import TestCmdStamper
 
 log = logging.getLogger("rig.recorder")
@@ -116,6 +116,24 @@ class _BLFWriter(can.BLFWriter):
         self.file.flush()
 
 
+def _mf4_writer(path: Path) -> can.Listener:
+    """python-can's MF4 writer (ASAM MDF 4.10 bus logging through asammdf), whose measurement
+    starts at the recording's first item (:meth:`rebase`) instead of at its construction."""
+    from datetime import datetime, timezone
+
+    from can.io.mf4 import MF4Writer
+
+    class _MF4Writer(MF4Writer):
+        def rebase(self, t: float) -> None:
+            """Start the measurement at ``t`` (unix seconds): the header's start time, and the
+            origin of the records' times."""
+            t = round(t, 6)  # the header keeps microseconds: the records' origin is the same time
+            self._mdf.header.start_time = datetime.fromtimestamp(t, timezone.utc)
+            self.last_timestamp = self._start_time = t
+
+    return _MF4Writer(path)
+
+
 class Recorder(can.Listener):
     """Write frames and stamped events to one file; format by suffix.
 
@@ -123,6 +141,11 @@ class Recorder(can.Listener):
     ----------
     path : str or Path
         ``.log``, ``.asc``, ``.blf`` or ``.mf4`` (needs asammdf).
+    events_inline : bool
+        ``.log`` only: write the events into the file as ``# (T) rig ...`` comment lines
+        (can-utils skips them; python-can's reader does not) instead of into ``FILE.events.jsonl``
+        beside it. ``.asc`` and ``.blf`` always hold their events; ``.mf4`` never does (its
+        events always go to ``FILE.events.jsonl``), so True is refused for it.
     codecs : mapping of bus name -> rig.dbc.Codec, optional
         Used to decode TEST_CMD frames into fault stamps (buses without a TEST_CMD message are
         skipped).
@@ -148,9 +171,12 @@ class Recorder(can.Listener):
 
     def __init__(self, path: str | Path, *, codecs: Mapping[str, Any] | None = None, run_dir: Path | None = None,
                  flush_interval_s: float = 0.5, catalogue: Any = None, clock: Callable[[], float] = time.time,
-                 holdback_s: float = 0.1):
+                 holdback_s: float = 0.1, events_inline: bool = False):
         self.path = Path(path)
         self.format = check_suffix(self.path)
+        if events_inline and self.format == ".mf4":
+            raise UsageError(f"{self.path}: .mf4 cannot hold the events inline; they go to {events_path(self.path).name}")
+        self.events_inline = bool(events_inline) or self.format in (".asc", ".blf")
         self.flush_interval_s = float(flush_interval_s)
         self.clock = clock
         self.frames = 0
@@ -161,6 +187,8 @@ class Recorder(can.Listener):
         self._channels: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._last_t: float | None = None
+        #: ``FILE.events.jsonl``, where the events of a .log (unless inline) or .mf4 go; else None
+        self.events_path: Path | None = None if self.events_inline else events_path(self.path)
         self._sidecar: _LineFile | None = None
         #: Frames and events wait this long (seconds, on their own clock) to be written in order.
         self.holdback_s = float(holdback_s)
@@ -178,8 +206,11 @@ class Recorder(can.Listener):
                 self.writer = _BLFWriter(self.path)
             else:
                 self._file = None
-                self.writer = can.Logger(str(self.path))
-                self._sidecar = _LineFile(Path(str(self.path) + ".events.log"))
+                self.writer = _mf4_writer(self.path)
+            if self.events_path is not None:
+                self._sidecar = _LineFile(self.events_path)
+            elif self.format == ".log":
+                events_path(self.path).unlink(missing_ok=True)  # a stale one would be read with this file
         except OSError as exc:
             raise RigError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
         #: fault stamps from the TEST_CMD frames written
@@ -191,6 +222,8 @@ class Recorder(can.Listener):
         frame or event (.asc and .blf count times from their first object)."""
         if not self._started:
             self._started = True
+            if self.format == ".mf4":
+                self.writer.rebase(t)
             self._write_event(Event(t, "start", {"file": self.path.name}))
 
     # ------------------------------------------------------------------ channels
@@ -258,8 +291,10 @@ class Recorder(can.Listener):
             return
         if self.format == ".log":
             item.channel = bus
+        elif self.format == ".mf4":
+            item.channel = self._channel_no(bus, t)  # MDF's bus channels count from 1, as written
         else:
-            item.channel = self._channel_no(bus, t) - 1  # python-can writers add 1
+            item.channel = self._channel_no(bus, t) - 1  # python-can's .asc and .blf writers add 1
         self.writer.on_message_received(item)
         self._last_t = t
         if self._stamper.watches(bus, item):
@@ -294,7 +329,9 @@ class Recorder(can.Listener):
         self.events.append(ev)
         text = ev.text()
         w = self.writer
-        if self.format == ".log":
+        if self._sidecar is not None:
+            self._sidecar.write(event_json(ev) + "\n")
+        elif self.format == ".log":
             us = int(round(ev.t * 1e6))
             sec, usec = divmod(us, 1_000_000)
             self._file.write(f"# ({sec:010d}.{usec:06d}) {text}\n")
@@ -302,10 +339,6 @@ class Recorder(can.Listener):
             w.log_event(text, ev.t)
         elif self.format == ".blf":
             w.log_event(text.encode("ascii", "replace").decode(), ev.t)
-        elif self._sidecar is not None:
-            us = int(round(ev.t * 1e6))
-            sec, usec = divmod(us, 1_000_000)
-            self._sidecar.write(f"# ({sec:010d}.{usec:06d}) {text}\n")
 
     # ------------------------------------------------------------------ flushing
     def _maybe_flush(self, force: bool = False) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
 import subprocess
@@ -12,12 +13,23 @@ import time
 from pathlib import Path
 
 import can
+import cantools
 import pytest
 
 from rig import faults, secoc
 from rig.dbc import Codec
 from rig.errors import UsageError
-from rig.recorder import Event, Recorder, fault_intervals, format_event, parse_event, read_recording
+from rig.recorder import (
+    Event,
+    Recorder,
+    event_json,
+    events_path,
+    fault_intervals,
+    format_event,
+    parse_event,
+    parse_event_json,
+    read_recording,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 DCS = ROOT / "dbc" / "dcs.dbc"
@@ -39,11 +51,12 @@ def frames(n=20):
     return out
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
-def test_formats_round_trip_frames_channels_and_events(tmp_path, suffix):
+@pytest.mark.parametrize("suffix, inline", [(".log", False), (".log", True), (".asc", False), (".blf", False),
+                                            (".mf4", False)], ids=["log", "log-inline", "asc", "blf", "mf4"])
+def test_formats_round_trip_frames_channels_and_events(tmp_path, suffix, inline):
     path = tmp_path / f"run{suffix}"
     clock = iter(T0 + 0.5 + 0.001 * k for k in range(1000)).__next__
-    with Recorder(path, clock=clock) as rec:
+    with Recorder(path, clock=clock, events_inline=inline) as rec:
         for bus, m in frames():
             rec.record(m, bus)
         rec.stamp("fault-inject", {"fault": "lock", "target": "a8", "auth": "ok"}, t=T0 + 0.05)
@@ -72,11 +85,67 @@ def test_formats_round_trip_frames_channels_and_events(tmp_path, suffix):
     assert ev["mark"].fields["text"] == "operator note: spool up"
     assert ev["gap"].fields == {"bus": "dcs", "reason": "reconnect"}
     assert back.channels == ["dcs", "harness"]
+    # the events are beside a .log (unless inline) and an .mf4, in the file for the others
+    assert events_path(path).is_file() == (suffix in (".log", ".mf4") and not inline)
 
 
-def test_log_file_is_candump_log_with_comment_lines(tmp_path):
+def test_log_file_is_pure_candump_log_with_its_events_beside_it(tmp_path):
     path = tmp_path / "run.log"
     with Recorder(path) as rec:
+        for bus, m in frames(3):
+            rec.record(m, bus)
+        rec.stamp("fault-clear", {"fault": "lock", "target": "a8"}, t=T0 + 0.015)
+    lines = path.read_text().splitlines()
+    assert all(line.startswith("(") for line in lines)
+    assert "(1700000000.000000) dcs 100#0000000000 R" in lines
+    assert "(1700000001.001000) dcs 20000100#0000000000000000" in lines
+    # every python-can reader reads the file as it is, and cantools' log parser too
+    assert len(list(can.LogReader(str(path)))) == len(list(can.CanutilsLogReader(str(path)))) == len(frames(3))
+    # (cantools reads data and remote frames; an error frame's id has more than 29 bits)
+    n_data = len([m for _, m in frames(3) if not m.is_error_frame])
+    assert sum(1 for _ in cantools.logreader.Parser(io.StringIO(path.read_text()))) == n_data
+    side = tmp_path / "run.events.jsonl"
+    assert events_path(path) == side
+    objs = [json.loads(line) for line in side.read_text().splitlines()]
+    assert {"t": 1700000000.015, "kind": "fault-clear", "fields": {"fault": "lock", "target": "a8"}} in objs
+    assert [o["kind"] for o in objs][0] == "start" and objs[-1] == {"t": objs[-1]["t"], "kind": "stop",
+                                                                    "fields": {"frames": str(len(frames(3)))}}
+
+
+def test_inline_events_replace_a_stale_events_file(tmp_path):
+    path = tmp_path / "run.log"
+    with Recorder(path) as rec:
+        rec.mark("first recording")
+    assert events_path(path).is_file()
+    with Recorder(path, events_inline=True) as rec:
+        rec.mark("second recording", t=T0)
+    assert not events_path(path).exists()
+    assert [e.fields["text"] for e in read_recording(path).events if e.kind == "mark"] == ["second recording"]
+
+
+def test_events_file_lines_round_trip_and_torn_lines_are_counted(tmp_path):
+    ev = Event(1797623147.260486, "fault-inject", {"fault": "loe", "target": "a8", "value": "0.4"})
+    assert parse_event_json(event_json(ev)) == ev
+    for bad in ('{"t": "x", "kind": "mark"}', '{"t": 1.0}', '[1, 2]', '{"t": NaN, "kind": "mark"}', '{"t": 1.0, "k'):
+        assert parse_event_json(bad) is None, bad
+    path = tmp_path / "run.log"
+    with Recorder(path) as rec:
+        rec.record(can.Message(timestamp=T0, arbitration_id=0x100, data=b"\x01", is_extended_id=False), "dcs")
+        rec.mark("kept", t=T0 + 0.5)
+    with open(events_path(path), "a") as f:
+        f.write('{"t": 1700000001.0, "kind": "ma')  # a recorder killed mid-line
+    back = read_recording(path)
+    assert back.bad_lines == 1 and [e.kind for e in back.events] == ["start", "mark", "stop"]
+
+
+def test_events_inline_is_for_log_only(tmp_path):
+    with pytest.raises(UsageError, match=r"\.mf4 cannot hold the events inline; they go to x\.events\.jsonl"):
+        Recorder(tmp_path / "x.mf4", events_inline=True)
+
+
+def test_log_file_with_inline_events_is_candump_log_with_comment_lines(tmp_path):
+    path = tmp_path / "run.log"
+    with Recorder(path, events_inline=True) as rec:
         for bus, m in frames(3):
             rec.record(m, bus)
         rec.stamp("fault-clear", {"fault": "lock", "target": "a8"}, t=T0 + 0.015)
@@ -120,20 +189,43 @@ def test_unknown_suffix_and_missing_file(tmp_path):
         read_recording(tmp_path / "nothing.log")
 
 
-def test_mf4_needs_asammdf_or_works(tmp_path):
+def test_mf4_is_asam_bus_logging_that_asammdf_decodes(tmp_path):
+    """The .mf4 opens in asammdf as CAN bus logging (CAN_DataFrame channels, bus channels from 1)
+    and asammdf's own extract_bus_logging decodes it with the DBC."""
+    asammdf = pytest.importorskip("asammdf", reason="the [mdf] extra (in [test]) installs asammdf")
+    path = tmp_path / "x.mf4"
+    codec = Codec(DCS, "dcs")
+    sent = []
+    with Recorder(path) as rec:
+        for i in range(50):
+            m = codec.encode("REF", {"CYCLE_COUNT": i % 4})
+            m.timestamp = T0 + 0.01 * i
+            rec.record(m, "dcs")
+            sent.append(i % 4)
+        rec.record(can.Message(timestamp=T0 + 0.6, arbitration_id=0x18FF50E5, data=b"\x01\x02", is_extended_id=True),
+                   "harness")
+        rec.mark("in the events file", t=T0 + 0.1)
+    mdf = asammdf.MDF(path)
     try:
-        import asammdf  # noqa: F401
-    except ImportError:
-        with pytest.raises(UsageError, match="mf4 needs the asammdf package"):
-            Recorder(tmp_path / "x.mf4")
-        return
-    with Recorder(tmp_path / "x.mf4") as rec:
-        for bus, m in frames(3):
-            rec.record(m, bus)
-        rec.mark("in the sidecar")
-    back = read_recording(tmp_path / "x.mf4")
-    assert len(back.frames) == len(frames(3))
-    assert any(e.kind == "mark" for e in back.events)
+        names = {c.name for g in mdf.groups for c in g.channels}
+        assert {"CAN_DataFrame", "CAN_DataFrame.ID", "CAN_DataFrame.DataBytes", "CAN_DataFrame.BusChannel"} <= names
+        bus_ch = mdf.get("CAN_DataFrame.BusChannel", 0).samples
+        assert sorted(set(bus_ch.tolist())) == [1, 2]  # dcs, then harness
+        assert mdf.header.start_time.timestamp() == pytest.approx(T0)
+        dec = mdf.extract_bus_logging({"CAN": [(str(DCS), 1)]})
+        try:
+            got = [name for g in dec.groups for name in (c.name for c in g.channels)]
+            sig = next(n for n in got if n.endswith("CYCLE_COUNT"))
+            cc = dec.get(sig)
+            assert cc.samples.tolist() == sent
+            assert cc.timestamps[0] == pytest.approx(0.0) and cc.timestamps[-1] == pytest.approx(0.49)
+        finally:
+            dec.close()
+    finally:
+        mdf.close()
+    back = read_recording(path)
+    assert [str(m.channel) for m in back.frames] == ["dcs"] * 50 + ["harness"]
+    assert any(e.kind == "mark" and e.fields["text"] == "in the events file" for e in back.events)
 
 
 # --------------------------------------------------------------------------- fault stamps from TEST_CMD
@@ -179,8 +271,8 @@ def test_test_cmd_frames_are_stamped_once_and_authenticated(tmp_path):
                    "duration_ms": "2000", "bus": "dcs", "auth": "ok"}
     assert ev[1].fields["fault"] == "loe" and ev[1].fields["target"] == "a8"
     assert ev[3].fields["reason"] == "bad_status" and ev[3].fields["auth"] == "auth"
-    text = path.read_text()
-    assert "rig fault-inject fault=loe code=1 target=a8 owner=plant value=0.4 duration_ms=2000 bus=dcs auth=ok" in text
+    (line,) = [json.loads(ln) for ln in events_path(path).read_text().splitlines() if '"fault-inject"' in ln]
+    assert line["fields"] == inj
 
 
 def test_test_cmd_without_key_is_stamped_unchecked(tmp_path):
