@@ -6,7 +6,8 @@
 A signal is ``MSG.SIGNAL`` or a ``SIGNAL`` name found in one message only. Each recorded
 channel is decoded with the DBC of the bus of that name (``--dbc FILE`` for other channels).
 Fault intervals stamped in the recording (injection to clearance, or its duration) are shaded
-and labelled on every axis; gaps (bus reconnects) are drawn as dashed lines.
+and labelled on every axis; gaps (bus reconnects) are drawn as dashed lines. The events of a
+.log or .mf4 are read from ``FILE.events.jsonl`` beside it (or from the .log's comment lines).
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@
     rig replay run.log --speed 2 --loop   twice as fast, over and over
 
 Frames keep their recorded spacing (divided by ``--speed``), sent on absolute deadlines so that
-the timing does not drift. Stamped events are shown on stderr as they pass; they are not
+the timing does not drift. Stamped events (of a .log or .mf4: in ``FILE.events.jsonl`` beside
+it) are shown on stderr as they pass; they are not
 re-injected (the TEST_CMD frames in the recording are replayed as frames, and a node refuses
 them as stale). A status line on stderr shows frames, rate and elapsed time.
 """
