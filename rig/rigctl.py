@@ -4,9 +4,12 @@ Library functions: no argparse, no printing (progress goes to an optional callba
 :class:`rig.errors.RigError` subclasses. The environment is passed explicitly (``env``, default
 ``os.environ``; never modified), so a caller may bring rigs up from several threads or processes.
 
-``up(config=None, *, name=None, only=None, bus=None, foreground=False, env=None, timeout_s=None, progress=None) -> RunDir``
+``up(config=None, *, name=None, only=None, bus=None, foreground=False, env=None, timeout_s=None, progress=None, owner=None) -> RunDir``
     Start the rig's supervisor (a daemon, ``python -m rig.supervisor``; or in this process with
     ``foreground``, which returns when the rig is down again) and wait for full membership.
+    ``owner`` (a pid; default ``$RIG_OWNER`` of ``env``): the rig is stopped when that process
+    exits, whatever kills it (:mod:`rig.owner`); a tool that brings a rig up for its own run
+    passes ``os.getpid()``. Without an owner the rig stays up until :func:`down`.
     ``progress(event, report)`` is called with ``"ready"`` or ``"failed"`` and the supervisor's
     readiness report (keys: ``ok, rig, pid, run_dir, elapsed_s, up_timeout_s, timed_out,
     time_master, membership, processes``). Raises :class:`UpFailed` (naming each process that did
@@ -105,16 +108,18 @@ def _check_bus(value: str | None) -> None:
 def up(config: str | os.PathLike | None = None, *, name: str | None = None,
        only: str | Sequence[str] | None = None, bus: str | None = None, foreground: bool = False,
        env: Mapping[str, str] | None = None, timeout_s: float | None = None,
-       progress: Progress | None = None) -> RunDir:
+       progress: Progress | None = None, owner: int | str | None = None) -> RunDir:
     """Bring the rig of ``config`` up and wait for full membership; its :class:`RunDir`.
 
     ``timeout_s`` bounds the wait for the supervisor's report (default ``up_timeout_s`` +
     2 ``grace_s`` + 15 s). See the module docstring.
     """
     from rig.config import load_config
+    from rig.owner import owner_from
     from rig.processes import parse_only
 
     env = dict(os.environ if env is None else env)
+    owner_pid = owner_from(owner, env)
     cfg = load_config(config)
     rig = paths.rig_name(name or env.get("RIG_NAME") or cfg.rig.name, environ=env)
     only_set = parse_only(only, cfg)
@@ -124,18 +129,18 @@ def up(config: str | os.PathLike | None = None, *, name: str | None = None,
     if pid is not None:
         raise AlreadyUp(f'rig "{rig}" is already up (supervisor pid {pid}); `rig down --name {rig}` stops it')
     if foreground:
-        _foreground(cfg, rd, only_set, bus, env, progress)
+        _foreground(cfg, rd, only_set, bus, env, progress, owner_pid)
     else:
-        _daemon(cfg, rd, only_set, bus, env, timeout_s, progress)
+        _daemon(cfg, rd, only_set, bus, env, timeout_s, progress, owner_pid)
     return rd
 
 
-def _foreground(cfg, rd: RunDir, only, bus, env, progress: Progress | None) -> None:
+def _foreground(cfg, rd: RunDir, only, bus, env, progress: Progress | None, owner: int | None) -> None:
     """Supervise in this process (its main thread) until the rig is stopped."""
     from rig.supervisor import Supervisor, setup_logging
 
     setup_logging(sys.stderr)
-    sup = Supervisor(cfg, rd.rig, only=only, bus_override=bus, env=env)
+    sup = Supervisor(cfg, rd.rig, only=only, bus_override=bus, env=env, owner=owner)
     got: list[dict] = []
 
     def on_ready(report: dict) -> None:
@@ -147,16 +152,19 @@ def _foreground(cfg, rd: RunDir, only, bus, env, progress: Progress | None) -> N
         raise UpFailed(got[0])
 
 
-def _supervisor_argv(cfg, rig: str, only, bus, ready_fd: int) -> list[str]:
+def _supervisor_argv(cfg, rig: str, only, bus, ready_fd: int, owner: int | None = None) -> list[str]:
     argv = [sys.executable, "-m", "rig.supervisor", "--config", str(Path(cfg.path).resolve()), "--name", rig]
     if only is not None:
         argv += ["--only", ",".join(sorted(only))]
     if bus is not None:
         argv += ["--bus", bus]
+    if owner is not None:
+        argv += ["--owner", str(owner)]
     return argv + ["--ready-fd", str(ready_fd)]
 
 
-def _daemon(cfg, rd: RunDir, only, bus, env, timeout_s: float | None, progress: Progress | None) -> None:
+def _daemon(cfg, rd: RunDir, only, bus, env, timeout_s: float | None, progress: Progress | None,
+            owner: int | None = None) -> None:
     """Start ``python -m rig.supervisor`` as a daemon and wait for its readiness report."""
     rd.logs_dir.mkdir(mode=0o700, exist_ok=True)
     log_path = rd.log_path(SUPERVISOR_LOG[:-4])
@@ -165,7 +173,7 @@ def _daemon(cfg, rd: RunDir, only, bus, env, timeout_s: float | None, progress: 
     r, w = os.pipe()
     with open(log_path, "ab") as logf:
         proc = subprocess.Popen(
-            _supervisor_argv(cfg, rd.rig, only, bus, w), stdin=subprocess.DEVNULL, stdout=logf,
+            _supervisor_argv(cfg, rd.rig, only, bus, w, owner), stdin=subprocess.DEVNULL, stdout=logf,
             stderr=subprocess.STDOUT, pass_fds=(w,), start_new_session=True,
             env=dict(env, PYTHONUNBUFFERED="1"), cwd="/",
         )

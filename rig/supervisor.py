@@ -25,6 +25,8 @@ Files in the run directory
 Stopping
     SIGTERM or SIGINT (or the ``down`` request) stops every node with SIGINT, then SIGKILL after
     ``grace_s``; then the brokers the same way; then the supervisor removes its files and exits.
+    With an owner (``--owner PID``, :mod:`rig.owner`), the owner's death, by any signal, stops
+    the rig the same way; without one the rig runs until it is stopped.
 
 Control protocol
     One JSON object per connection on ``supervisor.sock``, one JSON reply, e.g.
@@ -60,6 +62,7 @@ from rig import paths
 from rig.config import RigConfig, load_config
 from rig.control import Control, ControlServer
 from rig.errors import RigError, UsageError
+from rig.owner import OwnerWatch
 from rig.processes import (
     BrokerProcess,
     LaunchContext,
@@ -138,6 +141,8 @@ class Supervisor:
     env : mapping, optional
         The environment of the processes it starts (default ``os.environ``), to which
         ``RIG_NAME``, ``RIG_RUN_ROOT`` and ``PYTHONUNBUFFERED`` are added.
+    owner : int, optional
+        The pid of the process whose death stops the rig (:mod:`rig.owner`); None: none.
     """
 
     def __init__(
@@ -149,8 +154,10 @@ class Supervisor:
         bus_override: str | None = None,
         processes: Callable[[LaunchContext], list[ManagedProcess]] = rig_processes,
         env: Mapping[str, str] | None = None,
+        owner: int | None = None,
     ):
         self.source_cfg = cfg
+        self.owner = owner
         self.registry = processes
         self.env = dict(os.environ if env is None else env)
         self.rig = paths.rig_name(rig, environ=self.env)
@@ -178,6 +185,7 @@ class Supervisor:
         self._old_handlers: dict[int, Any] = {}
         self._old_wakeup: int = -1
         self.ctx: LaunchContext | None = None
+        self._owner: OwnerWatch | None = None
 
     # ------------------------------------------------------------------ paths
     @property
@@ -200,6 +208,7 @@ class Supervisor:
         code = 0
         try:
             self._install_signals()
+            self._watch_owner()
             self._prepare()
             assert self._sel is not None
             self.control.open(self._sel, "accept")
@@ -235,18 +244,18 @@ class Supervisor:
         return p
 
     def _start_all(self) -> None:
-        brokers = [p for p in self.procs.values() if p.spec.kind == "broker"]
+        brokers = [p for p in self.procs.values() if p.spec.kind == "broker" and not self.stop_request]
         for p in brokers:
             self._spawn(p)
         self._wait_brokers(brokers)
         for p in self.procs.values():
-            if p.spec.kind != "broker":
+            if p.spec.kind != "broker" and not self.stop_request:
                 self._spawn(p)
 
     def _wait_brokers(self, brokers: list[Proc]) -> None:
         """Wait (at most up_timeout_s) until every broker serves its socket, so no node starts its own."""
         deadline = time.monotonic() + self.sup.up_timeout_s
-        while time.monotonic() < deadline and not self.stop_request:
+        while time.monotonic() < deadline and not self._check_owner():
             now = time.monotonic()
             self._reap(now)
             self._watchdog(now)
@@ -278,6 +287,8 @@ class Supervisor:
                         pass
                 elif key.data == "accept":
                     self.control.serve_one()
+            if self._check_owner():
+                break
             now = time.monotonic()
             self._reap(now)
             self._watchdog(now)
@@ -488,6 +499,7 @@ class Supervisor:
             "source_config": str(Path(self.source_cfg.path).resolve()),
             "bus_override": self.bus_override,
             "only": sorted(self.only) if self.only is not None else None,
+            "owner": self.owner,
             "supervisor": {
                 "grace_s": self.sup.grace_s,
                 "watchdog_s": self.sup.watchdog_s,
@@ -599,6 +611,24 @@ class Supervisor:
         log.info("%s: %s sent on request", p.spec.name, sig.name)
         return {"ok": True, "node": p.spec.name, "pid": pid, "signal": sig.name}
 
+    # ------------------------------------------------------------------ the owner
+    def _watch_owner(self) -> None:
+        """Watch the owner (its pidfd in the loop's selector); an owner already gone stops the rig."""
+        if self.owner is None:
+            return
+        self._owner = OwnerWatch(self.owner)
+        fd = self._owner.fileno()
+        if fd is not None and self._sel is not None:
+            self._sel.register(fd, selectors.EVENT_READ, "owner")
+        log.info("owner pid %d: the rig stops when it exits", self.owner)
+        self._check_owner()
+
+    def _check_owner(self) -> bool:
+        """Whether the supervisor is to stop: asked to, or its owner has exited."""
+        if self.stop_request is None and self._owner is not None and self._owner.gone():
+            self.stop_request = f"owner pid {self._owner.pid} exited"
+        return self.stop_request is not None
+
     # ------------------------------------------------------------------ signals
     def _install_signals(self) -> None:
         self._sel = selectors.DefaultSelector()
@@ -689,6 +719,8 @@ class Supervisor:
         if self._sel is not None:
             self._sel.close()
             self._sel = None
+        if self._owner is not None:
+            self._owner.close()
         for fd in (self._wake_r, self._wake_w):
             if fd is not None:
                 os.close(fd)
@@ -712,9 +744,9 @@ def setup_logging(stream) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m rig.supervisor --config PATH --name RIG [--only N,..] [--bus B] [--ready-fd FD]``.
+    """``python -m rig.supervisor --config PATH --name RIG [--only N,..] [--bus B] [--owner PID] [--ready-fd FD]``.
 
-    The daemon form of ``rig up``. With ``--ready-fd``, one JSON line is written to that file
+    The daemon form of ``rig up``; with ``--owner``, it stops the rig when process PID exits. With ``--ready-fd``, one JSON line is written to that file
     descriptor when the rig is up or failed to come up (or an ``{"ok": false, "error": ...}``
     line when the supervisor cannot start), and the descriptor is closed.
     """
@@ -723,6 +755,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", required=True)
     ap.add_argument("--only", default=None)
     ap.add_argument("--bus", default=None)
+    ap.add_argument("--owner", type=int, default=None)
     ap.add_argument("--ready-fd", type=int, default=None)
     args = ap.parse_args(argv)
     setup_logging(sys.stderr)
@@ -742,7 +775,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         only = parse_only(args.only, cfg) if args.only else None
-        sup = Supervisor(cfg, args.name, only=only, bus_override=args.bus)
+        sup = Supervisor(cfg, args.name, only=only, bus_override=args.bus, owner=args.owner)
         code = sup.run(on_ready=tell)
     except RigError as exc:
         log.error("%s", exc)

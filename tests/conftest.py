@@ -3,6 +3,10 @@
 Every test gets its own run root (``$RIG_RUN_ROOT``) and a unique rig name (``$RIG_NAME``), so
 brokers, sockets and pid files of one test can never meet another's. Processes are found by
 that run root in their environment, which catches daemonised brokers too.
+
+``$RIG_OWNER`` is this pytest process (:mod:`rig.owner`): every rig a test brings up with
+``rig up`` (or ``rigctl.up``) is stopped by its supervisor when pytest dies, whatever kills it
+(a CI timeout's SIGTERM or SIGKILL), so no test run leaves a rig behind.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ def no_leaks(tmp_path_factory, monkeypatch, request):
     name = "t" + uuid.uuid4().hex[:10]
     monkeypatch.setenv("RIG_RUN_ROOT", str(root))
     monkeypatch.setenv("RIG_NAME", name)
+    monkeypatch.setenv("RIG_OWNER", str(os.getpid()))
     marker = f"RIG_RUN_ROOT={root}".encode()
     yield root
     deadline = time.monotonic() + 5.0

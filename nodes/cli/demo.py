@@ -92,6 +92,7 @@ def main(args) -> int:
                 attach = False
                 bus = args.bus
                 seed = None
+                scratch = args.name is None  # demo-PID-N: its run directories go with the run
 
             res = run_one(sc, A, sub, lockstep=(mode == "lockstep"))
             results.setdefault(name, {})[mode] = res

@@ -62,7 +62,7 @@ class RigSession:
             env["RIG_RUNTIME_DUMP"] = str(self.dump_dir)
         t = time.monotonic()
         try:
-            rigctl.up(self.config, name=self.rig, env=env)
+            rigctl.up(self.config, name=self.rig, env=env, owner=os.getpid())  # dies with the bench
         except RigError as exc:
             lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
             raise RigError(f"rig bench: rig up of {self.config.name} failed: " + " / ".join(lines[:4])) from None

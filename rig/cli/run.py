@@ -69,7 +69,9 @@ def add_subparser(sub) -> None:
 
 
 def run_one(sc: scn.Scenario, args, out_dir: Path | None, lockstep: bool) -> scn.Result:
-    cfg = scn.scenario_config(sc, args.config, out_dir or Path(paths.run_dir()) / "scenario" / sc.name)
+    # (a run directory only for a generated configuration: a plain run leaves none behind)
+    scratch_dir = out_dir or Path(paths.run_dir(create=bool(sc.scenario.overrides))) / "scenario" / sc.name
+    cfg = scn.scenario_config(sc, args.config, scratch_dir)
     rec = (out_dir / f"{'lockstep' if lockstep else 'hil'}-{sc.scenario.record}") if out_dir else None
     prog = ProgressLine(sc.name)
     if lockstep:
@@ -77,10 +79,13 @@ def run_one(sc: scn.Scenario, args, out_dir: Path | None, lockstep: bool) -> scn
         drv: scn.Driver = scn.LockstepDriver(cfg, seed=seed, record=rec)
     else:
         rig = getattr(args, "name", None)
+        # a rig named for this run alone leaves no run directory (its logs go to the report)
+        scratch = getattr(args, "scratch", not rig)
         if not rig:
             rig = paths.rig_name(None) + "-run" if getattr(args, "attach", False) else f"run{os.getpid()}"
         drv = scn.LiveDriver(cfg, paths.rig_name(rig), record=rec, attach=getattr(args, "attach", False),
-                             bus=getattr(args, "bus", None))
+                             bus=getattr(args, "bus", None), scratch=scratch,
+                             keep_logs=out_dir / "hil-logs" if out_dir else None)
     res = scn.run(sc, drv, progress=prog)
     prog.done(f"[{sc.name} {res.mode}] {'PASSED' if res.passed else 'FAILED'} "
               f"({sum(c.passed for c in res.checks)}/{len(res.checks)} checks, {res.wall_s:.1f} s)")

@@ -1,6 +1,6 @@
 """``rig up``: start a rig (its brokers and every node) under a supervisor.
 
-``rig up [--config FILE] [--name RIG] [--only NODES] [--foreground] [--bus BACKEND]``
+``rig up [--config FILE] [--name RIG] [--only NODES] [--foreground] [--bus BACKEND] [--owner PID]``
 
 The supervisor runs as a daemon (its log in ``RUN_DIR/logs/supervisor.log``) unless
 ``--foreground``. ``rig up`` returns when every node is running and, for the nodes on the
@@ -10,6 +10,10 @@ not come up and why, tears the rig down and exits 1. A rig that is already up is
 
 ``--bus BACKEND`` replaces the backend of every ``[bus.*]`` table (for example ``rigbus`` on a
 machine that has vcan0): the nodes then load the generated ``RUN_DIR/rig.toml``.
+
+``--owner PID`` (default ``$RIG_OWNER``) ties the rig to that process: when it exits, by any
+signal, the supervisor stops the rig as ``rig down`` does. Tools and tests that bring a rig up
+for a run of their own use it; without it the rig stays up until ``rig down``.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ def add_subparser(sub) -> None:
                    help="start only these nodes (comma-separated, may be repeated)")
     p.add_argument("--foreground", action="store_true", help="supervise in this process until Ctrl-C")
     p.add_argument("--bus", metavar="BACKEND", help=f"override every [bus.*].backend ({', '.join(BACKENDS)})")
+    p.add_argument("--owner", metavar="PID",
+                   help="stop the rig when process PID exits (default: $RIG_OWNER; none: the rig stays up)")
     p.set_defaults(func=run_up)
 
 
@@ -47,7 +53,7 @@ def run_up(args) -> int:
 
     try:
         rigctl.up(args.config, name=args.name, only=args.only, bus=args.bus,
-                  foreground=args.foreground, progress=progress)
+                  foreground=args.foreground, progress=progress, owner=args.owner)
     except rigctl.UpFailed:
         return 1  # the report is printed
     return 0

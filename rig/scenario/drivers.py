@@ -196,18 +196,24 @@ class LiveDriver(Driver):
     It brings the rig up with ``rig up`` (unless ``attach``), records every bus through
     :class:`rig.recorder.Recorder`, sends authenticated MON_CMD and TEST_CMD frames, asks the
     supervisor for node faults (kill, stop) and the embedded broker for bus faults, and brings
-    the rig down at the end if it brought it up.
+    the rig down at the end if it brought it up. The rig it brings up is owned by this process
+    (:mod:`rig.owner`): if the process dies before :meth:`stop`, the rig stops by itself.
+
+    ``scratch``: the rig's name is this run's alone, so its run directory goes when the rig is
+    down (its logs are copied to ``keep_logs`` first, when given): nothing is left behind.
     """
 
     mode = "hil"
 
     def __init__(self, cfg, rig: str, record: Path | None = None, attach: bool = False, bus: str | None = None,
-                 progress: Callable[[str], None] | None = None):
+                 progress: Callable[[str], None] | None = None, scratch: bool = False, keep_logs: Path | None = None):
         from rig import paths
 
         self.cfg = cfg
         self.rig = rig
         self.attach = attach
+        self.scratch = scratch and not attach
+        self.keep_logs = keep_logs
         self.bus_override = bus
         self.run_dir = paths.run_dir(rig, cfg.rig.run_root)
         self.rundir = RunDir(rig, self.run_dir)
@@ -235,12 +241,16 @@ class LiveDriver(Driver):
 
         if not self.attach:
             self.progress(f"rig up {self.rig}")
+            self._up = True  # from here on stop() brings it down, even after a Ctrl-C in rig up
             try:
-                rigctl.up(Path(self.cfg.path).resolve(), name=self.rig, bus=self.bus_override or None)
+                # owned by this process: the rig stops when it dies, however (a timeout's SIGKILL)
+                rigctl.up(Path(self.cfg.path).resolve(), name=self.rig, bus=self.bus_override or None,
+                          owner=os.getpid())
             except RigError as exc:
+                if isinstance(exc, rigctl.AlreadyUp):
+                    self._up = False  # not ours: left alone
                 msg = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
                 raise RigError(f"rig up failed: {' / '.join(msg[:4])}") from None
-            self._up = True
         cfg = self.cfg
         if self.bus_override:
             cfg = load_config(self.run_dir / "rig.toml")
@@ -421,6 +431,17 @@ class LiveDriver(Driver):
                 except rigctl.NotUp:
                     pass
                 self._up = False
+            if self.scratch:
+                self._remove_run_dir()
+
+    def _remove_run_dir(self) -> None:
+        """Remove the run directory of a rig that was this run's alone (its logs kept if asked)."""
+        import shutil
+
+        logs = self.run_dir / "logs"
+        if self.keep_logs is not None and logs.is_dir():
+            shutil.copytree(logs, self.keep_logs, dirs_exist_ok=True)
+        shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
 class _BusTap(can.Listener):

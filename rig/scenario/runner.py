@@ -61,8 +61,8 @@ def run(sc: Scenario, driver: Driver, *, progress: Callable[[float, float, str],
     """Run a scenario on a driver and evaluate its checks."""
     wall0 = time.monotonic()
     done: list[dict] = []
-    driver.start()
     try:
+        driver.start()  # (inside: a Ctrl-C half way through starting still stops what started)
         m0 = driver.metrics()
         d = sc.scenario.duration_s
         for a in sorted(sc.actions, key=lambda a: a.at_s):

@@ -72,6 +72,8 @@ PASSED_ENV = (
 )
 #: Prefixes of variables passed through as well.
 PASSED_PREFIXES = ("RIG_", "LC_")
+#: Never passed: a host process id means nothing in the guest (``$RIG_OWNER``, see rig.owner).
+HOST_ONLY_ENV = ("RIG_OWNER",)
 #: Always set in the guest: the serial console is no terminal, and pytest's summary stays plain.
 FORCED_ENV = {"TERM": "dumb", "RIG_IN_VM": "1"}
 
@@ -114,10 +116,12 @@ class VmSpec:
 def guest_env(environ: Mapping[str, str], extra: dict[str, str] | None = None) -> dict[str, str]:
     """The environment the command gets in the guest, taken from the caller's ``environ``.
 
-    Variables in :data:`PASSED_ENV` and those starting with ``RIG_`` or ``LC_`` pass through;
+    Variables in :data:`PASSED_ENV` and those starting with ``RIG_`` or ``LC_`` pass through (but
+    :data:`HOST_ONLY_ENV`);
     ``TERM=dumb`` and ``RIG_IN_VM=1`` are forced; ``extra`` (``-e NAME=VALUE``) is applied last.
     """
-    env = {k: v for k, v in environ.items() if k in PASSED_ENV or k.startswith(PASSED_PREFIXES)}
+    env = {k: v for k, v in environ.items()
+           if (k in PASSED_ENV or k.startswith(PASSED_PREFIXES)) and k not in HOST_ONLY_ENV}
     env.setdefault("PATH", "/usr/local/bin:/usr/bin:/bin:/usr/local/sbin:/usr/sbin:/sbin")
     env.setdefault("HOME", "/root")
     env.update(FORCED_ENV)
