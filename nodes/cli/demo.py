@@ -72,6 +72,13 @@ def table(results: dict[str, dict[str, scn.Result]]) -> list[str]:
 
 
 def main(args) -> int:
+    from rig.signals import Signals
+
+    with Signals():  # SIGTERM and SIGHUP stop the demo like Ctrl-C: each rig goes down, nothing is left
+        return _main(args)
+
+
+def _main(args) -> int:
     t_start = time.monotonic()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+# The signal handling of long-running commands (rig.signals; the scenario driver uses it too).
+from rig.signals import Signals  # noqa: F401
 from typing import Any
 from collections.abc import Callable
 
@@ -235,48 +238,3 @@ def reconnect_count(bus: can.BusABC) -> int | None:
     return None
 
 
-class Signals:
-    """Signal handling of a long-running command, restored when it is done.
-
-    ``with Signals() as sig:`` makes SIGTERM and SIGHUP end the command like Ctrl-C (a
-    KeyboardInterrupt, so ``finally`` blocks close buses and files); ``sig.quiet()`` then ignores
-    SIGINT, SIGTERM and SIGHUP while the command writes its last bytes. Outside the main thread (a
-    command run from a test's thread) nothing is changed.
-    """
-
-    def __init__(self):
-        self._saved: dict = {}
-
-    def _set(self, sig, handler) -> None:
-        import signal
-
-        if threading.current_thread() is not threading.main_thread():
-            return
-        try:
-            old = signal.signal(sig, handler)
-        except (ValueError, OSError):
-            return
-        self._saved.setdefault(sig, old)
-
-    def __enter__(self) -> Signals:
-        import signal
-
-        def _raise(signum, frame):
-            raise KeyboardInterrupt
-
-        self._set(signal.SIGTERM, _raise)
-        self._set(signal.SIGHUP, _raise)
-        return self
-
-    def quiet(self) -> None:
-        import signal
-
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            self._set(sig, signal.SIG_IGN)
-
-    def __exit__(self, *exc) -> None:
-        import signal
-
-        for sig, old in self._saved.items():
-            signal.signal(sig, old)
-        self._saved.clear()

@@ -119,7 +119,10 @@ def _rig_run(args) -> int:
     tet = Path(args.tet) if args.tet else None
     if tet is not None and not tet.parent.is_dir():
         raise UsageError(f"rig bench: --tet {args.tet}: directory {tet.parent} does not exist")
-    res = bench.run(args.quick, args.json, config=args.config, soak_s=args.soak, plan=plan)
+    from rig.signals import Signals
+
+    with Signals():  # SIGTERM and SIGHUP stop the bench like Ctrl-C: its rig goes down (and dies with it anyway)
+        res = bench.run(args.quick, args.json, config=args.config, soak_s=args.soak, plan=plan)
     print(bench.report(res))
     if md is not None:
         md.write_text(bench.markdown(res) + "\n")

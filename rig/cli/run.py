@@ -102,6 +102,13 @@ def print_result(res: scn.Result, out=sys.stdout) -> None:
 
 
 def main(args) -> int:
+    from rig.signals import Signals
+
+    with Signals():  # SIGTERM and SIGHUP stop the run like Ctrl-C: the rig goes down, nothing is left
+        return _main(args)
+
+
+def _main(args) -> int:
     sc = scn.load_scenario(args.scenario)
     out_dir = Path(args.report) if args.report else None
     results = []

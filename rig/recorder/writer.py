@@ -119,7 +119,7 @@ class _BLFWriter(can.BLFWriter):
 def _mf4_writer(path: Path) -> can.Listener:
     """python-can's MF4 writer (ASAM MDF 4.10 bus logging through asammdf), whose measurement
     starts at the recording's first item (:meth:`rebase`) instead of at its construction."""
-    from datetime import datetime, timezone
+    from datetime import UTC, datetime
 
     from can.io.mf4 import MF4Writer
 
@@ -128,7 +128,7 @@ def _mf4_writer(path: Path) -> can.Listener:
             """Start the measurement at ``t`` (unix seconds): the header's start time, and the
             origin of the records' times."""
             t = round(t, 6)  # the header keeps microseconds: the records' origin is the same time
-            self._mdf.header.start_time = datetime.fromtimestamp(t, timezone.utc)
+            self._mdf.header.start_time = datetime.fromtimestamp(t, UTC)
             self.last_timestamp = self._start_time = t
 
     return _MF4Writer(path)

@@ -17,6 +17,7 @@ from collections.abc import Callable
 import can
 
 from rig import profile, rigctl
+from rig.signals import deferred_interrupts
 from rig.config import load_config
 from rig.dbc import Codec
 from rig.errors import RigError, UsageError
@@ -403,6 +404,12 @@ class LiveDriver(Driver):
         return {n: m for n, m in got.items() if m is not None}
 
     def stop(self) -> None:
+        """Close the recording and the buses, bring the rig down: to the end, even through a
+        Ctrl-C (held back until the rig is down, then raised)."""
+        with deferred_interrupts():
+            self._stop()
+
+    def _stop(self) -> None:
         try:
             if self._injector is not None:  # ends any timed supervisor/bus fault it still holds
                 self._injector.close()
