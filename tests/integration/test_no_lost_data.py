@@ -184,14 +184,12 @@ def numbered(frames) -> dict[tuple[str, int], list[int]]:
 
 
 def log_frames_three_ways(path: Path) -> tuple[list, int, int]:
-    """The frames of a .log by the rig's reader, and the frame counts by python-can's reader of
-    its candump lines and by cantools' candump parser; every line must be a comment or a frame."""
+    """The frames of a .log by the rig's reader, and the frame counts by python-can's reader
+    (``can.LogReader``, the file as it is) and by cantools' candump parser."""
     text = path.read_text()
-    lines = [ln for ln in text.split("\n") if ln.strip()]
-    frames_lines = [ln for ln in lines if not ln.startswith("#")]
-    assert all(ln.startswith("# (") for ln in lines if ln.startswith("#"))
+    assert not [ln for ln in text.split("\n") if ln.startswith("#")], "frame lines only (the events are beside it)"
     assert text.endswith("\n"), "the last line is whole"
-    n_pycan = len(list(can.CanutilsLogReader(io.StringIO("\n".join(frames_lines) + "\n"))))
+    n_pycan = len(list(can.LogReader(str(path))))
     n_cantools = sum(1 for _ in cantools.logreader.Parser(io.StringIO(text)))
     rec = read_recording(path)
     assert rec.bad_lines == 0
@@ -313,23 +311,47 @@ def test_sigkill_under_load_leaves_a_readable_prefix(tmp_path, suffix):
         assert seq == list(range(len(seq))), f"{key}: frames in the file are not a gap-free prefix"
 
 
-@pytest.mark.xfail(strict=True, reason="rig/recorder.py Recorder._write_event: a .log file gets its events "
-                   "(start, stop, faults, gaps) as '# (T) rig ...' lines, which python-can 4.6's "
-                   "CanutilsLogReader does not skip: can.LogReader('x.log') raises ValueError (too many values "
-                   "to unpack) at the first one, so python-can tools (can.player, can.logconvert) cannot read a "
-                   "rig .log; fix: keep .log pure candump -L and put its events in a sidecar FILE.log.events "
-                   "(as for .mf4), or make the comment lines opt-in")
-def test_python_can_reads_a_recorded_log_as_it_is(tmp_path):
+def test_every_reader_reads_a_recorded_log_as_it_is(tmp_path):
+    """python-can's CanutilsLogReader and can.LogReader, ``python -m can.player`` and
+    ``cantools decode`` read the recorded .log as it is, each counting the broker's frames
+    (can-utils' log2asc and canplayer: tests/vcan/test_recording_can_utils.py, in the VM)."""
+    from rig.dbc import Codec
+
     out = tmp_path / "plain.log"
+    codec = Codec(ROOT / "dbc" / "dcs.dbc", "dcs")
     rec = Recording(out)
     try:
         with can.Bus(interface="rigbus", channel="dcs", receive=False) as b:
-            for i in range(10):
-                b.send(can.Message(arbitration_id=0x123, data=bytes([i]), is_extended_id=False))
-        _wait(lambda: rec.delivered("dcs") == 10, 20, "delivered")
+            for i in range(200):  # DBC frames, so that cantools decodes each of them
+                b.send(codec.encode("REF", {"CYCLE_COUNT": i % 4, "MASTER_ID": 1}))
+        _wait(lambda: rec.delivered("dcs") == 200, 20, "delivered")
+        on_bus = _stats("dcs")["frames"]
         rc, err = rec.stop(signal.SIGINT)
     finally:
         rec.kill()
         _stop_brokers()
     assert rc == 0, err
-    assert len(list(can.LogReader(str(out)))) == 10
+    assert on_bus == 200
+    assert len(list(can.CanutilsLogReader(str(out)))) == len(list(can.LogReader(str(out)))) == on_bus
+    # cantools decode: every line decoded (`... :: REF(...)`)
+    dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ROOT / "dbc" / "dcs.dbc")],
+                         stdin=open(out), capture_output=True, text=True, timeout=60)
+    assert dec.returncode == 0, dec.stderr
+    assert sum(" :: REF(" in line for line in dec.stdout.splitlines()) == on_bus, dec.stdout[-500:]
+    # python -m can.player plays it back onto the bus, frame for frame
+    listen = can.Bus(interface="rigbus", channel="harness")
+    try:
+        play = subprocess.run([sys.executable, "-m", "can.player", "-i", "rigbus", "-c", "harness", "--ignore-timestamps",
+                               str(out)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert play.returncode == 0, play.stderr
+        got = []
+        while len(got) < on_bus:
+            m = listen.recv(timeout=10.0)
+            assert m is not None, f"{len(got)} of {on_bus} frames played back"
+            got.append(m)
+    finally:
+        listen.shutdown()
+        _stop_brokers()
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in can.LogReader(str(out))]
+    # the events are beside the file
+    assert [e.kind for e in read_recording(out).events][-1] == "stop"

@@ -16,7 +16,7 @@ import pytest
 
 from rig import faults, paths, secoc
 from rig.dbc import Codec
-from rig.recorder import Recorder, read_recording
+from rig.recorder import Recorder, events_path, read_events_file, read_recording
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_dump_rigbus import ROOT, Proc, rig_cmd, wait_clients  # noqa: E402
@@ -75,9 +75,11 @@ def test_record_sigterm_keeps_everything_and_stamps_faults(tmp_path):
     inj = next(e for e in rec.events if e.kind == "fault-inject")
     assert inj.fields["fault"] == "loe" and inj.fields["value"] == "0.4" and inj.fields["auth"] == "ok"
     assert se.strip().endswith(f"events to {out}")
-    # the .log is candump -L with '#' comment lines: canplayer-style readers skip them
+    # the .log is pure candump -L, which python-can reads as it is; the events are beside it
     text = out.read_text().splitlines()
-    assert all(line.startswith(("(", "# (")) for line in text)
+    assert all(line.startswith("(") for line in text)
+    assert len(list(can.LogReader(str(out)))) == len(text) == len(rec.frames)
+    assert [e.kind for e in read_events_file(events_path(out))] == kinds
 
 
 def test_record_sigkill_leaves_a_readable_blf(tmp_path):
@@ -148,8 +150,9 @@ def test_broker_restart_is_stamped_as_a_gap(tmp_path):
     assert ids == [0x301, 0x302]
 
 
-def test_replay_onto_the_bus_keeps_timing(tmp_path):
-    src = tmp_path / "src.log"
+@pytest.mark.parametrize("suffix", [".log", ".mf4"])
+def test_replay_onto_the_bus_keeps_timing(tmp_path, suffix):
+    src = tmp_path / f"src{suffix}"
     t0 = 1_700_000_000.0
     with Recorder(src) as rec:
         for i in range(40):
