@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -377,3 +378,20 @@ def test_sigkilled_recorder_leaves_a_readable_file(tmp_path, suffix):
     if suffix == ".log":
         body = [line for line in path.read_text().splitlines() if not line.startswith("#")]
         assert len(list(can.CanutilsLogReader(io.StringIO("\n".join(body) + "\n")))) >= flushed
+
+
+@pytest.mark.skipif(shutil.which("log2asc") is None, reason="can-utils is not installed (apt-get install can-utils)")
+def test_can_utils_log2asc_converts_a_recorded_log(tmp_path):
+    """log2asc needs no CAN interface: it reads the .log as it is (canplayer: tests/vcan, in the VM)."""
+    path = tmp_path / "run.log"
+    with Recorder(path) as rec:
+        for bus, m in frames(10):
+            rec.record(m, bus)
+        rec.stamp("fault-inject", {"fault": "lock", "target": "a8"}, t=T0 + 0.05)
+    asc = tmp_path / "run.asc"
+    r = subprocess.run(["log2asc", "-I", str(path), "-O", str(asc), "dcs", "harness"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    want = [m for _, m in frames(10) if not m.is_error_frame]
+    got = [m for m in can.ASCReader(str(asc)) if not m.is_error_frame]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in want]
