@@ -65,13 +65,18 @@ def test_commands_on_a_missing_rig_are_one_line(capsys):
         assert err == f'error: rig "{name}" is not up (no supervisor in {d})\n', (argv, err)
 
 
-def test_up_refuses_bad_arguments_before_starting_anything(capsys):
+def test_up_refuses_bad_arguments_before_starting_anything(capsys, monkeypatch):
     assert main(["up", "--only", "daq1,acta8"]) == 2
     assert 'no node "acta8"' in capsys.readouterr().err
     assert main(["up", "--bus", "vcan"]) == 2
     assert "expected one of auto, socketcan, rigbus, udp_multicast, virtual" in capsys.readouterr().err
     assert main(["up", "--name", "bad/name"]) == 2
     assert "rig name" in capsys.readouterr().err
+    assert main(["up", "--owner", "me"]) == 2
+    assert capsys.readouterr().err == "error: rig up --owner: expected a process id (a positive integer), got 'me'\n"
+    monkeypatch.setenv("RIG_OWNER", "-1")
+    assert main(["up"]) == 2
+    assert capsys.readouterr().err == "error: $RIG_OWNER: expected a process id (a positive integer), got '-1'\n"
     assert not (paths.run_dir(create=False) / "supervisor.pid").exists()
 
 
