@@ -14,7 +14,9 @@ suffix     writer                        events (fault injections, clearances, g
 ``.blf``   ``can.BLFWriter``             GLOBAL_MARKER objects (``log_event``)
 ``.mf4``   ``can.io.mf4.MF4Writer``      ``FILE.events.jsonl`` beside it (python-can's MF4
            (asammdf; ASAM MDF 4.10       writer keeps no events); the file is written when
-           CAN_DataFrame bus logging)    the recording stops
+           CAN_DataFrame bus logging;    the recording stops
+           data frames in batches:
+           :mod:`rig.recorder.mdf`)
 =========  ============================  =================================================
 
 Channels keep the bus names ("dcs", "harness") in ``.log`` files. ``.asc``, ``.blf`` and
@@ -44,7 +46,8 @@ SIGKILLed recorder leaves a file that python-can reads up to its last flush. ``s
 SIGINT/SIGTERM) writes the format's trailer.
 
 The rooms: :mod:`rig.recorder.events` (events and fault intervals), :mod:`rig.recorder.formats`
-(suffixes), :mod:`rig.recorder.stamps` (fault stamps from TEST_CMD frames),
+(suffixes, the events file's name), :mod:`rig.recorder.stamps` (fault stamps from TEST_CMD frames),
+:mod:`rig.recorder.mdf` (the .mf4 writer),
 :mod:`rig.recorder.writer` (:class:`Recorder`) and :mod:`rig.recorder.reader`; every name is
 importable from ``rig.recorder`` as well.
 """

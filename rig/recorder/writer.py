@@ -116,24 +116,6 @@ class _BLFWriter(can.BLFWriter):
         self.file.flush()
 
 
-def _mf4_writer(path: Path) -> can.Listener:
-    """python-can's MF4 writer (ASAM MDF 4.10 bus logging through asammdf), whose measurement
-    starts at the recording's first item (:meth:`rebase`) instead of at its construction."""
-    from datetime import UTC, datetime
-
-    from can.io.mf4 import MF4Writer
-
-    class _MF4Writer(MF4Writer):
-        def rebase(self, t: float) -> None:
-            """Start the measurement at ``t`` (unix seconds): the header's start time, and the
-            origin of the records' times."""
-            t = round(t, 6)  # the header keeps microseconds: the records' origin is the same time
-            self._mdf.header.start_time = datetime.fromtimestamp(t, UTC)
-            self.last_timestamp = self._start_time = t
-
-    return _MF4Writer(path)
-
-
 class Recorder(can.Listener):
     """Write frames and stamped events to one file; format by suffix.
 
@@ -205,8 +187,10 @@ class Recorder(can.Listener):
                 self._file = None
                 self.writer = _BLFWriter(self.path)
             else:
+                from rig.recorder.mdf import MF4Writer  # (asammdf: imported for .mf4 only)
+
                 self._file = None
-                self.writer = _mf4_writer(self.path)
+                self.writer = MF4Writer(self.path)
             if self.events_path is not None:
                 self._sidecar = _LineFile(self.events_path)
             elif self.format == ".log":

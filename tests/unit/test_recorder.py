@@ -395,3 +395,40 @@ def test_can_utils_log2asc_converts_a_recorded_log(tmp_path):
     want = [m for _, m in frames(10) if not m.is_error_frame]
     got = [m for m in can.ASCReader(str(asc)) if not m.is_error_frame]
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in want]
+
+
+def test_mf4_batches_hold_what_python_cans_own_writer_writes(tmp_path):
+    """The rig's MF4 writer appends data frames in batches; record for record, the file is the
+    one python-can's MF4Writer writes (read back by python-can's MF4Reader and asammdf)."""
+    pytest.importorskip("asammdf", reason="the [mdf] extra (in [test]) installs asammdf")
+    from can.io.mf4 import MF4Reader
+    from can.io.mf4 import MF4Writer as PyCanMF4Writer
+
+    from rig.recorder.mdf import BATCH, MF4Writer
+
+    msgs = [can.Message(timestamp=T0 + 0.001 * i, arbitration_id=(0x18FF0000 + i) if i % 5 == 0 else 0x100 + i % 9,
+                        is_extended_id=i % 5 == 0, data=bytes((i + k) % 256 for k in range(i % 9)), channel=1 + i % 2,
+                        is_rx=i % 7 != 0)
+            for i in range(BATCH + 500)]  # more than a batch: two appends and the rest at stop
+    msgs.insert(10, can.Message(timestamp=T0 + 0.0105, arbitration_id=0x7FF, is_remote_frame=True, dlc=2, channel=1))
+    ours, theirs = tmp_path / "ours.mf4", tmp_path / "theirs.mf4"
+    w = MF4Writer(ours)
+    w.rebase(T0)
+    ref = PyCanMF4Writer(theirs)
+    for m in msgs:
+        w.on_message_received(m)
+        ref.on_message_received(m)
+    w.stop()
+    ref.stop()
+
+    def back(path):
+        r = MF4Reader(str(path))
+        try:
+            return [(round(m.timestamp, 6), m.arbitration_id, m.is_extended_id, m.is_remote_frame, bytes(m.data), m.dlc,
+                     m.channel, m.is_rx) for m in r]
+        finally:
+            r.stop()
+
+    got, want = back(ours), back(theirs)
+    assert len(got) == len(msgs)
+    assert got == want
