@@ -240,7 +240,8 @@ def test_node_faults_runtime_and_supervisor(up):
 
 def test_bus_faults_and_stamps_in_a_recording(up, tmp_path):
     log = tmp_path / "run.log"
-    rec = rig_popen("record", str(log), "-q")
+    # the stamps as comment lines in the .log itself (the default puts them in run.events.jsonl)
+    rec = rig_popen("record", str(log), "-q", "--events-inline")
     try:
         wait_for(lambda: log.exists() and "rig recording" in log.read_text(), 30, "the recording started")
         ok(rig("fault", "inject", "lock", "a8"))

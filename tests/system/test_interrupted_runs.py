@@ -95,8 +95,9 @@ MOMENTS = {
 }
 
 
-def interrupt(argv: list[str], run_root: Path, moment: str, timeout_s: float = 240.0) -> tuple[int, str]:
-    """Run ``argv``; Ctrl-C at ``moment``; its exit code and output."""
+def interrupt(argv: list[str], run_root: Path, moment: str, timeout_s: float = 240.0,
+              sig: int = signal.SIGINT) -> tuple[int, str]:
+    """Run ``argv``; Ctrl-C (or ``sig``) to its process group at ``moment``; its exit code and output."""
     env = dict(os.environ)
     env.pop("RIG_OWNER", None)  # the command owns its rigs itself
     p = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -108,7 +109,7 @@ def interrupt(argv: list[str], run_root: Path, moment: str, timeout_s: float = 2
             assert p.poll() is None, f"ended before the moment {moment!r}: {p.communicate()[0][-2000:]}"
             assert time.monotonic() - t0 < timeout_s, f"moment {moment!r} not reached in {timeout_s:g} s"
             time.sleep(0.05)
-        os.killpg(p.pid, signal.SIGINT)
+        os.killpg(p.pid, sig)
         out, _ = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
@@ -144,3 +145,30 @@ def test_rig_demo_interrupted_leaves_nothing(tmp_path, no_leaks, moment):
                         no_leaks, moment)
     assert rc == 130 and out.rstrip().endswith("interrupted"), out[-2000:]
     assert_as_found(no_leaks, out)
+
+
+def test_rig_run_ended_by_sigterm_leaves_nothing(tmp_path, no_leaks):
+    """SIGTERM (a CI timeout, `kill`) ends it as Ctrl-C does."""
+    sc = tmp_path / "short.toml"
+    sc.write_text(SCENARIO)
+    rc, out = interrupt([sys.executable, "-m", "rig.cli.main", "run", str(sc), "--bus", "rigbus"], no_leaks, "running",
+                        sig=signal.SIGTERM)
+    assert rc == 130 and out.rstrip().endswith("interrupted"), out[-2000:]
+    assert_as_found(no_leaks, out)
+
+
+def test_rig_run_killed_leaves_no_rig_running(tmp_path, no_leaks):
+    """SIGKILL gives it no time to clean up: its rig stops by itself (it dies with its owner);
+    only the run directory's logs are left."""
+    sc = tmp_path / "short.toml"
+    sc.write_text(SCENARIO)
+    rc, out = interrupt([sys.executable, "-m", "rig.cli.main", "run", str(sc), "--bus", "rigbus"], no_leaks, "running",
+                        sig=signal.SIGKILL)
+    t_kill = time.monotonic()
+    assert rc == -signal.SIGKILL
+    while (procs_of(no_leaks) or list(no_leaks.rglob("*.sock"))) and time.monotonic() - t_kill < 5.0:
+        time.sleep(0.1)
+    left = procs_of(no_leaks), sorted(str(p) for p in no_leaks.rglob("*.sock"))
+    for pid in left[0]:
+        os.kill(pid, signal.SIGKILL)
+    assert left == ([], []), f"left 5 s after the SIGKILL: {left}"
