@@ -319,7 +319,8 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
         cap = rig.capture("dcs")
         log_path = tmp_path / "through-broker-kill.log"
         rec = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "record", str(log_path), "dcs",
-                                "--name", rig.name, "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                "--name", rig.name, "-q", "--events-inline"],  # the gap stamp in the .log
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             # recording (its start stamp and frames flushed to the file) before the fault
             rig.wait_for(lambda: log_path.exists() and " rig recording " in log_path.read_text()
