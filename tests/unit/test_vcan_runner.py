@@ -61,7 +61,8 @@ def test_run_script_refuses_bad_variable_names_and_no_command(tmp_path):
 
 
 def test_guest_env_passes_rig_and_locale_and_forces_term():
-    host = {"PATH": "/x/bin:/usr/bin", "HOME": "/home/u", "RIG_NAME": "r1", "RIG_RUN_ROOT": "/tmp/rr", "LC_ALL": "C", "TERM": "xterm-256color", "SSH_AUTH_SOCK": "/s", "DISPLAY": ":0", "VIRTUAL_ENV": "/v"}
+    # (RIG_OWNER, a host pid, means nothing in the guest: not passed)
+    host = {"PATH": "/x/bin:/usr/bin", "HOME": "/home/u", "RIG_NAME": "r1", "RIG_RUN_ROOT": "/tmp/rr", "LC_ALL": "C", "TERM": "xterm-256color", "SSH_AUTH_SOCK": "/s", "DISPLAY": ":0", "VIRTUAL_ENV": "/v", "RIG_OWNER": "4242"}
     env = vm.guest_env(host, {"EXTRA": "1", "TERM": "dumb"})
     assert env == {"PATH": "/x/bin:/usr/bin", "HOME": "/home/u", "RIG_NAME": "r1", "RIG_RUN_ROOT": "/tmp/rr", "LC_ALL": "C", "VIRTUAL_ENV": "/v", "TERM": "dumb", "RIG_IN_VM": "1", "EXTRA": "1"}
     assert vm.guest_env({})["PATH"].endswith("/sbin") and vm.guest_env({})["HOME"] == "/root"
