@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from rig.bench.figures import NO_SAMPLES, pct, rounded
-from rig.bench.machine import fifo
+from rig.bench.machine import bench_child
 from rig.errors import ConfigError, RigError
 from rig.profile import LatencyProbe
 
@@ -319,7 +319,7 @@ class MonitorProcess:
         with open(self.log, "wb") as logf:
             self.proc = subprocess.Popen([sys.executable, "-m", "rig.bench", "--monitor", str(config), rig, str(self.out)],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf,
-                                         preexec_fn=fifo(prio))
+                                         preexec_fn=bench_child(prio))
         self._th = threading.Thread(target=self._follow, daemon=True)
         self._th.start()
 

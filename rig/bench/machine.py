@@ -86,6 +86,35 @@ def fifo(prio: int) -> Callable[[], None] | None:
     return setup
 
 
+#: prctl(2) option: the signal a process gets when the thread that started it dies.
+_PR_SET_PDEATHSIG = 1
+
+
+def bench_child(prio: int) -> Callable[[], None]:
+    """A ``preexec_fn`` for the bench's own processes: SCHED_FIFO at ``prio`` (when permitted,
+    and ``prio`` > 0), and SIGKILL when the bench dies (a bench ended by SIGTERM or SIGKILL
+    leaves no bare loop or node of its own spinning: Linux's parent-death signal)."""
+    import ctypes
+    import signal
+
+    rt = fifo(prio)
+    parent = os.getpid()
+    kill = int(signal.SIGKILL)
+    try:  # looked up here: the child, between fork and exec, only calls it
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        prctl = None
+
+    def setup() -> None:
+        if prctl is not None:
+            prctl(_PR_SET_PDEATHSIG, kill, 0, 0, 0)
+        if os.getppid() != parent:  # the bench died before the signal was set
+            os._exit(1)
+        if rt is not None:
+            rt()
+    return setup
+
+
 def loadavg() -> list[float] | None:
     """The load averages over 1, 5 and 15 minutes."""
     try:

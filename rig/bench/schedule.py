@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from rig.bench.figures import pct
-from rig.bench.machine import fifo, proc_cpu_s
+from rig.bench.machine import bench_child, proc_cpu_s
 from rig.node import Node, Tx
 from rig.rundir import RunDir
 
@@ -262,7 +262,7 @@ def _start_nodes(setup: _Setup, procs: _Procs, prog: Any) -> None:
         with open(setup.tmp / f"{n}.log", "wb") as log:
             procs.nodes[n] = subprocess.Popen(
                 [sys.executable, "-m", "rig.runtime", "--config", str(setup.path), "--name", setup.rig, "--node", n],
-                stdout=log, stderr=subprocess.STDOUT, env=setup.env, preexec_fn=fifo(setup.prios[n]))
+                stdout=log, stderr=subprocess.STDOUT, env=setup.env, preexec_fn=bench_child(setup.prios[n]))
 
 
 def _fully_synced(setup: _Setup) -> bool:
@@ -308,7 +308,7 @@ def _bare_out(setup: _Setup) -> Path:
 
 def _start_bare_loop(setup: _Setup, procs: _Procs, duration: float) -> None:
     procs.bare = subprocess.Popen([sys.executable, "-m", "rig.schedule_bench", "--bare-loop", str(duration),
-                                   str(_bare_out(setup))], preexec_fn=fifo(max(setup.prios.values(), default=0)))
+                                   str(_bare_out(setup))], preexec_fn=bench_child(max(setup.prios.values(), default=0)))
 
 
 def _measured_pids(setup: _Setup, procs: _Procs) -> dict[str, int]:

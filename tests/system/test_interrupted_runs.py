@@ -130,6 +130,17 @@ def assert_as_found(run_root: Path, out: str) -> None:
     assert left == ([], []), f"left behind (processes, files): {left}; output: {out[-1500:]}"
 
 
+def assert_no_rig_within(run_root: Path, t_kill: float, within_s: float, what: str) -> None:
+    """No process and no socket under ``run_root`` ``within_s`` after ``t_kill`` (the run
+    directory's logs may stay: a killed command cleans up nothing itself)."""
+    while (procs_of(run_root) or list(run_root.rglob("*.sock"))) and time.monotonic() - t_kill < within_s:
+        time.sleep(0.1)
+    left = procs_of(run_root), sorted(str(p) for p in run_root.rglob("*.sock"))
+    for pid in left[0]:
+        os.kill(pid, signal.SIGKILL)
+    assert left == ([], []), f"left {within_s:g} s after {what}: {left}"
+
+
 @pytest.mark.parametrize("moment", ["rig-up", "running", "rig-down"])
 def test_rig_run_interrupted_leaves_nothing(tmp_path, no_leaks, moment):
     sc = tmp_path / "short.toml"
@@ -166,9 +177,21 @@ def test_rig_run_killed_leaves_no_rig_running(tmp_path, no_leaks):
                         sig=signal.SIGKILL)
     t_kill = time.monotonic()
     assert rc == -signal.SIGKILL
-    while (procs_of(no_leaks) or list(no_leaks.rglob("*.sock"))) and time.monotonic() - t_kill < 5.0:
-        time.sleep(0.1)
-    left = procs_of(no_leaks), sorted(str(p) for p in no_leaks.rglob("*.sock"))
-    for pid in left[0]:
-        os.kill(pid, signal.SIGKILL)
-    assert left == ([], []), f"left 5 s after the SIGKILL: {left}"
+    assert_no_rig_within(no_leaks, t_kill, 5.0, "the SIGKILL")
+
+
+BENCH = textwrap.dedent("""
+    from rig import bench
+    plan = bench.Plan(measure_s=60.0, settle_s=1.0, hold_s=2.0, hold_settle_s=1.0, lockstep_sim_s=0.3,
+                      broker=False, cycles_ms=(10,))
+    bench.run(plan=plan, progress=bench.Progress(quiet=True))
+""")
+
+
+def test_a_bench_killed_by_sigterm_leaves_no_rig_running(no_leaks):
+    """What was seen once: SIGTERM to a running bench left its rig (supervisor, nodes, brokers)
+    running. The bench's rig dies with the bench."""
+    rc, out = interrupt([sys.executable, "-c", BENCH], no_leaks, "running", sig=signal.SIGTERM)
+    t_kill = time.monotonic()
+    assert rc == -signal.SIGTERM, out[-2000:]
+    assert_no_rig_within(no_leaks, t_kill, 5.0, "the SIGTERM")
