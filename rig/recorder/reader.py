@@ -175,11 +175,21 @@ def _iter_mf4(path: Path, counters: dict) -> Iterator[can.Message | Event]:
     """An .mf4 file through python-can's MF4 reader (asammdf); its bus channels count from 1."""
     from can.io.mf4 import MF4Reader
 
-    reader = MF4Reader(str(path))
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head != b"MDF     ":  # (asammdf would say so too, with a traceback of its own)
+        raise RigError(f"{path}: not an ASAM MDF file (an .mf4 is written when its recording stops: "
+                       f"a recorder that was killed leaves none)")
     try:
-        frames = list(reader)
-    finally:
-        reader.stop()
+        reader = MF4Reader(str(path))
+        try:
+            frames = list(reader)
+        finally:
+            reader.stop()
+    except (RigError, OSError):
+        raise
+    except Exception as exc:  # asammdf's MdfException and the like: a damaged file
+        raise RigError(f"{path}: cannot read the MDF file: {exc}") from None
     for m in frames:
         if isinstance(m.channel, int):
             m.channel -= 1  # as python-can's .asc and .blf readers give them

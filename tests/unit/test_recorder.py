@@ -432,3 +432,13 @@ def test_mf4_batches_hold_what_python_cans_own_writer_writes(tmp_path):
     got, want = back(ours), back(theirs)
     assert len(got) == len(msgs)
     assert got == want
+
+
+def test_an_mf4_that_was_never_written_is_one_error(tmp_path):
+    """A killed .mf4 recorder leaves an empty file (MDF is written at the end): one clear error."""
+    pytest.importorskip("asammdf", reason="the [mdf] extra (in [test]) installs asammdf")
+    from rig.errors import RigError
+
+    (tmp_path / "killed.mf4").write_bytes(b"")
+    with pytest.raises(RigError, match=r"killed\.mf4: not an ASAM MDF file \(an \.mf4 is written when its recording stops"):
+        read_recording(tmp_path / "killed.mf4")
