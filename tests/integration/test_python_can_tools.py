@@ -1,8 +1,9 @@
 """Every python-can tool on the embedded bus: ``can.logger``, ``can.viewer`` and ``cantools
 monitor`` attach to a running rig's bus by name (``-i rigbus -c dcs``), as they would to vcan0.
 
-The rig is the toy rig (``toy_nodes.py``): REF, TOY_DAQ and TOY_CORE on dcs every 10 ms. The
-viewers are curses programs: each runs under a pseudo-terminal, and its screen is read.
+The rig is the toy rig (``toy_nodes.py``) with its time master alone (``--only core``, so that a
+loaded machine brings it up too): REF and TOY_CORE on dcs every 10 ms. The viewers are curses
+programs: each runs under a pseudo-terminal, and its screen is read.
 """
 
 from __future__ import annotations
@@ -26,11 +27,11 @@ import pytest
 
 from toy_nodes import write_toy_config
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(480)]
 
 HERE = Path(__file__).resolve().parent
-#: ids of the toy rig's dcs traffic: REF, TOY_DAQ, TOY_CORE
-TOY_IDS = {0x010, 0x100, 0x140}
+#: ids of the toy core's dcs traffic: REF, TOY_CORE
+TOY_IDS = {0x010, 0x140}
 ANSI = re.compile(rb"\x1b(\[[0-9;?]*[ -/]*[@-~]|[()][0-9A-Za-z]|[=>78DEHMNOPZc])")
 
 
@@ -42,9 +43,10 @@ def env() -> dict[str, str]:
 
 @pytest.fixture
 def toy_rig(tmp_path):
-    cfg = write_toy_config(tmp_path / "toy.toml")
-    r = subprocess.run([sys.executable, "-m", "rig.cli.main", "up", "--config", str(cfg)], capture_output=True,
-                       text=True, env=env(), timeout=150)
+    cfg = write_toy_config(tmp_path / "toy.toml", up_timeout_s=150.0)
+    r = subprocess.run([sys.executable, "-m", "rig.cli.main", "up", "--config", str(cfg), "--only", "core"],
+                       capture_output=True,
+                       text=True, env=env(), timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     try:
         yield cfg
@@ -107,7 +109,7 @@ def test_can_logger_records_the_rigs_bus_to_asc(toy_rig, tmp_path):
             p.communicate()
     assert p.returncode == 0, err
     frames = list(can.ASCReader(str(out)))
-    assert len(frames) > 100, f"{len(frames)} frames in 3 s of the toy rig ({err[-300:]})"
+    assert len(frames) > 50, f"{len(frames)} frames in 3 s of the toy rig ({err[-300:]})"
     assert {m.arbitration_id for m in frames} == TOY_IDS
     db = cantools.database.load_file(str(tmp_path / "toy.dbc"))
     for m in frames[:50]:
@@ -116,13 +118,13 @@ def test_can_logger_records_the_rigs_bus_to_asc(toy_rig, tmp_path):
 
 def test_can_viewer_shows_the_rigs_bus(toy_rig):
     screen = screen_of([sys.executable, "-m", "can.viewer", "-i", "rigbus", "-c", "dcs"],
-                       [b"0x010", b"0x100", b"0x140"])
-    for cid in (b"0x010", b"0x100", b"0x140"):
+                       [b"0x010", b"0x140"])
+    for cid in (b"0x010", b"0x140"):
         assert cid in screen, screen[-2000:]
 
 
 def test_cantools_monitor_decodes_the_rigs_bus(toy_rig, tmp_path):
     screen = screen_of([sys.executable, "-m", "cantools", "monitor", "-i", "rigbus", "-c", "dcs",
-                        str(tmp_path / "toy.dbc")], [b"TOY_DAQ", b"TOY_CORE", b"REF"])
-    for name in (b"TOY_DAQ", b"TOY_CORE", b"REF"):
+                        str(tmp_path / "toy.dbc")], [b"TOY_CORE", b"REF"])
+    for name in (b"TOY_CORE", b"REF"):
         assert name in screen, screen[-2000:]

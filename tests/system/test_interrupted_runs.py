@@ -86,17 +86,18 @@ def supervisor_logs(run_root: Path) -> str:
     return text
 
 
-#: moment -> (what is seen when Ctrl-C comes, a description)
+#: moment -> what is seen when Ctrl-C comes (``seen(run_root, out_dir)``)
 MOMENTS = {
-    "lockstep": lambda root, t: t > 2.0 and not list(root.glob("*/supervisor.json")),
-    "rig-up": lambda root, t: any(s.get("phase") == "starting" for s in states(root)),
-    "running": lambda root, t: any(s.get("phase") == "up" for s in states(root)),
-    "rig-down": lambda root, t: "stopping rig" in supervisor_logs(root),
+    # the lockstep twin's recording has begun, no rig yet (rig demo runs lockstep first)
+    "lockstep": lambda root, out: bool(list(out.glob("*/lockstep-*"))) and not list(root.glob("*/supervisor.json")),
+    "rig-up": lambda root, out: any(s.get("phase") == "starting" for s in states(root)),
+    "running": lambda root, out: any(s.get("phase") == "up" for s in states(root)),
+    "rig-down": lambda root, out: "stopping rig" in supervisor_logs(root),
 }
 
 
 def interrupt(argv: list[str], run_root: Path, moment: str, timeout_s: float = 240.0,
-              sig: int = signal.SIGINT) -> tuple[int, str]:
+              sig: int = signal.SIGINT, out_dir: Path | None = None) -> tuple[int, str]:
     """Run ``argv``; Ctrl-C (or ``sig``) to its process group at ``moment``; its exit code and output."""
     env = dict(os.environ)
     env.pop("RIG_OWNER", None)  # the command owns its rigs itself
@@ -105,7 +106,7 @@ def interrupt(argv: list[str], run_root: Path, moment: str, timeout_s: float = 2
     try:
         t0 = time.monotonic()
         seen = MOMENTS[moment]
-        while not seen(run_root, time.monotonic() - t0):
+        while not seen(run_root, out_dir or run_root):
             assert p.poll() is None, f"ended before the moment {moment!r}: {p.communicate()[0][-2000:]}"
             assert time.monotonic() - t0 < timeout_s, f"moment {moment!r} not reached in {timeout_s:g} s"
             time.sleep(0.05)
@@ -153,7 +154,7 @@ def test_rig_run_interrupted_leaves_nothing(tmp_path, no_leaks, moment):
 @pytest.mark.parametrize("moment", ["lockstep", "rig-up", "running"])
 def test_rig_demo_interrupted_leaves_nothing(tmp_path, no_leaks, moment):
     rc, out = interrupt([sys.executable, "-m", "rig.cli.main", "demo", "--bus", "rigbus", "-o", str(tmp_path / "demo")],
-                        no_leaks, moment)
+                        no_leaks, moment, out_dir=tmp_path / "demo")
     assert rc == 130 and out.rstrip().endswith("interrupted"), out[-2000:]
     assert_as_found(no_leaks, out)
 
