@@ -1,18 +1,19 @@
 """The whole rig recorded as ASAM MDF 4: ``rig record run.mf4`` beside ``rig record run.blf``.
 
-Two recorders attach to the dcs bus before the rig comes up and each stops after the same number
-of frames, so both files hold the same frames. The .mf4 opens in asammdf as CAN bus logging
-(``CAN_DataFrame`` channels, as python-can's MF4 writer makes them), and asammdf's own
-``extract_bus_logging`` with dbc/dcs.dbc gives n_h, pi_t and the three demands with the values
-and times that the .blf gives through python-can and cantools.
+Two recorders attach to the dcs bus before the rig comes up (the embedded bus gives every client
+every frame, in one order), and are stopped with Ctrl-C once the rig has run a few seconds, so
+the shorter file's frames are the first frames of the longer one. The .mf4 opens in asammdf as
+CAN bus logging (``CAN_DataFrame`` channels, as python-can's MF4 writer makes them), and
+asammdf's own ``extract_bus_logging`` with dbc/dcs.dbc gives n_h, pi_t and the three demands
+with the values and times that the .blf gives through python-can and cantools.
 """
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import can
 import cantools
@@ -26,8 +27,8 @@ pytestmark = [pytest.mark.system, pytest.mark.timeout(300)]
 asammdf = pytest.importorskip("asammdf", reason="the [mdf] extra (in [test]) installs asammdf")
 
 DCS = ROOT / "dbc" / "dcs.dbc"
-#: about 3 s of the dcs bus once the rig is up (9 frames every 10 ms), and the rig's start
-FRAMES = 4000
+#: the rig runs this long after it is up (the core's demands flow once it is)
+RUN_S = 4.0
 SIGNALS = [("DAQ_SPOOL", "NH_PCT"), ("DAQ_GASPATH", "PI_T"), ("CORE_DEMAND", "WF_DEMAND"),
            ("CORE_DEMAND", "A8_DEMAND"), ("CORE_DEMAND", "A125_DEMAND")]
 
@@ -41,10 +42,10 @@ def _mdf_signal(dec, frame_id: int, name: str):
                          f"{[g.channel_group.acq_name for g in dec.groups]}")
 
 
-def _blf_signal(path: Path, db, message: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+def _blf_signal(frames: list[can.Message], db, message: str, name: str) -> tuple[np.ndarray, np.ndarray]:
     m = db.get_message_by_name(message)
     t, v = [], []
-    for f in can.BLFReader(str(path)):
+    for f in frames:
         if f.arbitration_id == m.frame_id and not f.is_error_frame:
             t.append(f.timestamp)
             v.append(m.decode(bytes(f.data), decode_choices=False)[name])
@@ -58,12 +59,15 @@ def test_mf4_holds_the_signals_of_the_blf_of_the_same_run(tmp_path):
         out = tmp_path / f"run{suffix}"
         recs[out] = subprocess.Popen(
             [sys.executable, "-m", "rig.cli.main", "record", "--wait", "-q", "--config", str(rig.config_path),
-             str(out), "dcs", "-n", str(FRAMES)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             str(out), "dcs"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(3.0)  # both attached (they start the embedded bus; the rig's supervisor adopts it)
         for p in recs.values():
             assert p.poll() is None, p.communicate()
         with rig:
+            time.sleep(RUN_S)
+            for p in recs.values():
+                p.send_signal(signal.SIGINT)
             for p in recs.values():
                 _, err = p.communicate(timeout=180)
                 assert p.returncode == 0, err
@@ -79,18 +83,22 @@ def test_mf4_holds_the_signals_of_the_blf_of_the_same_run(tmp_path):
     try:
         names = {c.name for g in mdf.groups for c in g.channels}
         assert {"CAN_DataFrame", "CAN_DataFrame.ID", "CAN_DataFrame.DataBytes", "CAN_DataFrame.BusChannel"} <= names
-        assert len(mdf.get("CAN_DataFrame.ID", 0).samples) == len(list(can.BLFReader(str(blf)))) == FRAMES
+        blf_frames = list(can.BLFReader(str(blf)))
+        ids = mdf.get("CAN_DataFrame.ID", 0).samples
+        n = min(len(ids), len(blf_frames))  # the shorter recording: the first n frames of both
+        assert n > 1000 and ids[:n].tolist() == [f.arbitration_id for f in blf_frames[:n]]
         start = mdf.header.start_time.timestamp()
         dec = mdf.extract_bus_logging({"CAN": [(str(DCS), 0)]})
         try:
             for message, name in SIGNALS:
                 sig = _mdf_signal(dec, db.get_message_by_name(message).frame_id, name)
-                t_blf, v_blf = _blf_signal(blf, db, message, name)
-                assert len(v_blf) > 100, (message, name, len(v_blf))
-                assert len(sig.samples) == len(v_blf), (message, name)
-                np.testing.assert_allclose(np.asarray(sig.samples, dtype=float), v_blf, rtol=0, atol=1e-6,
+                t_blf, v_blf = _blf_signal(blf_frames[:n], db, message, name)
+                k = len(v_blf)
+                assert k > 50, (message, name, k)
+                assert len(sig.samples) >= k, (message, name)
+                np.testing.assert_allclose(np.asarray(sig.samples[:k], dtype=float), v_blf, rtol=0, atol=1e-6,
                                            err_msg=f"{message}.{name}")
-                np.testing.assert_allclose(sig.timestamps + start, t_blf, rtol=0, atol=2e-5,
+                np.testing.assert_allclose(sig.timestamps[:k] + start, t_blf, rtol=0, atol=2e-5,
                                            err_msg=f"{message}.{name} times")
         finally:
             dec.close()
