@@ -9,6 +9,7 @@ sends them on vcan1, where ``candump -L vcan1`` sees the same N frames in the sa
 
 from __future__ import annotations
 
+import queue
 import shutil
 import subprocess
 import time
@@ -24,6 +25,17 @@ WAIT_S = 120.0
 
 needs_player = pytest.mark.skipif(shutil.which("log2asc") is None or shutil.which("canplayer") is None
                                   or shutil.which("cangen") is None, reason="can-utils is not installed")
+
+
+def _drain(proc, wait_s: float = 0.5) -> list[str]:
+    """The lines the process has printed so far (waiting up to ``wait_s`` for a first one)."""
+    out = []
+    try:
+        out.append(proc.lines.get(timeout=wait_s))
+        while True:
+            out.append(proc.lines.get_nowait())
+    except queue.Empty:
+        return out
 
 
 def _frames_of_log(path) -> list[str]:
@@ -59,9 +71,17 @@ def test_log2asc_and_canplayer_read_a_rig_recording(tmp_path, spawn, child_env, 
     assert len(back) == N
     assert [f"{m.arbitration_id:03X}#{bytes(m.data).hex().upper()}" for m in back] == _frames_of_log(out)
 
-    dump = spawn(["candump", "-L", "-n", str(N), "vcan1"])
-    time.sleep(1.0)  # candump binds its socket
+    dump = spawn(["candump", "-L", "vcan1"])
+    # candump is listening once it prints a marker frame sent on vcan1 (a loaded VM starts it slowly)
+    deadline = time.monotonic() + WAIT_S
+    while not any("7FE#AA" in line for line in _drain(dump)):
+        assert time.monotonic() < deadline, "candump -L vcan1 printed nothing"
+        subprocess.run(["cansend", "vcan1", "7FE#AA"], check=True, timeout=60)
+        time.sleep(1.0)
     play = subprocess.run(["canplayer", "-I", str(out), "vcan1=vcan0"], capture_output=True, text=True, timeout=300)
     assert play.returncode == 0, play.stderr
-    got = dump.read_until(lambda line: len(dump.seen) >= N, timeout_s=WAIT_S)
+    got: list[str] = []
+    deadline = time.monotonic() + WAIT_S
+    while len(got) < N and time.monotonic() < deadline:
+        got += [line for line in _drain(dump, 1.0) if "7FE#AA" not in line]
     assert [line.split()[2] for line in got] == _frames_of_log(out)
