@@ -17,6 +17,7 @@ from collections.abc import Callable
 import can
 
 from rig import profile, rigctl
+from rig.signals import deferred_interrupts
 from rig.config import load_config
 from rig.dbc import Codec
 from rig.errors import RigError, UsageError
@@ -196,18 +197,24 @@ class LiveDriver(Driver):
     It brings the rig up with ``rig up`` (unless ``attach``), records every bus through
     :class:`rig.recorder.Recorder`, sends authenticated MON_CMD and TEST_CMD frames, asks the
     supervisor for node faults (kill, stop) and the embedded broker for bus faults, and brings
-    the rig down at the end if it brought it up.
+    the rig down at the end if it brought it up. The rig it brings up is owned by this process
+    (:mod:`rig.owner`): if the process dies before :meth:`stop`, the rig stops by itself.
+
+    ``scratch``: the rig's name is this run's alone, so its run directory goes when the rig is
+    down (its logs are copied to ``keep_logs`` first, when given): nothing is left behind.
     """
 
     mode = "hil"
 
     def __init__(self, cfg, rig: str, record: Path | None = None, attach: bool = False, bus: str | None = None,
-                 progress: Callable[[str], None] | None = None):
+                 progress: Callable[[str], None] | None = None, scratch: bool = False, keep_logs: Path | None = None):
         from rig import paths
 
         self.cfg = cfg
         self.rig = rig
         self.attach = attach
+        self.scratch = scratch and not attach
+        self.keep_logs = keep_logs
         self.bus_override = bus
         self.run_dir = paths.run_dir(rig, cfg.rig.run_root)
         self.rundir = RunDir(rig, self.run_dir)
@@ -235,12 +242,16 @@ class LiveDriver(Driver):
 
         if not self.attach:
             self.progress(f"rig up {self.rig}")
+            self._up = True  # from here on stop() brings it down, even after a Ctrl-C in rig up
             try:
-                rigctl.up(Path(self.cfg.path).resolve(), name=self.rig, bus=self.bus_override or None)
+                # owned by this process: the rig stops when it dies, however (a timeout's SIGKILL)
+                rigctl.up(Path(self.cfg.path).resolve(), name=self.rig, bus=self.bus_override or None,
+                          owner=os.getpid())
             except RigError as exc:
+                if isinstance(exc, rigctl.AlreadyUp):
+                    self._up = False  # not ours: left alone
                 msg = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
                 raise RigError(f"rig up failed: {' / '.join(msg[:4])}") from None
-            self._up = True
         cfg = self.cfg
         if self.bus_override:
             cfg = load_config(self.run_dir / "rig.toml")
@@ -393,6 +404,12 @@ class LiveDriver(Driver):
         return {n: m for n, m in got.items() if m is not None}
 
     def stop(self) -> None:
+        """Close the recording and the buses, bring the rig down: to the end, even through a
+        Ctrl-C (held back until the rig is down, then raised)."""
+        with deferred_interrupts():
+            self._stop()
+
+    def _stop(self) -> None:
         try:
             if self._injector is not None:  # ends any timed supervisor/bus fault it still holds
                 self._injector.close()
@@ -421,6 +438,17 @@ class LiveDriver(Driver):
                 except rigctl.NotUp:
                     pass
                 self._up = False
+            if self.scratch:
+                self._remove_run_dir()
+
+    def _remove_run_dir(self) -> None:
+        """Remove the run directory of a rig that was this run's alone (its logs kept if asked)."""
+        import shutil
+
+        logs = self.run_dir / "logs"
+        if self.keep_logs is not None and logs.is_dir():
+            shutil.copytree(logs, self.keep_logs, dirs_exist_ok=True)
+        shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
 class _BusTap(can.Listener):
