@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from nodes.plant.faults import PLANT_FAULTS, PLANT_TARGETS
-from rig.profile import Commands, FaultStatus, LatencyProbe, Profile, SignalRef
+from rig.profile import CommandAnswer, Commands, FaultStatus, LatencyProbe, Panel, Profile, SignalRef
 
 
 def design_values(cfg: Any) -> dict[str, float]:
@@ -64,7 +64,21 @@ SIGNALS: dict[str, SignalRef] = {
     "s_1": SignalRef("CORE_SMC", "S_1"),
     "s_2": SignalRef("CORE_SMC", "S_2"),
     "mode": SignalRef("CORE_STATUS", "MODE"),
+    # the setpoints the core works to, as % change from design (the same scale as nh and pi_t)
+    "nh_sp": SignalRef("CORE_SMC", "SP_NH_DPCT"),
+    "pi_t_sp": SignalRef("CORE_SMC", "SP_PI_T_DPCT"),
 }
+
+#: The strip charts of ``rig console``: the controlled variables with their setpoints, the
+#: control variables (demand and measured position) and the effectiveness estimates.
+CONSOLE_PANELS = (
+    Panel("n_h", "Δn_h (% of design)", ("nh", "nh_sp")),
+    Panel("π_t", "Δπ_t (% of design)", ("pi_t", "pi_t_sp")),
+    Panel("Wf", "ΔWf (% of design)", ("wf_cmd", "wf")),
+    Panel("A8", "ΔA8 (% of design)", ("a8_cmd", "a8")),
+    Panel("A125", "ΔA125 (% of design)", ("a125_cmd", "a125")),
+    Panel("F-hat", "effectiveness estimate", ("fhat_wf", "fhat_a8", "fhat_a125")),
+)
 
 PROFILE = Profile(
     name="vce",
@@ -88,5 +102,7 @@ PROFILE = Profile(
     },
     status_order=("core",),
     latency_probe=LatencyProbe("HS_PRESS", "COUNTER", "DAQ_GASPATH", "SAMPLE_SEQ", "CORE_DEMAND"),
-    commands=Commands("MON_CMD", setpoint_keys=("nh_pct", "pi_t_pct"), laws=LAWS, encode=mon_cmd),
+    commands=Commands("MON_CMD", setpoint_keys=("nh_pct", "pi_t_pct"), laws=LAWS, encode=mon_cmd,
+                      answer=CommandAnswer("CORE_STATUS", seq="CMD_SEQ", result="CMD_RESULT")),
+    console_panels=CONSOLE_PANELS,
 )

@@ -71,6 +71,27 @@ class LatencyProbe:
 
 
 @dataclass(frozen=True)
+class CommandAnswer:
+    """Where the system under test answers an operator command: its status message carries the
+    low bits of the freshness value of the last command it processed (``seq``) and what it made
+    of it (``result``: a signal with VAL_ names; code 0 = nothing processed yet)."""
+
+    message: str
+    seq: str
+    result: str
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One strip chart of the live console (:mod:`rig.console`): a title, an axis label and the
+    named quantities (keys of :attr:`Profile.signals`) drawn in it."""
+
+    title: str
+    label: str
+    keys: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class Commands:
     """The operator commands that a scenario's ``setpoint``, ``law`` and ``fhat`` actions send.
 
@@ -85,12 +106,15 @@ class Commands:
     encode : callable
         ``encode(kind, value) -> [signals, ...]``: the frames of an action (``kind`` one of
         ``setpoint``, ``law``, ``fhat``; ``value`` as in the scenario file).
+    answer : CommandAnswer or None
+        Where the answer to a command comes (None: commands are sent unanswered).
     """
 
     message: str
     setpoint_keys: tuple[str, ...]
     laws: tuple[str, ...]
     encode: Callable[[str, Any], list[dict[str, float]]]
+    answer: CommandAnswer | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +158,9 @@ class Profile:
     commands : Commands or None
         The operator commands of scenario actions (None: a scenario has only fault, clear and
         mark actions).
+    console_panels : tuple of Panel
+        The strip charts of ``rig console`` (none: the console shows the schedule, the nodes,
+        the faults and the commands only).
     """
 
     name: str
@@ -151,6 +178,7 @@ class Profile:
     status_order: tuple[str, ...] = ()
     latency_probe: LatencyProbe | None = None
     commands: Commands | None = None
+    console_panels: tuple[Panel, ...] = ()
 
     def is_plant(self, impl: str) -> bool:
         """Whether a node's ``impl`` (``module:Class``) runs the plant."""
@@ -206,5 +234,5 @@ def cli_module_names() -> dict[str, str]:
     return {ep.name: ep.value for ep in entry_points(group=CLI_GROUP)}
 
 
-__all__ = ["CLI_GROUP", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Profile", "SignalRef", "cli_module_names",
-           "cli_modules", "load"]
+__all__ = ["CLI_GROUP", "CommandAnswer", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Panel",
+           "Profile", "SignalRef", "cli_module_names", "cli_modules", "load"]

@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import math
-import queue
 import sys
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -120,24 +118,17 @@ def build_signals(args, msg) -> dict[str, float]:
     return {"CMD": cmds["fhat"], "FHAT_OBSERVER": 0, "FHAT_ACT": acts[act], "FHAT_VALUE": v}
 
 
-def describe_result(code: int, names: dict[int, str]) -> str:
-    return names.get(code, f"code {code}")
-
-
 def run(args) -> int:
     return _buses.command(f"rig cmd {args.what}")(_run)(args)
 
 
 @dataclass(frozen=True)
 class _Command:
-    """The command ready to send: the bus, its codec, the signals and how the core answers."""
+    """The command ready to send: the bus, its codec and the signals."""
 
     target: Any
     codec: Any
     signals: dict[str, float]
-    status_msg: Any
-    result_names: dict[int, str]
-    seq_mod: int
 
 
 def _check_timeout(args) -> None:
@@ -173,96 +164,37 @@ def _prepare(args, cfg, rig) -> _Command:
     signals = build_signals(args, codec.message("MON_CMD"))
     codec.encoder("MON_CMD", signals)  # check the signal names now
     _buses.check_up(target, cfg.rig.run_root)
-    status_msg = codec.message("CORE_STATUS")
-    result_names = {int(k): str(v) for k, v in (status_msg.get_signal_by_name("CMD_RESULT").choices or {}).items()}
-    return _Command(target=target, codec=codec, signals=signals, status_msg=status_msg, result_names=result_names,
-                    seq_mod=1 << status_msg.get_signal_by_name("CMD_SEQ").length)
-
-
-def _last_seq(q: queue.Queue, codec) -> int | None:
-    """The core's current CMD_SEQ (50 ms of CORE_STATUS), so that our answer cannot be mistaken for an older one."""
-    last_seq = None
-    t_end = time.monotonic() + 0.05
-    while time.monotonic() < t_end:
-        try:
-            m = q.get(timeout=max(0.0, t_end - time.monotonic()))
-        except queue.Empty:
-            break
-        d = codec.decode(m)
-        if d.name == "CORE_STATUS" and d.status == "ok":
-            last_seq = int(d.signals["CMD_SEQ"])
-    return last_seq
-
-
-def _freshness(run_dir, last_seq: int | None, seq_mod: int) -> int:
-    """The next freshness value whose low bits differ from the core's last CMD_SEQ."""
-    from rig import secoc
-
-    fresh = secoc.next_freshness(run_dir)
-    while last_seq is not None and fresh % seq_mod == last_seq:
-        fresh = secoc.next_freshness(run_dir)
-    return fresh
-
-
-def _send(args, cmd: _Command, bus, frame) -> None:
-    try:
-        bus.send(frame, timeout=1.0)
-    except Exception as exc:  # CanOperationError while the broker is away, OSError on SocketCAN
-        from rig.errors import BusError
-
-        raise BusError(f"rig cmd {args.what}: {cmd.target.describe()}: MON_CMD not sent: {exc}") from None
-
-
-def _answer(args, cmd: _Command, q: queue.Queue, want: int) -> int:
-    """Wait for the CORE_STATUS that answers CMD_SEQ ``want``; print it, return the exit code."""
-    deadline = time.monotonic() + args.timeout
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise NodeTimeout(f"no answer from the core in {args.timeout:.1f} s (is the rig up?)")
-        try:
-            m = q.get(timeout=left)
-        except queue.Empty:
-            continue
-        d = cmd.codec.decode(m)
-        if d.name != "CORE_STATUS" or d.status != "ok":
-            continue
-        if int(d.signals["CMD_SEQ"]) != want:
-            continue
-        code = int(d.signals["CMD_RESULT"])
-        if code == 0:  # "none": not processed yet
-            continue
-        name = describe_result(code, cmd.result_names)
-        if name == "accepted":
-            print("accepted")
-            return 0
-        print(f"refused: {name}")
-        return 1
+    return _Command(target=target, codec=codec, signals=signals)
 
 
 def _run(args) -> int:
-    from rig import paths, secoc
+    """Send through :class:`rig.opcmd.CommandChannel` (what the live console sends through too)."""
+    from rig import paths
+    from rig import profile as _profile
+    from rig.opcmd import CommandChannel, SendFailed, answer_filters
 
     _check_timeout(args)
     cfg, rig = _buses.load(args)
     cmd = _prepare(args, cfg, rig)
     run_dir = paths.run_dir(rig, cfg.rig.run_root)
-    sec = secoc.SecOC(secoc.load_or_create_key(run_dir))
-
-    q: queue.Queue = queue.Queue()
-    filters = [{"can_id": cmd.status_msg.frame_id, "can_mask": 0x7FF, "extended": False}]
-    bus = _buses.open_target(cmd.target, can_filters=filters)
-    pump = None
+    answer = _profile.load().commands.answer
+    bus = _buses.open_target(cmd.target, can_filters=answer_filters(cmd.codec, answer))
     try:
-        pump = _buses.Pump([(cmd.target.shown, bus)], lambda n, m: q.put(m)).start()
-        fresh = _freshness(run_dir, _last_seq(q, cmd.codec), cmd.seq_mod)
-        frame = cmd.codec.encode("MON_CMD", cmd.signals, freshness=fresh, secoc=sec, timestamp=time.time())
-        _send(args, cmd, bus, frame)
-        return _answer(args, cmd, q, fresh % cmd.seq_mod)
+        with CommandChannel(cmd.codec, bus, run_dir, "MON_CMD", answer) as ch:
+            got = ch.send(cmd.signals, args.timeout)
+    except SendFailed as exc:
+        from rig.errors import BusError
+
+        raise BusError(f"rig cmd {args.what}: {cmd.target.describe()}: MON_CMD not sent: {exc.reason}") from None
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     finally:
-        if pump is not None:
-            pump.stop()
         _buses.close_all([bus])
+    if got is None:
+        raise NodeTimeout(f"no answer from the core in {args.timeout:.1f} s (is the rig up?)")
+    if got.accepted:
+        print("accepted")
+        return 0
+    print(f"refused: {got.name}")
+    return 1
