@@ -64,6 +64,8 @@ SIGNALS: dict[str, SignalRef] = {
     "s_1": SignalRef("CORE_SMC", "S_1"),
     "s_2": SignalRef("CORE_SMC", "S_2"),
     "mode": SignalRef("CORE_STATUS", "MODE"),
+    "law": SignalRef("CORE_STATUS", "LAW"),
+    "fhat_src": SignalRef("CORE_STATUS", "FHAT_SRC"),
     # the setpoints the core works to, as % change from design (the same scale as nh and pi_t)
     "nh_sp": SignalRef("CORE_SMC", "SP_NH_DPCT"),
     "pi_t_sp": SignalRef("CORE_SMC", "SP_PI_T_DPCT"),

@@ -301,12 +301,17 @@ def _bad_fault_input(drv, harness: Listener, con: ConsoleProc) -> None:
     type_into(drv, "f-value", "")
 
 
+def confirmed_line(msg: str) -> bool:
+    """The page shows what ``rig fault`` prints: the action's line, then ``confirmed: ...``."""
+    return any(line.startswith("confirmed:") for line in msg.splitlines())
+
+
 def _lock_a8(drv, harness: Listener) -> None:
     select(drv, "f-fault", "lock")
     select(drv, "f-target", "a8")
     t0 = time.time()
     click(drv, "f-inject")
-    wait(lambda: text(drv, "fault-msg").startswith("lock on a8") and "confirmed" in text(drv, "fault-msg"), 10,
+    wait(lambda: text(drv, "fault-msg").startswith("lock on a8") and confirmed_line(text(drv, "fault-msg")), 10,
          "the injection confirmed in the page")
     wait(lambda: any(s["FAULT_MASK"] >> 2 & 1 for s in harness.last("PLANT_STATUS", t0)), 5,
          "PLANT_STATUS FAULT_MASK bit 2 on the bus")
@@ -315,7 +320,8 @@ def _lock_a8(drv, harness: Listener) -> None:
     drv.save_screenshot(str(RESULTS / "console.png"))
     t1 = time.time()
     click(drv, "f-clear")
-    wait(lambda: "cleared" in text(drv, "fault-msg"), 10, "the clearance in the page")
+    wait(lambda: text(drv, "fault-msg").startswith("lock on a8: clear") and confirmed_line(text(drv, "fault-msg")), 10,
+         "the clearance confirmed in the page")
     wait(lambda: (h := harness.last("PLANT_STATUS", t1 + 0.2)) and not h[-1]["FAULT_MASK"] >> 2 & 1, 5,
          "FAULT_MASK bit 2 cleared on the bus")
     wait(lambda: not any(f == "lock a8" for f, _ in fault_rows(drv)), 10, "lock a8 gone from the page")

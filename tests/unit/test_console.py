@@ -189,3 +189,43 @@ def test_can_message_helper_round_trips(cfg, tmp_path):
     feed.on_frame("dcs", m, T0)
     (_, v), = feed.take()["series"]["pi_t_sp"]
     assert v == pytest.approx(1.85, abs=0.05)
+
+
+def test_command_form_errors_are_one_line_and_nothing_is_sent(cfg, tmp_path):
+    """A bad law, an out-of-range setpoint or an unknown actuator is refused before any bus is
+    opened (no rig is up here: reaching the bus would fail differently)."""
+    from rig.console.actions import Actions
+    from rig.errors import UsageError
+
+    a = Actions(cfg, "t", tmp_path, profile.load())
+    try:
+        cases = {
+            "rig cmd law: unknown law 'smx'; expected one of asmc, ca, lqr, smc (did you mean 'smc'?)":
+                {"kind": "law", "law": "smx"},
+            "rig cmd setpoint: MON_CMD.SP_PI_T_DPCT: expected -10.24 .. 10.23 %, got 50 %":
+                {"kind": "setpoint", "pi_t": "50%"},
+            "rig cmd setpoint: pi_t: expected a number in %, got \"fast\"": {"kind": "setpoint", "pi_t": "fast"},
+            "rig cmd fhat: unknown actuator 'a9'; expected one of wf, a8, a125": {"kind": "fhat", "act": "a9", "value": "1"},
+            "rig cmd: expected setpoint, law or fhat, got ''": {},
+        }
+        for line, body in cases.items():
+            with pytest.raises(UsageError) as ex:
+                a.command(body)
+            assert str(ex.value) == line
+    finally:
+        a.close()
+
+
+def test_recordings_are_served_by_their_own_names_only(cfg, tmp_path):
+    from rig.console.actions import Recording
+
+    rec = Recording(cfg, "t", tmp_path)
+    (tmp_path / "recordings").mkdir()
+    good = tmp_path / "recordings" / "console-20261220-201500.log"
+    good.write_text("x\n")
+    (tmp_path / "secret.key").write_text("k")
+    assert rec.file(good.name) == good
+    for bad in ("../secret.key", "secret.key", "console-20261220-201500.log/../../secret.key", "console-1.log"):
+        assert rec.file(bad) is None, bad
+    assert [f["name"] for f in rec.files()] == [good.name]
+    assert rec.stop() == {"ok": False, "lines": ["not recording"]}
