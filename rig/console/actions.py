@@ -34,7 +34,8 @@ RECORDING_RE = re.compile(r"^console-\d{8}-\d{6}(?:-\d+)?\.(?:log|blf|asc)$")
 def prefixed(prefix: str, exc: RigError) -> str:
     """The CLI's one line for ``exc`` under the subcommand ``prefix`` (``rig fault inject``)."""
     text = str(exc).replace("\n", " ")
-    return text if text.startswith(prefix.split(" ", 1)[0] + " ") else f"{prefix}: {text}"
+    command = " ".join(prefix.split()[:2])  # "rig fault": a line that names it already is kept
+    return text if text.startswith(command + " ") or text.startswith(command + ":") else f"{prefix}: {text}"
 
 
 def _text(body: Mapping[str, Any], key: str) -> str | None:

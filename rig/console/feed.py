@@ -187,17 +187,16 @@ class Feed:
         """A frame of ``bus`` that started at ``t_start`` (call with the lock held, or alone)."""
         self.frames[bus] = self.frames.get(bus, 0) + 1
         self.last_frame_t = msg.timestamp
-        if scheduled and self.tracker.watches(msg.arbitration_id):
-            if msg.arbitration_id == self.tracker.ref_id:
-                self._on_ref(bus, msg, t_start)
-            else:
-                self.tracker.on_frame(msg.arbitration_id, t_start)
         if self.stamper.watches(bus, msg):
             self._events.extend(self.stamper.events(bus, msg, msg.timestamp))
             return
+        if scheduled and self.tracker.watches(msg.arbitration_id) and msg.arbitration_id != self.tracker.ref_id:
+            self.tracker.on_frame(msg.arbitration_id, t_start)
         d = self.codecs[bus].decode(msg)
         if d.status not in ("ok", "auth"):
             return
+        if scheduled and d.frame_id == self.tracker.ref_id:
+            self._on_ref(d.signals, t_start)
         fs = self.fault_status
         if fs is not None and d.name == fs.message:
             self.fault_mask = int(d.signals.get(fs.mask, 0))
@@ -205,11 +204,8 @@ class Feed:
         for q in self._by_msg.get((bus, d.name), ()):
             self._sample(q, msg.timestamp, d.signals)
 
-    def _on_ref(self, bus: str, msg: can.Message, t_start: float) -> None:
-        d = self.codecs[bus].decode(msg)
-        if d.status != "ok":
-            return
-        row = self.tracker.on_ref(t_start, int(d.signals.get("CYCLE_COUNT", 0)), int(d.signals.get("MASTER_ID", 0)))
+    def _on_ref(self, signals: dict[str, float], t_start: float) -> None:
+        row = self.tracker.on_ref(t_start, int(signals.get("CYCLE_COUNT", 0)), int(signals.get("MASTER_ID", 0)))
         if row is not None:
             self._cycles.append(row)
             self.cycle_history.append(row)
