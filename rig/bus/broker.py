@@ -19,7 +19,11 @@ What the broker guarantees
 - **No loss.** A receiver whose backlog in the broker exceeds ``HWM_BYTES`` holds every sender
   back: the broker stops reading senders (their sends block) until it has drained. A receiver
   that is over the mark and has taken no data for ``stall_s`` seconds is disconnected and
-  counted (``disconnects.stalled``); the rest of the bus goes on.
+  counted (``disconnects.stalled``); the rest of the bus goes on. A client that says
+  ``lossy`` at hello (a monitor, such as ``rig console``, that must never slow the system under
+  test) is the exception: over the mark it loses its oldest frames instead (counted per client,
+  ``shed_frames``, and in the statistics, ``lossy_shed_frames``), as a slow SocketCAN
+  reader's receive queue overflows.
 - **Bit timing** (``--bit-timing on``, the default): each client is a CAN controller with a
   transmit FIFO of ``TXQ_FRAMES`` frames; when the bus is free, the heads of all FIFOs that are
   pending arbitrate by identifier (:mod:`rig.bus.arbiter`), and the winner occupies the bus
@@ -109,6 +113,8 @@ class Broker:
         self.n_bus_off_dropped = 0
         self.disc_closed = 0
         self.disc_stalled = 0
+        #: frames lossy receivers lost to their backlog (see the module docstring)
+        self.lossy_shed = 0
         self.disc_bad = 0
         self.clients_total = 0
         self.bp_events = 0
@@ -491,6 +497,7 @@ class Broker:
             self._drop(c, "closed" if exc.errno in (errno.EPIPE, errno.ECONNRESET) else f"error: {exc}")
             return
         if n:
+            c.written += n
             c.last_progress = time.monotonic()
             if n == len(c.out):
                 c.out.clear()
@@ -502,6 +509,9 @@ class Broker:
         blocked = False
         for c in list(self.waiting):
             if not c.receive:
+                continue
+            if c.lossy and len(c.out) > HWM_BYTES:
+                self.lossy_shed += c.shed_frames(HWM_BYTES // 2)
                 continue
             if len(c.out) > HWM_BYTES:
                 if c.full_since is None:
@@ -573,6 +583,7 @@ class Broker:
         c.fdok = bool(msg.get("fd", False))
         c.err = bool(msg.get("err", True))
         c.receive = role == "data" and bool(msg.get("receive", True))
+        c.lossy = bool(msg.get("lossy", False))
         c.filters = filters
         c.hello = True
         self.rl_dirty = True
@@ -683,6 +694,7 @@ class Broker:
             "clients_total": self.clients_total,
             "disconnects": {"closed": self.disc_closed, "stalled": self.disc_stalled, "refused": self.disc_bad},
             "backpressure": {"events": self.bp_events, "held_s": bp, "active": self.blocked},
+            "lossy_shed_frames": self.lossy_shed,
             "pending_frames": bus.pending_frames(self.conns.values()),
             "faults": bus.faults.as_dict(),
         }

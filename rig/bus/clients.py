@@ -18,9 +18,9 @@ class Conn:
     """One connection to the broker (a data client or a control client)."""
 
     __slots__ = (
-        "sock", "fd", "id", "name", "pid", "role", "hello", "own", "fdok", "err", "receive",
-        "filters", "cache", "partial", "out", "asm", "bus_off", "txq", "txfull", "last_progress", "full_since",
-        "connected_at", "tx_frames", "rx_frames", "bad",
+        "sock", "fd", "id", "name", "pid", "role", "hello", "own", "fdok", "err", "receive", "lossy",
+        "filters", "cache", "partial", "out", "written", "shed", "asm", "bus_off", "txq", "txfull", "last_progress",
+        "full_since", "connected_at", "tx_frames", "rx_frames", "bad",
     )
 
     def __init__(self, sock: socket.socket, now: float):
@@ -35,10 +35,16 @@ class Conn:
         self.fdok = False
         self.err = True
         self.receive = False
+        #: a monitor that loses its oldest frames rather than hold the bus back (see the broker)
+        self.lossy = False
         self.filters: list[tuple[int, int, int]] | None = None
         self.cache: dict[int, bool] = {}
         self.partial = b""
         self.out = bytearray()
+        #: bytes of ``out`` written to the socket so far (where the next whole record starts)
+        self.written = 0
+        #: frames a lossy receiver lost to its backlog
+        self.shed = 0
         self.asm = wire.CtrlAssembler()
         self.bus_off = False
         #: the emulated controller's transmit FIFO (:class:`rig.bus.arbiter.Pending` frames)
@@ -69,6 +75,29 @@ class Conn:
             self.cache[key] = r
         return r
 
+    def shed_frames(self, keep_bytes: int) -> int:
+        """Drop the oldest whole frame records of the backlog until at most ``keep_bytes`` are
+        left (the record being written and control parts stay); how many were dropped."""
+        out = self.out
+        R = wire.RECORD
+        head = (-self.written) % R  # the rest of a record the socket took a part of
+        excess = (len(out) - keep_bytes) // R + 1
+        n = min(excess, (len(out) - head) // R)
+        if n <= 0:
+            return 0
+        kinds = bytes(out[head : head + n * R : R])
+        if kinds.count(wire.FRAME) == n:  # the usual case: one slice
+            del out[head : head + n * R]
+        else:
+            kept = bytearray()
+            for k in range(n):
+                if kinds[k] != wire.FRAME:
+                    kept += out[head + k * R : head + (k + 1) * R]
+            out[head : head + n * R] = kept
+            n = kinds.count(wire.FRAME)
+        self.shed += n
+        return n
+
     def set_filters(self, raw) -> None:
         """New acceptance filters from a request (see :func:`parse_filters`)."""
         self.filters = parse_filters(raw)
@@ -78,7 +107,7 @@ class Conn:
         """The client as the ``clients`` request lists it."""
         return {
             "id": self.id, "name": self.name, "pid": self.pid, "receive_own_messages": self.own, "fd": self.fdok,
-            "error_frames": self.err, "receive": self.receive,
+            "error_frames": self.err, "receive": self.receive, "lossy": self.lossy, "shed_frames": self.shed,
             "filters": [list(f) for f in self.filters] if self.filters else None,
             "bus_off": self.bus_off, "tx_frames": self.tx_frames, "rx_frames": self.rx_frames,
             "bad_records": self.bad, "backlog_frames": len(self.out) // wire.RECORD, "txq_frames": len(self.txq),

@@ -111,6 +111,10 @@ class RigBus(can.BusABC):
         Do not receive error frames (nor gap markers).
     receive : bool
         False: a transmit-only client; the broker delivers it nothing.
+    lossy : bool
+        A monitor that must never hold the bus back: when it falls behind by more than the
+        broker's mark, the broker drops its oldest frames (and counts them) instead of holding
+        every sender back, as a slow SocketCAN reader loses frames. ``rig console`` is one.
     client_name : str, optional
         Name shown in the broker's client list and used by bus-off fault targets
         (default: the program name).
@@ -134,6 +138,7 @@ class RigBus(can.BusABC):
         timing: Any = None,
         ignore_rx_error_frames: bool = False,
         receive: bool = True,
+        lossy: bool = False,
         client_name: str | None = None,
         run_root: str = "",
         rx_queue_bytes: int = 8 << 20,
@@ -159,6 +164,7 @@ class RigBus(can.BusABC):
         self._own = bool(receive_own_messages)
         self._err = not ignore_rx_error_frames
         self._receive = bool(receive)
+        self._lossy = bool(lossy)
         self._name = client_name or os.path.basename(sys.argv[0] or "python") or "python"
         for key, v in (("bitrate", bitrate), ("data_bitrate", data_bitrate)):
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
@@ -228,6 +234,8 @@ class RigBus(can.BusABC):
             "own": self._own, "fd": self._fd, "err": self._err, "receive": self._receive,
             "filters": self._wire_filters,
         }
+        if self._lossy:  # (only then: a broker of before lossy clients ignores the key)
+            h["lossy"] = True
         h.update({k: v for k, v in self._asked.items() if v is not None})
         return h
 

@@ -144,7 +144,10 @@ class Feed:
             if not ids:
                 continue
             filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
-            self._buses[b] = open_bus(b, self.cfg, rig=self.rig, can_filters=filters, client_name="console")
+            # lossy: a console that falls behind (a normal-priority process on a busy machine) loses
+            # frames; it never holds the rig's bus back
+            self._buses[b] = open_bus(b, self.cfg, rig=self.rig, can_filters=filters, client_name="console",
+                                      lossy=True)
         for b, bus in self._buses.items():
             th = threading.Thread(target=self._read, args=(b, bus), name=f"console-{b}", daemon=True)
             th.start()

@@ -85,6 +85,50 @@ def test_a_stalled_receiver_is_disconnected_and_the_bus_goes_on(tmp_path):
             stalled.stdout.close()
 
 
+def test_a_lossy_receiver_that_stops_reading_never_holds_the_bus_back(tmp_path):
+    """A monitor (``lossy=True``, as rig console's clients) that falls behind loses its oldest
+    frames; the bus never waits for it, and the rest get every frame."""
+    import json
+
+    n = 15000
+    with rb() as healthy, rb(receive=False) as tx:
+        mon = subprocess.Popen([sys.executable, str(WORKER), "recv", chan(), str(tmp_path / "x.json"), str(n),
+                                json.dumps({"lossy": True, "client_name": "monitor"})], stdout=subprocess.PIPE, text=True)
+        try:
+            assert mon.stdout.readline().strip() == "ready"
+            os.kill(mon.pid, signal.SIGSTOP)
+            got = 0
+            msg = can.Message(arbitration_id=0x55, is_extended_id=False, data=bytes(8))
+            for i in range(n):
+                msg.data = struct.pack("<Q", i)
+                tx.send(msg)
+                while (m := healthy.recv(0)) is not None:
+                    assert struct.unpack("<Q", bytes(m.data))[0] == got
+                    got += 1
+            for m in recv_n(healthy, n - got, timeout=20):
+                assert struct.unpack("<Q", bytes(m.data))[0] == got
+                got += 1
+            assert got == n, f"the healthy receiver got {got} of {n}"
+            st = healthy.stats()
+            assert st["backpressure"]["events"] == 0 and st["disconnects"]["stalled"] == 0, st
+            assert st["lossy_shed_frames"] > 0, st
+            (info,) = [c for c in ctl({"op": "clients"})["clients"] if c["name"] == "monitor"]
+            assert info["lossy"] and info["shed_frames"] == st["lossy_shed_frames"]
+            # it reads again: what it gets is whole frames, in order, the newest ones
+            os.kill(mon.pid, signal.SIGCONT)
+            tx.send(can.Message(arbitration_id=0x56, is_extended_id=False, data=b"end"))
+            mon.wait(timeout=30)
+            rows = json.loads((tmp_path / "x.json").read_text())
+            seq = [struct.unpack("<Q", bytes.fromhex(r[2]))[0] for r in rows if r[0] == 0x55]
+            assert seq == sorted(seq) and len(seq) < n and seq[-1] == n - 1, (len(seq), seq[:3], seq[-3:])
+            assert rows[-1][0] == 0x56
+        finally:
+            if mon.poll() is None:
+                os.kill(mon.pid, signal.SIGKILL)
+                mon.wait()
+            mon.stdout.close()
+
+
 def test_drop_and_corrupt_faults_are_counted():
     with rb() as rx, rb(receive=False) as tx:
         ctl({"op": "fault", "drop_pct": 100})

@@ -55,7 +55,7 @@ class ConsoleProc:
         self.proc = subprocess.Popen([sys.executable, "-m", "rig.cli.main", "console", "--name", name, "--port", "0"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # a normal-priority start beside the rig's real-time nodes
         while time.monotonic() < deadline:
             line = self.proc.stdout.readline()
             if not line:
@@ -79,7 +79,7 @@ class ConsoleProc:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -222,42 +222,51 @@ def _rates(drv, con: ConsoleProc, seconds: float = 5.0) -> dict:
 
 def test_console_in_a_browser(tmp_path):
     RESULTS.mkdir(exist_ok=True)
-    with Rig(tmp_path) as r:
-        con = ConsoleProc(r.name)
-        dcs = harness = drv = None
-        try:
-            assert con.lines[0].startswith(f'rig console of rig "{r.name}": http://127.0.0.1:')
-            tok_file = r.run_dir / "console.token"
-            assert (tok_file.stat().st_mode & 0o777) == 0o600 and tok_file.read_text().strip() == con.token
-            _security(con)
-            dcs = Listener(r.cfg, "dcs", r.name, ["CORE_SMC", "DAQ_GASPATH"])
-            harness = Listener(r.cfg, "harness", r.name, ["PLANT_STATUS"])
-            drv = browser(tmp_path)
-            drv.get(con.url)
-            wait(lambda: js(drv, "window.rigConsole && window.rigConsole.stats.events.batch > 10"), 30, "the page's first batches")
-            wait(lambda: js(drv, "window.rigConsole.stats.events.status > 0"), 30, "the page's first status")
-            figures = _rates(drv, con)
-            figures["cpu_count"] = os.cpu_count()
-            (RESULTS / "console.json").write_text(json.dumps(figures, indent=1) + "\n")
-            for panel in ("n_h", "π_t"):
-                assert figures["panel_updates_per_s"][panel] >= 20.0, figures
-            assert figures["page_errors"] == 0, figures
-            # a generous sanity bound; the goal (<= 10 % of one core) is the figure in results/console.json
-            assert figures["console_cpu_pct_of_one_core"] < 50.0, figures
-            _setpoint(drv, r, dcs)
-            _bad_fault_input(drv, harness, con)
-            _lock_a8(drv, harness)
-            _kill_a_node(drv)
-            _record(drv, con)
-        finally:
-            if drv is not None:
-                drv.quit()
-            for lst in (dcs, harness):
-                if lst is not None:
-                    lst.close()
-            rc = con.stop()
-        assert rc == 0, con.proc.stderr.read()
-        assert not (r.run_dir / "console.token").exists()
+    # the browser starts before the rig: a Chromium starting beside seven real-time node
+    # processes on two CPUs can take longer than chromedriver waits for it
+    drv = browser(tmp_path)
+    try:
+        drv.get("about:blank")
+        with Rig(tmp_path) as r:
+            _with_rig(drv, r)
+    finally:
+        drv.quit()
+
+
+def _with_rig(drv, r: Rig) -> None:
+    con = ConsoleProc(r.name)
+    dcs = harness = None
+    try:
+        assert con.lines[0].startswith(f'rig console of rig "{r.name}": http://127.0.0.1:')
+        tok_file = r.run_dir / "console.token"
+        assert (tok_file.stat().st_mode & 0o777) == 0o600 and tok_file.read_text().strip() == con.token
+        _security(con)
+        dcs = Listener(r.cfg, "dcs", r.name, ["CORE_SMC", "DAQ_GASPATH"])
+        harness = Listener(r.cfg, "harness", r.name, ["PLANT_STATUS"])
+        drv.get(con.url)
+        wait(lambda: js(drv, "window.rigConsole && window.rigConsole.stats.events.batch > 10"), 60,
+             "the page's first batches")
+        wait(lambda: js(drv, "window.rigConsole.stats.events.status > 0"), 30, "the page's first status")
+        figures = _rates(drv, con)
+        figures["cpu_count"] = os.cpu_count()
+        (RESULTS / "console.json").write_text(json.dumps(figures, indent=1) + "\n")
+        for panel in ("n_h", "π_t"):
+            assert figures["panel_updates_per_s"][panel] >= 20.0, figures
+        assert figures["page_errors"] == 0, figures
+        # a generous sanity bound; the goal (<= 10 % of one core) is the figure in results/console.json
+        assert figures["console_cpu_pct_of_one_core"] < 50.0, figures
+        _setpoint(drv, r, dcs)
+        _bad_fault_input(drv, harness, con)
+        _lock_a8(drv, harness)
+        _kill_a_node(drv)
+        _record(drv, con)
+    finally:
+        for lst in (dcs, harness):
+            if lst is not None:
+                lst.close()
+        rc = con.stop()
+    assert rc == 0, con.proc.stderr.read()
+    assert not (r.run_dir / "console.token").exists()
 
 
 def _setpoint(drv, r: Rig, dcs: Listener) -> None:
