@@ -92,7 +92,7 @@ def run(name: str | None = None, *, config: str | None = None, host: str = "127.
 
     rd, cfg, sched, prof = _setup(name, config)
     token = server.make_token()
-    feed = Feed(cfg, rd.rig, prof, rd.path, sched).start()
+    feed = Feed(cfg, rd.rig, prof, rd.path, sched).start(threads=False)  # read in the server's loop
     actions = None
     token_file = None
     try:

@@ -34,6 +34,8 @@ HISTORY_S = 30.0
 EVENTS_KEPT = 1000
 #: Rows of the membership matrix kept.
 CYCLES_KEPT = 100
+#: Frames read from one bus in one go of the event loop.
+DRAIN_MAX = 2000
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,10 @@ class Feed:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._buses: dict[str, can.BusABC] = {}
+        self._timing: dict[str, Any] = {}
         self._threads: list[threading.Thread] = []
+        self._loop: Any = None
+        self._fds: dict[str, int] = {}
 
     # ------------------------------------------------------------------ what to listen to
     def wanted(self, bus: str) -> dict[int, str]:
@@ -136,7 +141,8 @@ class Feed:
                 ids.update({s.frame_id: s.name for s in w.slots})
         return ids
 
-    def start(self) -> Feed:
+    def start(self, threads: bool = True) -> Feed:
+        """Open the buses; read them in threads, or (``threads`` false) wait for :meth:`attach`."""
         from rig.bus import open_bus
 
         for b in self.codecs:
@@ -148,13 +154,84 @@ class Feed:
             # frames; it never holds the rig's bus back
             self._buses[b] = open_bus(b, self.cfg, rig=self.rig, can_filters=filters, client_name="console",
                                       lossy=True)
-        for b, bus in self._buses.items():
-            th = threading.Thread(target=self._read, args=(b, bus), name=f"console-{b}", daemon=True)
-            th.start()
-            self._threads.append(th)
+            self._timing[b] = self._frame_timing(b)
+        if threads:
+            for b in self._buses:
+                self._thread(b)
         return self
 
+    def _thread(self, name: str) -> None:
+        th = threading.Thread(target=self._read, args=(name,), name=f"console-{name}", daemon=True)
+        th.start()
+        self._threads.append(th)
+
+    def _frame_timing(self, name: str):
+        """``start_of(msg)``: when a frame of bus ``name`` started (its broker stamp is its end)."""
+        from rig.bus.bits import frame_time_s
+
+        bc = self.cfg.bus[name]
+        if not getattr(bc, "bit_timing", False):
+            return lambda m: m.timestamp
+        rate, drate = bc.bitrate, getattr(bc, "data_bitrate", None)
+        return lambda m: m.timestamp - frame_time_s(m, rate, drate)
+
+    # ------------------------------------------------------------------ reading in an event loop
+    def attach(self, loop: Any) -> None:
+        """Read the buses in the asyncio ``loop`` (one thread for the server and the buses: no
+        reader thread holds the interpreter lock while the machine keeps it from running). A
+        bus without a ``fileno()`` gets a reader thread."""
+        self._loop = loop
+        for name, bus in self._buses.items():
+            try:
+                fd = bus.fileno()
+            except (NotImplementedError, AttributeError, OSError):
+                fd = None
+            if fd is None:
+                self._thread(name)
+            else:
+                self._fds[name] = -1
+        self.check_readers()
+
+    def check_readers(self) -> None:
+        """Follow the buses' descriptors (a reconnected embedded bus has a new one); call it
+        now and then from the loop."""
+        loop = self._loop
+        for name, old in list(self._fds.items()):
+            fd = self._buses[name].fileno()
+            if fd == old:
+                continue
+            if old >= 0:
+                loop.remove_reader(old)
+            if fd >= 0:
+                loop.add_reader(fd, self._drain, name)
+            self._fds[name] = fd
+
+    def detach(self) -> None:
+        if self._loop is not None:
+            for fd in self._fds.values():
+                if fd >= 0:
+                    self._loop.remove_reader(fd)
+        self._fds.clear()
+        self._loop = None
+
+    def _drain(self, name: str) -> None:
+        """What bus ``name`` has now (a bounded number, so that the loop stays responsive)."""
+        bus, start_of = self._buses[name], self._timing[name]
+        scheduled = self.tracker is not None and name == self.schedule.bus
+        with self._lock:
+            for _ in range(DRAIN_MAX):
+                try:
+                    m = bus.recv(0)
+                except can.CanError:  # the broker restarts: check_readers follows the bus
+                    self.check_readers()
+                    return
+                if m is None:
+                    return
+                if not m.is_error_frame:
+                    self.on_frame(name, m, start_of(m), scheduled)
+
     def stop(self) -> None:
+        self.detach()
         self._stop.set()
         for th in self._threads:
             th.join(timeout=2.0)
@@ -166,12 +243,8 @@ class Feed:
                 pass
         self._buses.clear()
 
-    def _read(self, name: str, bus: can.BusABC) -> None:
-        from rig.bus.bits import frame_time_s
-
-        bc = self.cfg.bus[name]
-        timed = bool(getattr(bc, "bit_timing", False))
-        rate, drate = bc.bitrate, getattr(bc, "data_bitrate", None)
+    def _read(self, name: str) -> None:
+        bus, start_of = self._buses[name], self._timing[name]
         scheduled = self.tracker is not None and name == self.schedule.bus
         while not self._stop.is_set():
             try:
@@ -181,9 +254,8 @@ class Feed:
                 continue
             if m is None or m.is_error_frame:
                 continue
-            start = m.timestamp - (frame_time_s(m, rate, drate) if timed else 0.0)
             with self._lock:
-                self.on_frame(name, m, start, scheduled)
+                self.on_frame(name, m, start_of(m), scheduled)
 
     # ------------------------------------------------------------------ one frame (time as input)
     def on_frame(self, bus: str, msg: can.Message, t_start: float, scheduled: bool = False) -> None:

@@ -188,10 +188,12 @@ class Console:
 
     # ------------------------------------------------------------------ the loops
     async def _start_loops(self, app: web.Application) -> None:
+        self.state.feed.attach(asyncio.get_running_loop())
         self._wake = asyncio.Event()
         self._tasks = [asyncio.create_task(self._batches()), asyncio.create_task(self._statuses())]
 
     async def _stop_loops(self, app: web.Application) -> None:
+        self.state.feed.detach()
         for t in self._tasks:
             t.cancel()
         for q in list(self.clients):
@@ -214,6 +216,7 @@ class Console:
             if delay < -period:  # fell behind (a stalled machine): start again from now
                 due = time.monotonic()
             await asyncio.sleep(max(0.0, delay))
+            self.state.feed.check_readers()
             if not self.clients:
                 self.state.feed.take(set())  # keep nothing pending for pages that are not there
                 continue

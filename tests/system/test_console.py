@@ -57,6 +57,10 @@ class ConsoleProc:
         self.lines: list[str] = []
         deadline = time.monotonic() + 120  # a normal-priority start beside the rig's real-time nodes
         while time.monotonic() < deadline:
+            import select
+
+            if not select.select([self.proc.stdout], [], [], max(0.0, deadline - time.monotonic()))[0]:
+                break
             line = self.proc.stdout.readline()
             if not line:
                 break
