@@ -30,6 +30,8 @@ log = logging.getLogger("rig.console")
 
 #: Seconds of each quantity kept for a page that connects.
 HISTORY_S = 30.0
+#: Samples of each quantity's history sent to a page that connects.
+HISTORY_POINTS = 600
 #: Fault stamps kept (the oldest go first), for the shaded fault intervals.
 EVENTS_KEPT = 1000
 #: Rows of the membership matrix kept.
@@ -324,9 +326,16 @@ class Feed:
                 "readouts": readouts, "fault_mask": mask, "active_faults": active,
                 "intervals": self.intervals(events, now)}
 
-    def history(self) -> dict[str, list[tuple[float, float]]]:
+    def history(self, points: int = HISTORY_POINTS) -> dict[str, list[tuple[float, float]]]:
+        """The last :data:`HISTORY_S` seconds of each quantity, at most ``points`` samples each
+        (evenly thinned: a chart is a few hundred pixels wide)."""
         with self._lock:
-            return {k: [(round(t, 4), _r(v)) for t, v in s.history] for k, s in self._series.items()}
+            hist = {k: list(s.history) for k, s in self._series.items()}
+        out = {}
+        for k, h in hist.items():
+            step = max(1, -(-len(h) // points))
+            out[k] = [(round(t, 4), _r(v)) for t, v in h[::step]]
+        return out
 
     def cycles(self) -> list[dict[str, Any]]:
         with self._lock:
