@@ -38,6 +38,8 @@ EVENTS_KEPT = 1000
 CYCLES_KEPT = 100
 #: Frames read from one bus in one go of the event loop.
 DRAIN_MAX = 2000
+#: Frames older than this when read are skipped (not decoded): the page shows the present.
+STALE_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,8 @@ class Feed:
         self.fault_mask: int | None = None
         self.active_faults: int | None = None
         self.frames = {b: 0 for b in self.codecs}
+        #: frames read too late to show (see :data:`STALE_S`)
+        self.skipped = 0
         self.last_frame_t: float | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -144,12 +148,21 @@ class Feed:
         return ids
 
     def start(self, threads: bool = True) -> Feed:
-        """Open the buses; read them in threads, or (``threads`` false) wait for :meth:`attach`."""
+        """Open the buses and read them in threads; ``threads`` false: do nothing yet, the
+        buses are opened by :meth:`attach`, in the loop that reads them (so that no backlog
+        gathers in between)."""
+        if threads:
+            self._open()
+            for b in self._buses:
+                self._thread(b)
+        return self
+
+    def _open(self) -> None:
         from rig.bus import open_bus
 
         for b in self.codecs:
             ids = self.wanted(b)
-            if not ids:
+            if not ids or b in self._buses:
                 continue
             filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
             # lossy: a console that falls behind (a normal-priority process on a busy machine) loses
@@ -157,10 +170,6 @@ class Feed:
             self._buses[b] = open_bus(b, self.cfg, rig=self.rig, can_filters=filters, client_name="console",
                                       lossy=True)
             self._timing[b] = self._frame_timing(b)
-        if threads:
-            for b in self._buses:
-                self._thread(b)
-        return self
 
     def _thread(self, name: str) -> None:
         th = threading.Thread(target=self._read, args=(name,), name=f"console-{name}", daemon=True)
@@ -183,6 +192,7 @@ class Feed:
         reader thread holds the interpreter lock while the machine keeps it from running). A
         bus without a ``fileno()`` gets a reader thread."""
         self._loop = loop
+        self._open()
         for name, bus in self._buses.items():
             try:
                 fd = bus.fileno()
@@ -220,6 +230,7 @@ class Feed:
         """What bus ``name`` has now (a bounded number, so that the loop stays responsive)."""
         bus, start_of = self._buses[name], self._timing[name]
         scheduled = self.tracker is not None and name == self.schedule.bus
+        stale = time.time() - STALE_S
         with self._lock:
             for _ in range(DRAIN_MAX):
                 try:
@@ -229,7 +240,9 @@ class Feed:
                     return
                 if m is None:
                     return
-                if not m.is_error_frame:
+                if m.timestamp < stale:  # fallen behind (a busy machine): catch up, unread
+                    self.skipped += 1
+                elif not m.is_error_frame:
                     self.on_frame(name, m, start_of(m), scheduled)
 
     def stop(self) -> None:

@@ -118,7 +118,7 @@ class ConsoleState:
                 "law": st.get("law"), "mode": st.get("mode"), "membership": st.get("membership"),
                 "membership_full": st.get("membership_full"), "bus_load_pct": st.get("bus_load_pct"),
                 "nodes": node_rows(st), "faults": faults, "fault_mask": self.feed.fault_mask,
-                "frames": dict(self.feed.frames), "recording": rec.path.name if rec.active else None,
+                "frames": dict(self.feed.frames), "frames_skipped": self.feed.skipped, "recording": rec.path.name if rec.active else None,
                 "recordings": rec.files()}
 
     def confirmed(self, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -95,7 +95,7 @@ def http(url: str, *, data: dict | None = None, headers: dict | None = None) -> 
     req = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json", **(headers or {})},
                                  method="POST" if data is not None else "GET")
     try:
-        with urllib.request.urlopen(req, timeout=10) as r:
+        with urllib.request.urlopen(req, timeout=30) as r:
             return r.status, r.read(65536).decode(errors="replace")
     except urllib.error.HTTPError as e:
         return e.code, e.read().decode(errors="replace")
