@@ -27,6 +27,8 @@ from collections.abc import Mapping
 
 from rig.errors import RigError, UsageError
 
+#: How long a command waits for its answer (rig cmd's default is 1 s; a page waits a little longer).
+ANSWER_S = 2.0
 #: Recording file names the console writes and serves (nothing else in the run directory is served).
 RECORDING_RE = re.compile(r"^console-\d{8}-\d{6}(?:-\d+)?\.(?:log|blf|asc)$")
 
@@ -179,10 +181,10 @@ class Actions:
             with CommandChannel(codec, bus, self.run_dir, cmds.message, cmds.answer) as ch:
                 for f in frames:
                     try:
-                        got = ch.send(f, 1.0)
+                        got = ch.send(f, ANSWER_S)
                     except SendFailed as exc:
                         raise UsageError(f"bus {bus_name} of rig {self.rig}: {cmds.message} not sent: {exc.reason}") from None
-                    lines.append("no answer in 1.0 s" if got is None else
+                    lines.append(f"no answer in {ANSWER_S:g} s" if got is None else
                                  ("accepted" if got.accepted else f"refused: {got.name}"))
                     ok = ok and got is not None and got.accepted
         finally:

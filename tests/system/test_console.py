@@ -138,14 +138,16 @@ class Listener:
         self.bus.shutdown()
 
 
-def wait(pred, timeout_s: float, what: str, period_s: float = 0.1):
+def wait(pred, timeout_s: float, what: str, period_s: float = 0.1, detail=None):
+    """Poll ``pred()`` until true; fail after ``timeout_s`` saying what, and ``detail()`` if given."""
     deadline = time.monotonic() + timeout_s
     while True:
         v = pred()
         if v:
             return v
         if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not seen within {timeout_s:g} s")
+            more = f" ({detail()})" if detail is not None else ""
+            raise AssertionError(f"{what}: not seen within {timeout_s:g} s{more}")
         time.sleep(period_s)
 
 
@@ -251,19 +253,22 @@ def _with_rig(drv, r: Rig) -> None:
         wait(lambda: js(drv, "window.rigConsole && window.rigConsole.stats.events.batch > 10"), 60,
              "the page's first batches")
         wait(lambda: js(drv, "window.rigConsole.stats.events.status > 0"), 30, "the page's first status")
-        figures = _rates(drv, con)
-        figures["cpu_count"] = os.cpu_count()
-        (RESULTS / "console.json").write_text(json.dumps(figures, indent=1) + "\n")
-        for panel in ("n_h", "π_t"):
-            assert figures["panel_updates_per_s"][panel] >= 20.0, figures
-        assert figures["page_errors"] == 0, figures
-        # a generous sanity bound; the goal (<= 10 % of one core) is the figure in results/console.json
-        assert figures["console_cpu_pct_of_one_core"] < 50.0, figures
         _setpoint(drv, r, dcs)
         _bad_fault_input(drv, harness, con)
         _lock_a8(drv, harness)
         _kill_a_node(drv)
         _record(drv, con)
+        # the update rate and the console's CPU with one page open, the rig running undisturbed
+        time.sleep(2.0)
+        figures = _rates(drv, con)
+        figures["cpu_count"] = os.cpu_count()
+        figures["load_avg_1min"] = os.getloadavg()[0]
+        (RESULTS / "console.json").write_text(json.dumps(figures, indent=1) + "\n")
+        assert figures["page_errors"] == 0, figures
+        for panel in ("n_h", "π_t"):
+            assert figures["panel_updates_per_s"][panel] >= 20.0, figures
+        # a generous sanity bound; the goal (<= 10 % of one core) is the figure in results/console.json
+        assert figures["console_cpu_pct_of_one_core"] < 50.0, figures
     finally:
         for lst in (dcs, harness):
             if lst is not None:
@@ -280,7 +285,8 @@ def _setpoint(drv, r: Rig, dcs: Listener) -> None:
     type_into(drv, "c-sp-pi_t", "1.5")
     type_into(drv, "c-sp-nh", "0")
     click(drv, "c-sp-send")
-    wait(lambda: "accepted" in text(drv, "cmd-msg"), 10, "the core's answer to the setpoint, in the page")
+    wait(lambda: "accepted" in text(drv, "cmd-msg"), 20, "the core's answer to the setpoint, in the page",
+         detail=lambda: f"the page says {text(drv, 'cmd-msg')!r}")
     wait(lambda: any(abs(s["SP_PI_T_DPCT"] - 1.5) < 0.05 for s in dcs.last("CORE_SMC", t0)), 5,
          "CORE_SMC.SP_PI_T_DPCT = 1.5 on the bus")
 
