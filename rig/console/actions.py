@@ -55,7 +55,10 @@ class Actions:
         from rig.faults.injector import LiveInjector
 
         self.cfg, self.rig, self.run_dir, self.prof = cfg, rig, Path(run_dir), prof
+        from rig.dbc import Codec
+
         self.catalogue = catalogue_for_config(cfg)
+        self.codecs = {b: Codec(cfg.bus[b].dbc_path, b) for b in cfg.bus if cfg.bus[b].dbc_path}
         self.injector = LiveInjector(cfg, rig, read_back=True)
         self.recording = Recording(cfg, rig, self.run_dir)
 
@@ -164,13 +167,12 @@ class Actions:
 
     def _send(self, cmds: Any, frames: list[dict[str, float]], prefix: str) -> dict[str, Any]:
         from rig.bus import open_bus
-        from rig.dbc import Codec
         from rig.opcmd import CommandChannel, SendFailed, answer_filters, check_ranges
 
-        bus_name = next((b for b in self.cfg.bus if Codec(self.cfg.bus[b].dbc_path, b).has(cmds.message)), None)
+        bus_name = next((b for b, c in self.codecs.items() if c.has(cmds.message)), None)
         if bus_name is None:
             raise UsageError(f"no configured bus has {cmds.message} in its DBC")
-        codec = Codec(self.cfg.bus[bus_name].dbc_path, bus_name)
+        codec = self.codecs[bus_name]
         for f in frames:
             check_ranges(codec.message(cmds.message), f)
             codec.encoder(cmds.message, f)  # the signal names, before anything is sent

@@ -16,9 +16,9 @@ Routes: ``GET /`` the page (HTML, script and style in one document: nothing else
 ``/api/fault/clear``, ``/api/cmd``, ``/api/record/start``, ``/api/record/stop``;
 ``GET /recordings/NAME`` a recording of the console, as a download.
 
-The server is one asyncio loop; the feed's bus readers are threads, and every action and status
-read runs in one worker thread, in turn, so that the page never waits on a bus and two actions
-never meet.
+The server is one asyncio loop, which also reads the buses (:meth:`rig.console.feed.Feed.attach`);
+every action runs in one worker thread, in turn, so that two actions never meet, and the status
+reads in another, so that a button never waits behind one.
 """
 
 from __future__ import annotations
@@ -88,6 +88,9 @@ class Console:
         self.token = token
         self.clients: set[asyncio.Queue] = set()
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="console-action")
+        # the status reads (files, the brokers' fault tables) in their own thread: a button
+        # never waits behind one on a busy machine
+        self.status_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="console-status")
         self.last_status: dict[str, Any] = {}
         self.events_sent = 0
         self._tasks: list[asyncio.Task] = []
@@ -200,6 +203,7 @@ class Console:
             _offer(q, None)
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self.pool.shutdown(wait=True, cancel_futures=True)
+        self.status_pool.shutdown(wait=True, cancel_futures=True)
 
     def _broadcast(self, data: bytes) -> None:
         for q in list(self.clients):
@@ -231,7 +235,7 @@ class Console:
         loop = asyncio.get_running_loop()
         while True:
             try:
-                self.last_status = await loop.run_in_executor(self.pool, self.state.status)
+                self.last_status = await loop.run_in_executor(self.status_pool, self.state.status)
             except RuntimeError:  # the pool is shut down: the server stops
                 return
             self._broadcast(sse("status", self.last_status))
