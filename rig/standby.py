@@ -163,13 +163,14 @@ class StandbyPool:
         if name not in self.by_node:
             self.due[name] = now + delay_s
 
+    def ready(self, name: str) -> bool:
+        """Whether the node has a standby that is alive and ready to take over."""
+        sb = self.by_node.get(name)
+        return sb is not None and sb.alive() and sb.poll_ready()
+
     def take(self, name: str) -> Standby | None:
         """The node's standby if it is ready and alive, removed from the pool (else None)."""
-        sb = self.by_node.get(name)
-        if sb is None or not sb.alive() or not sb.poll_ready():
-            return None
-        del self.by_node[name]
-        return sb
+        return self.by_node.pop(name) if self.ready(name) else None
 
     def tick(self, procs: Mapping[str, Proc], now: float) -> bool:
         """Reap standbys that died, note the ready ones, start those due. True: something changed."""

@@ -377,7 +377,7 @@ class Supervisor:
         if isinstance(p.spec, BrokerProcess) and self._adopt(p):
             return
         line = self.policy.after_crash(p, ev, now)
-        if p.state == "restarting" and p.name in self.standbys.by_node and self.standbys.by_node[p.name].poll_ready():
+        if p.state == "restarting" and self.standbys.ready(p.name):
             p.next_start = now  # a warm standby is waiting: no backoff (the crash is still counted)
             line = f"{p.name} {p.reason}; its warm standby takes over now"
         if p.state == "failed":

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Sequence
 
+from rig.bench.figures import pct, ratio
 from rig.bench.configs import bench_run_root, raw_with_paths, write_config
 from rig.bench.progress import Progress
 from rig.bench.session import RigSession
@@ -200,14 +201,6 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
 
 
 # --------------------------------------------------------------------------- the benchmark
-def _stats(v: Sequence[float]) -> dict[str, Any]:
-    if not v:
-        return {"p50": None, "p99": None, "max": None, "n": 0}
-    s = sorted(v)
-    return {"p50": round(s[(len(s) - 1) // 2], 1), "p99": round(s[min(len(s) - 1, round(0.99 * (len(s) - 1)))], 1),
-            "max": round(s[-1], 1), "n": len(s)}
-
-
 def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict[str, Any]:
     from rig.config import load_config
 
@@ -222,12 +215,12 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict
     with tempfile.TemporaryDirectory(prefix="rigbench-restart-") as d:
         for standby in (False, True):
             m = run_mode(cfg, variant(cfg, standby, Path(d)), standby, kills, nodes, prog)
-            res[m.name] = {"restart_ms": _stats(m.restart_ms), "ref_gap_cycles": _stats(m.ref_gap_cycles),
-                           "by_node": {n: _stats(v) for n, v in m.by_node.items()}, "missed": m.missed,
+            res[m.name] = {"restart_ms": pct(m.restart_ms), "ref_gap_cycles": pct(m.ref_gap_cycles),
+                           "by_node": {n: pct(v) for n, v in m.by_node.items()}, "missed": m.missed,
                            "run_dir_kept": m.run_dir,
                            "samples_ms": [round(x, 1) for x in m.restart_ms]}
     c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
-    res["ratio_p50_cold_to_standby"] = round(c / s, 1) if c and s else None
+    res["ratio_p50_cold_to_standby"] = ratio(c, s, 1)
     return res
 
 
