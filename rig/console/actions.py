@@ -30,7 +30,9 @@ from rig.errors import RigError, UsageError
 #: How long a command waits for its answer (rig cmd's default is 1 s; a page waits a little longer).
 ANSWER_S = 2.0
 #: Recording file names the console writes and serves (nothing else in the run directory is served).
-RECORDING_RE = re.compile(r"^console-\d{8}-\d{6}(?:-\d+)?\.(?:log|blf|asc)$")
+#: The console's recordings and their events files (``console-DATE-TIME.log`` and
+#: ``console-DATE-TIME.events.jsonl``): what the page lists and serves, nothing else.
+RECORDING_RE = re.compile(r"^console-\d{8}-\d{6}(?:-\d+)?(?:\.log|\.blf|\.asc|\.events\.jsonl)$")
 
 
 def prefixed(prefix: str, exc: RigError) -> str:
@@ -202,7 +204,9 @@ def _confirm_line(conf: Any) -> str:
 
 class Recording:
     """A recording of every bus of the rig into ``RUN_DIR/recordings/console-DATE-TIME.log``
-    (candump -L with the fault stamps as comments; ``rig plot`` and ``rig replay`` read it)."""
+    (candump -L, frame lines only) with its events (start, fault stamps, gaps) beside it in
+    ``console-DATE-TIME.events.jsonl``; ``rig plot`` and ``rig replay`` read the two together,
+    and the page offers both for download."""
 
     def __init__(self, cfg: Any, rig: str, run_dir: Path):
         self.cfg, self.rig = cfg, rig

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -45,6 +46,8 @@ pytestmark = [
                               ".ci/run installs them)"),
 ]
 RESULTS = ROOT / "results"
+#: a line of ``candump -L``: (seconds) interface id#data
+CANDUMP_LINE = re.compile(r"^\(\d+\.\d{6}\) \S+ [0-9A-F]{3,8}##?[0-9A-FR]*( [RT])?$")
 
 
 # --------------------------------------------------------------------------- the console process
@@ -307,7 +310,7 @@ def _bad_fault_input(drv, harness: Listener, con: ConsoleProc) -> None:
     type_into(drv, "f-value", "7")
     t0 = time.time()
     click(drv, "f-inject")
-    wait(lambda: text(drv, "fault-msg").startswith("error:"), 10, "the error line in the page")
+    wait(lambda: text(drv, "fault-msg").startswith("error:"), 10, "the error line in the page", detail=lambda: f"the page says {text(drv, 'fault-msg')!r}")
     cli = rig_cli("fault", "inject", "loe", "a8", "7", "--name", con.lines[0].split('"')[1])
     assert cli.returncode == 2
     assert text(drv, "fault-msg") == cli.stderr.strip()
@@ -331,7 +334,7 @@ def _lock_a8(drv, harness: Listener) -> None:
     t0 = time.time()
     click(drv, "f-inject")
     wait(lambda: text(drv, "fault-msg").startswith("lock on a8") and confirmed_line(text(drv, "fault-msg")), 10,
-         "the injection confirmed in the page")
+         "the injection confirmed in the page", detail=lambda: f"the page says {text(drv, 'fault-msg')!r}")
     wait(lambda: any(s["FAULT_MASK"] >> 2 & 1 for s in harness.last("PLANT_STATUS", t0)), 5,
          "PLANT_STATUS FAULT_MASK bit 2 on the bus")
     wait(lambda: ("lock a8", "yes") in fault_rows(drv), 10, "lock a8 listed as confirmed")
@@ -340,7 +343,7 @@ def _lock_a8(drv, harness: Listener) -> None:
     t1 = time.time()
     click(drv, "f-clear")
     wait(lambda: text(drv, "fault-msg").startswith("lock on a8: clear") and confirmed_line(text(drv, "fault-msg")), 10,
-         "the clearance confirmed in the page")
+         "the clearance confirmed in the page", detail=lambda: f"the page says {text(drv, 'fault-msg')!r}")
     wait(lambda: (h := harness.last("PLANT_STATUS", t1 + 0.2)) and not h[-1]["FAULT_MASK"] >> 2 & 1, 5,
          "FAULT_MASK bit 2 cleared on the bus")
     wait(lambda: not any(f == "lock a8" for f, _ in fault_rows(drv)), 10, "lock a8 gone from the page")
@@ -365,11 +368,18 @@ def _kill_a_node(drv) -> None:
 
 def _record(drv, con: ConsoleProc) -> None:
     click(drv, "c-rec-start")
-    wait(lambda: "recording to console-" in text(drv, "cmd-msg"), 10, "the recording started")
+    wait(lambda: "recording to console-" in text(drv, "cmd-msg"), 10, "the recording started", detail=lambda: f"the page says {text(drv, 'cmd-msg')!r}")
     time.sleep(1.5)
     click(drv, "c-rec-stop")
-    wait(lambda: text(drv, "cmd-msg").startswith("recorded "), 10, "the recording stopped")
-    href = wait(lambda: js(drv, "(document.querySelector('#recordings a') || {}).href"), 10, "a download link")
-    code, body = http(href)
-    assert code == 200 and "rig recording" in body and "(" in body, body[:300]
-    assert http(href.split("?")[0])[0] == 401
+    wait(lambda: text(drv, "cmd-msg").startswith("recorded "), 10, "the recording stopped", detail=lambda: f"the page says {text(drv, 'cmd-msg')!r}")
+    links = wait(lambda: js(drv, "Array.from(document.querySelectorAll('#recordings a')).map(a => a.href)"), 10,
+                 "the download links")
+    log = [h for h in links if h.split("?")[0].endswith(".log")]
+    events = [h for h in links if h.split("?")[0].endswith(".events.jsonl")]
+    assert log and events, links
+    code, body = http(log[0])
+    # the .log is what candump -L writes, frame lines only; the events are in the file beside it
+    assert code == 200 and body and all(CANDUMP_LINE.match(line) for line in body.splitlines()), body[:300]
+    code, body = http(events[0])
+    assert code == 200 and "recording" in [json.loads(line)["kind"] for line in body.splitlines()], body[:300]
+    assert http(log[0].split("?")[0])[0] == 401

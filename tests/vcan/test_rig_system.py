@@ -30,10 +30,26 @@ STEP_FRACTION = 0.0185
 #: is about 15x slower, and eight processes share two emulated CPUs.
 TIME_SCALE = float(os.environ.get("RIG_VCAN_TIME_SCALE", "20"))
 
-#: Keys that are sampling times of the rig (scaled by TIME_SCALE), and step rates (divided).
-#: Physical constants of the plant (``*_tau_ms``, rate limits) are left alone.
-_TIME_KEY = re.compile(r"(^|_)(period|timeout|stale|cycle|offset|width|tx_enable|watch|takeover_step|step_lead|hold)_(ms|us|s)$")
-_RATE_KEY = re.compile(r"(^|_)rate_hz$")
+#: The slowed rig is the same dynamical system on a time axis TIME_SCALE x longer: the plant's
+#: physics as well as the rig's sampling. (Slowing only the sampling, as this test once did,
+#: left a 200 ms basic cycle around an engine whose time constants are ~150 ms: the loop
+#: limit-cycled by +-1.5 % of pi_t even in lockstep, and the VM's jitter made that a failure.)
+#:
+#: Durations (x TIME_SCALE): every key in ms, us or s, but these.
+_NOT_DURATION = {"wf_design_kg_s",  # a design fuel flow (kg/s), not a time
+                 "cpu_latency_us",  # a PM QoS request to the kernel
+                 "spin_us"}  # CPU time spun before a send: the VM's CPUs are no faster when the rig is slower
+_DURATION = re.compile(r"_(ms|us|s)$")
+#: Rates (/ TIME_SCALE): per second in their unit (rate_hz, step_rate_hz, *_mm_s, flow_cm3_s,
+#: max_rate_per_s, ki_ma_per_mm_s), but the speed pick-up's tone (n_h as a frequency).
+_RATE = re.compile(r"(_hz|_per_s|_mm_s|_cm3_s)$")
+_NOT_RATE = {"full_scale_hz", "noise_hz"}
+#: Matrices and gains in 1/s (/ TIME_SCALE): the engine's eq. 45, the controller's model, sliding
+#: surface, reaching law and adaptation rate, and the observer's.
+_PER_SECOND = {"plant.engine": {"a", "b"}, "controller": {"model_a", "model_b", "s1", "phi", "gamma"},
+               "controller.observer": {"a22s", "rho"}}
+#: Wall-clock machinery, left as it is (slow_config sets what it needs there).
+_AS_THEY_ARE = ("supervisor", "bus")
 
 
 def missing_subcommands(names: list[str]) -> list[str]:
@@ -44,20 +60,39 @@ def missing_subcommands(names: list[str]) -> list[str]:
     return [n for n in names if n not in sub.choices]
 
 
+def _times(v, factor: float):
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, int):
+        return int(round(v * factor))
+    if isinstance(v, float):
+        return v * factor
+    if isinstance(v, list):
+        return [_times(x, factor) for x in v]
+    return v
+
+
 def _scale(node, factor: float, top: str = ""):
-    if isinstance(node, dict):
-        out = {}
-        for k, v in node.items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool) and top != "plant.engine":
-                if _TIME_KEY.search(k) and not k.endswith("tau_ms"):
-                    v = type(v)(v * factor) if isinstance(v, float) else int(round(v * factor))
-                elif _RATE_KEY.search(k) and "limit" not in k:
-                    v = float(v) / factor
-            out[k] = _scale(v, factor, f"{top}.{k}" if top else k)
-        return out
+    """``node`` (the configuration's tables) on a time axis ``factor`` times longer."""
     if isinstance(node, list):
         return [_scale(v, factor, top) for v in node]
-    return node
+    if not isinstance(node, dict):
+        return node
+    out = {}
+    for k, v in node.items():
+        if isinstance(v, dict) or (isinstance(v, list) and v and isinstance(v[0], dict)):
+            out[k] = _scale(v, factor, f"{top}.{k}" if top else k)
+        elif (top or k).split(".")[0] in _AS_THEY_ARE:
+            out[k] = v
+        elif k in _PER_SECOND.get(top, ()):
+            out[k] = _times(v, 1.0 / factor)
+        elif _RATE.search(k) and k not in _NOT_RATE:  # (before durations: "_mm_s" ends in "_s")
+            out[k] = _times(v, 1.0 / factor)
+        elif _DURATION.search(k) and k not in _NOT_DURATION:
+            out[k] = _times(v, factor)
+        else:
+            out[k] = v
+    return out
 
 
 def _toml_value(v) -> str:
