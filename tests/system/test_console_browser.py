@@ -99,7 +99,7 @@ def http(url: str, *, data: dict | None = None, headers: dict | None = None) -> 
                                  method="POST" if data is not None else "GET")
     try:
         with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, r.read(65536).decode(errors="replace")
+            return r.status, r.read().decode(errors="replace")
     except urllib.error.HTTPError as e:
         return e.code, e.read().decode(errors="replace")
 
@@ -236,7 +236,11 @@ def test_console_in_a_browser(tmp_path):
     drv = browser(tmp_path)
     try:
         drv.get("about:blank")
-        with Rig(tmp_path) as r:
+        # the rig at normal priority: its real-time nodes leave about a third of two CPUs to
+        # everything else (the CPU issue), and a browser, the console and the test's CLI
+        # processes squeezed into that measure the squeeze, not the console (TEST_CMDs signed
+        # by a starved console reached the plant 0.7 s late and were refused as stale)
+        with Rig(tmp_path, realtime=False) as r:
             _with_rig(drv, r)
     finally:
         drv.quit()
@@ -260,7 +264,7 @@ def _with_rig(drv, r: Rig) -> None:
         _bad_fault_input(drv, harness, con)
         _lock_a8(drv, harness)
         _kill_a_node(drv)
-        _record(drv, con)
+        _record(drv, con, r.run_dir)
         # the update rate and the console's CPU with one page open, the rig running undisturbed
         time.sleep(2.0)
         figures = _rates(drv, con)
@@ -366,7 +370,7 @@ def _kill_a_node(drv) -> None:
     assert seen & {"restarting", "starting"}, seen
 
 
-def _record(drv, con: ConsoleProc) -> None:
+def _record(drv, con: ConsoleProc, run_dir: Path) -> None:
     click(drv, "c-rec-start")
     wait(lambda: "recording to console-" in text(drv, "cmd-msg"), 10, "the recording started", detail=lambda: f"the page says {text(drv, 'cmd-msg')!r}")
     time.sleep(1.5)
@@ -378,8 +382,12 @@ def _record(drv, con: ConsoleProc) -> None:
     events = [h for h in links if h.split("?")[0].endswith(".events.jsonl")]
     assert log and events, links
     code, body = http(log[0])
-    # the .log is what candump -L writes, frame lines only; the events are in the file beside it
-    assert code == 200 and body and all(CANDUMP_LINE.match(line) for line in body.splitlines()), body[:300]
+    # the .log is what candump -L writes, frame lines only; the events are in the file beside it;
+    # the downloads are the files in the run directory
+    bad = [line for line in body.splitlines() if not CANDUMP_LINE.match(line)]
+    assert code == 200 and body and not bad, (code, bad[:3])
+    name = log[0].split("?")[0].rsplit("/", 1)[1]
+    assert body == (run_dir / "recordings" / name).read_text()
     code, body = http(events[0])
     assert code == 200 and "recording" in [json.loads(line)["kind"] for line in body.splitlines()], body[:300]
     assert http(log[0].split("?")[0])[0] == 401
