@@ -64,10 +64,11 @@ def load_or_create_key(run_dir: Path) -> bytes:
 def next_freshness(run_dir: Path, now_ms: int | None = None) -> int:
     """A freshness value for a new command: max(now, last + 1), stored under a file lock."""
     path = Path(run_dir) / FRESH_FILE
-    now = int(time.time() * 1000) if now_ms is None else int(now_ms)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        # the clock is read holding the lock: a wait for it must not age the value
+        now = int(time.time() * 1000) if now_ms is None else int(now_ms)
         raw = os.read(fd, 32)
         try:
             last = int(raw.decode().strip() or 0)

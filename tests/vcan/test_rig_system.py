@@ -211,12 +211,22 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
             if m is not None and m.arbitration_id in hs_ids:
                 seen_hs.add(m.arbitration_id)
         assert len(seen_hs) >= 2, f"harness traffic on vcan1: saw only {sorted(seen_hs)}"
-        before = pi_t_samples(dcs, gaspath, 8.0)
-        assert len(before) >= 10, f"DAQ_GASPATH on vcan0: {len(before)} frames in 8 s"
-        base = statistics.mean(before[len(before) // 2 :])
+        # the loop first holds the design point (pi_t within 0.5 % of it): the nodes come up one
+        # by one over tens of seconds in the VM, and the engine drifts until the core runs
+        design = float(tomllib.loads(cfg.read_text())["plant"]["engine"]["pi_t_design"])
+        base, means, deadline = None, [], time.monotonic() + 240.0
+        while time.monotonic() < deadline:
+            window = pi_t_samples(dcs, gaspath, 8.0)
+            assert len(window) >= 10, f"DAQ_GASPATH on vcan0: {len(window)} frames in 8 s"
+            means.append(statistics.mean(window))
+            if abs(means[-1] / design - 1.0) < 0.005:
+                base = means[-1]
+                break
+        assert base is not None, (f"pi_t not within 0.5 % of its design value {design:g} within 240 s of full "
+                                  f"membership: 8 s means {[round(m, 4) for m in means]}")
         cmd = run(rig_cmd("cmd", "setpoint", "--pi-t", "+1.85%", "--timeout", "30"), timeout_s=120.0)
         assert cmd.returncode == 0, f"rig cmd setpoint refused or failed: {cmd.stdout.strip()} {cmd.stderr.strip()}"
-        target = base * (1 + STEP_FRACTION)
+        target = design * (1 + STEP_FRACTION)  # the setpoint is +1.85 % of design
         reached = None
         last = None
         # the rig's whole time base runs TIME_SCALE x slower: 240 s here are 12 s of the rig's
@@ -235,7 +245,7 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
             mem, lost = info.get("membership"), {n: v.get("lost_slots") for n, v in (info.get("nodes") or {}).items()}
         assert reached is not None, (f"PI_T did not rise towards {target:.4f} from {base:.4f} within 240 s "
                                      f"(last 3 s mean {last}; membership {mem}; lost slots {lost})")
-        assert reached <= base + 2.0 * (target - base), f"PI_T overshot: {reached:.4f} for a step from {base:.4f} to {target:.4f}"
+        assert reached <= design + 2.0 * (target - design), f"PI_T overshot: {reached:.4f} for a step from {base:.4f} to {target:.4f}"
         print(f"whole rig on vcan0/vcan1: PI_T {base:.4f} -> {reached:.4f} (target {target:.4f})")
     finally:
         dcs.shutdown()
