@@ -56,6 +56,7 @@ import time
 
 import pytest
 
+from rig.processes import broker_priority
 from rig.schedule import worst_frame_s
 
 from _rig import (
@@ -335,7 +336,7 @@ def test_broker_sigkill_clients_reconnect_rig_resumes_recording_marks_gap(tmp_pa
             after = rig.processes()
             new = after["bus-dcs"]["pid"]
             sched = (os.sched_getscheduler(new), os.sched_getparam(new).sched_priority)
-            prio = rig.cfg.supervisor.broker_rt_priority if rig.cfg.supervisor.realtime else 0
+            prio = broker_priority(rig.cfg, "dcs")  # the bus's own, as the supervisor gives it
             metrics = {n: rig.metrics(n) or {} for n in rig.cfg.nodes if "dcs" in rig.cfg.nodes[n].buses}
         finally:
             rec.send_signal(signal.SIGINT)
