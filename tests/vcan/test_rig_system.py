@@ -192,7 +192,9 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
     try:
         up = run(rig_cmd("up", "--config", str(cfg), "--bus", "socketcan"), timeout_s=600.0)
         assert up.returncode == 0, f"rig up failed: {up.stderr.strip()[-800:]}"
-        status, deadline = {}, time.monotonic() + 90.0
+        # (the nodes of the slowed rig come up one by one on the VM's two emulated CPUs; the last
+        # of them can need minutes to be heard in its slot)
+        status, deadline = {}, time.monotonic() + 240.0
         while time.monotonic() < deadline:
             st = run(rig_cmd("status", "--json"), timeout_s=120.0)
             assert st.returncode == 0, st.stderr
@@ -202,7 +204,10 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
             # (each `rig status` is a Python start, seconds of CPU in the VM: ask every few seconds
             # so that the test does not starve the rig it watches)
             time.sleep(3.0)
-        assert status.get("membership_full"), f"membership not full within 90 s of rig up: {status.get('membership')}"
+        nodes = {n: (v.get("state"), v.get("restarts"), v.get("lost_slots")) for n, v in (status.get("nodes") or {}).items()}
+        assert status.get("membership_full"), (f"membership not full within 240 s of rig up: {status.get('membership')}; "
+                                               f"time master {status.get('time_master')}; "
+                                               f"nodes (state, restarts, lost slots) {nodes}")
         hs_ids = {m.frame_id for m in harness.messages}
         seen_hs = set()
         deadline = time.monotonic() + 30.0
