@@ -18,35 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from procscan import cmdline, procs_of
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _procs_with_env(marker: bytes) -> list[int]:
-    found = []
-    me = os.getpid()
-    for d in os.listdir("/proc"):
-        if not d.isdigit() or int(d) == me:
-            continue
-        try:
-            with open(f"/proc/{d}/environ", "rb") as f:
-                env = f.read()
-            with open(f"/proc/{d}/stat", "rb") as f:
-                st = f.read()
-        except OSError:
-            continue
-        if b") Z " in st:  # zombie: already dead, only waiting for its parent
-            continue
-        if marker in env:
-            found.append(int(d))
-    return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace").strip()
-    except OSError:
-        return "?"
 
 
 #: Whole-rig tests whose verdict depends on real-time behaviour of the machine (slot timing,
@@ -77,15 +51,14 @@ def no_leaks(tmp_path_factory, monkeypatch, request):
     monkeypatch.setenv("RIG_RUN_ROOT", str(root))
     monkeypatch.setenv("RIG_NAME", name)
     monkeypatch.setenv("RIG_OWNER", str(os.getpid()))
-    marker = f"RIG_RUN_ROOT={root}".encode()
     yield root
     deadline = time.monotonic() + 5.0
-    left = _procs_with_env(marker)
+    left = procs_of(root)
     while left and time.monotonic() < deadline:
         time.sleep(0.05)
-        left = _procs_with_env(marker)
+        left = procs_of(root)
     if left:
-        desc = "; ".join(f"{p}: {_cmdline(p)}" for p in left)
+        desc = "; ".join(f"{p}: {cmdline(p)}" for p in left)
         for p in left:
             try:
                 os.kill(p, 9)

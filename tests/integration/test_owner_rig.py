@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from procscan import procs_of
 from toy_nodes import write_toy_config
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(480)]
@@ -46,26 +47,6 @@ def env(**extra: str) -> dict[str, str]:
 def rig(*args: str, environ: dict[str, str] | None = None, timeout: float = 300.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rig.cli.main", *args], capture_output=True, text=True,
                           env=environ or env(), timeout=timeout)
-
-
-def procs_of(run_root: Path) -> list[int]:
-    """Live processes whose environment names ``run_root`` (every process of a rig under it)."""
-    marker = f"RIG_RUN_ROOT={run_root}\0".encode()
-    found = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit() or int(d) == os.getpid():
-            continue
-        try:
-            with open(f"/proc/{d}/environ", "rb") as f:
-                environ = f.read() + b"\0"
-            with open(f"/proc/{d}/stat", "rb") as f:
-                if b") Z " in f.read():
-                    continue
-        except OSError:
-            continue
-        if marker in environ:
-            found.append(int(d))
-    return found
 
 
 def _cmdline(pid: int) -> str:

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from _rig import ROOT
+from procscan import procs_of
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(400)]
 
@@ -45,25 +46,6 @@ SCENARIO = textwrap.dedent("""
     lo = -5.0
     hi = 5.0
 """)
-
-
-def procs_of(run_root: Path) -> list[int]:
-    marker = f"RIG_RUN_ROOT={run_root}\0".encode()
-    found = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit() or int(d) == os.getpid():
-            continue
-        try:
-            with open(f"/proc/{d}/environ", "rb") as f:
-                environ = f.read() + b"\0"
-            with open(f"/proc/{d}/stat", "rb") as f:
-                if b") Z " in f.read():
-                    continue
-        except OSError:
-            continue
-        if marker in environ:
-            found.append(int(d))
-    return found
 
 
 def states(run_root: Path) -> list[dict]:
