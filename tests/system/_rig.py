@@ -279,14 +279,21 @@ class Rig:
 
     def wait_for(self, pred, timeout_s: float, what: str, period_s: float = 0.2) -> Any:
         """Poll ``pred()`` until it returns something true; fail the test after ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            v = pred()
-            if v:
-                return v
-            if time.monotonic() > deadline:
-                raise AssertionError(f"{what}: not seen within {timeout_s:g} s")
-            time.sleep(period_s)
+        return wait_for(pred, timeout_s, what, period_s)
+
+
+def wait_for(pred, timeout_s: float, what: str, period_s: float = 0.2, detail=None) -> Any:
+    """Poll ``pred()`` until it returns something true (returned); fail after ``timeout_s``
+    saying what was awaited, and ``detail()`` if given."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            more = f" ({detail()})" if detail is not None else ""
+            raise AssertionError(f"{what}: not seen within {timeout_s:g} s{more}")
+        time.sleep(period_s)
 
 
 # --------------------------------------------------------------------------- measures

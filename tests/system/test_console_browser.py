@@ -16,6 +16,7 @@ installs both.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -34,7 +35,7 @@ import pytest
 
 from rig.dbc import Codec
 
-from _rig import ROOT, Rig, rig_cli
+from _rig import ROOT, Rig, rig_cli, wait_for
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
@@ -141,17 +142,8 @@ class Listener:
         self.bus.shutdown()
 
 
-def wait(pred, timeout_s: float, what: str, period_s: float = 0.1, detail=None):
-    """Poll ``pred()`` until true; fail after ``timeout_s`` saying what, and ``detail()`` if given."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            more = f" ({detail()})" if detail is not None else ""
-            raise AssertionError(f"{what}: not seen within {timeout_s:g} s{more}")
-        time.sleep(period_s)
+#: the page is polled every 0.1 s
+wait = functools.partial(wait_for, period_s=0.1)
 
 
 # --------------------------------------------------------------------------- the browser
