@@ -43,6 +43,7 @@ from rig.bus.arbiter import Arbiter, Pending
 from rig.dbc import Codec, Encoder
 from rig.errors import UsageError
 from rig.node import Node, build_node
+from rig.recorder.mf4support import mf4_ready
 from rig.runtime import NodeShell, Out
 from rig.schedule import Schedule, build_schedule
 from rig.secoc import SecOC
@@ -352,6 +353,7 @@ class Lockstep:
     def record(self, path: str | Path) -> Iterator[can.io.generic.MessageWriter]:
         """Record every frame to ``path`` with a python-can writer (the suffix picks the format:
         ``.log`` candump -L, ``.asc``, ``.blf``, ``.csv``...); ``msg.channel`` is the bus name."""
+        mf4_ready(path)
         writer = can.Logger(str(path))
 
         def rec(bus: str, t: float, msg: can.Message) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from rig.recorder.mf4support import mf4_module
+
 from rig.errors import UsageError
 
 SUFFIXES = (".log", ".asc", ".blf", ".mf4")
@@ -32,7 +34,8 @@ def check_suffix(path: str | Path) -> str:
         raise UsageError(f"{p}: unknown recording format {s or '(no suffix)'!r}; expected one of {', '.join(SUFFIXES)}")
     if s == ".mf4":
         try:
-            import asammdf  # noqa: F401
+            if mf4_module().asammdf is None:  # (asammdf kept out of the start: let in now)
+                raise ImportError("asammdf")
         except ImportError:
             raise UsageError(f"{p}: .mf4 needs the asammdf package (pip install -e '.[mdf]', or pip install asammdf); "
                              "use .log, .asc or .blf") from None

@@ -17,7 +17,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import can
-from can.io import mf4
+
+from rig.recorder.mf4support import mf4_module
+
+mf4 = mf4_module()
 
 #: Data frames appended to the file's CAN_DataFrame group at a time (and at every flush).
 BATCH = 4096

@@ -173,7 +173,9 @@ def _iter_blf(path: Path, counters: dict) -> Iterator[can.Message | Event]:
 
 def _iter_mf4(path: Path, counters: dict) -> Iterator[can.Message | Event]:
     """An .mf4 file through python-can's MF4 reader (asammdf); its bus channels count from 1."""
-    from can.io.mf4 import MF4Reader
+    from rig.recorder.mf4support import mf4_module
+
+    MF4Reader = mf4_module().MF4Reader
 
     with open(path, "rb") as f:
         head = f.read(8)
