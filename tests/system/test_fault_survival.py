@@ -209,6 +209,18 @@ def test_core_sigkill_backup_master_hold_restart_bumpless(tmp_path):
            core_setpoint_after=st.get("setpoints"), rig_up_s=round(rig.up_s, 1))
 
 
+def _mode_runs(cs, t0) -> list[tuple[int, float, float]]:
+    """CORE_STATUS MODE as runs: (mode, start, end), seconds from ``t0``."""
+    runs: list[list] = []
+    for x in cs:
+        m = int(x.signals["MODE"])
+        if runs and runs[-1][0] == m:
+            runs[-1][2] = x.t - t0
+        else:
+            runs.append([m, x.t - t0, x.t - t0])
+    return [(m, round(a, 3), round(b, 3)) for m, a, b in runs][:40]
+
+
 # --------------------------------------------------------------------------- actuator / DAQ
 @pytest.mark.parametrize("node", ["act_a8", "daq2"])
 def test_node_sigkill_core_degrades_holds_and_recovers(tmp_path, node):
@@ -235,14 +247,26 @@ def test_node_sigkill_core_degrades_holds_and_recovers(tmp_path, node):
     msgs = fr.of(own.name, t_kill - 1.0)
     t_last, t_back = next((a.t, b.t) for a, b in zip(msgs, msgs[1:]) if b.t > t_kill and b.t - a.t > 0.3)
     hold, normal = mode_code(cfg, "CORE_STATUS", "degraded_hold"), mode_code(cfg, "CORE_STATUS", "normal")
-    cs = fr.of("CORE_STATUS", t_last)
-    t_deg = next(x.t for x in cs if x.signals["MODE"] == hold)
-    degrade_s = t_deg - t_last
+    cs = fr.of("CORE_STATUS", t_last - 1.0)
+    timeline = _mode_runs(cs, t_last)
+    cs = [x for x in cs if x.t >= t_last]
     timeout_s = (cfg.core.act_hold_ms if node.startswith("act_") else cfg.core.sensor_timeout_ms) / 1000.0
-    assert degrade_s <= timeout_s + DEGRADE_MARGIN_S, f"degraded_hold {degrade_s:.3f} s after the node fell silent"
-    # degraded_hold all the time the node was away, the demand held unchanged
-    away = [x for x in cs if t_deg <= x.t <= t_back]
-    assert away and all(x.signals["MODE"] == hold for x in away), sorted({x.signals["MODE"] for x in away})
+    # The core cannot know before timeout_s that the node is away (a hold before it, from a sensor
+    # dropout say, may end again); from timeout_s + margin after its last frame until it is back,
+    # degraded_hold all the time, the demand held unchanged.
+    t_must = t_last + timeout_s + DEGRADE_MARGIN_S
+    away = [x for x in cs if t_must <= x.t <= t_back]
+    assert away and all(x.signals["MODE"] == hold for x in away), \
+        f"MODE while {node} was away (t from its last frame, s; back at {t_back - t_last:.3f}): {timeline}"
+    # the hold in force then began within timeout_s + margin of the node's silence
+    pre = [x for x in cs if x.t < t_must]
+    t_deg = away[0].t
+    for x in reversed(pre):
+        if x.signals["MODE"] != hold:
+            break
+        t_deg = x.t
+    degrade_s = t_deg - t_last
+    assert degrade_s <= timeout_s + DEGRADE_MARGIN_S, f"degraded_hold {degrade_s:.3f} s after the node fell silent: {timeline}"
     dem = fr.of("CORE_DEMAND", t_last)
     held = [d for d in dem if t_deg <= d.t <= t_back]
     assert len(held) >= 5
