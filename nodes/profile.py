@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from nodes.plant.faults import PLANT_FAULTS, PLANT_TARGETS
-from rig.profile import CommandAnswer, Commands, FaultStatus, LatencyProbe, Panel, Profile, SignalRef
+from rig.profile import CommandAnswer, Commands, FaultStatus, LatencyProbe, Panel, Profile, SignalRef, Tolerance
 
 
 def design_values(cfg: Any) -> dict[str, float]:
@@ -47,6 +47,31 @@ def mon_cmd(kind: str, value: Any) -> list[dict[str, float]]:
     if kind == "fhat" and isinstance(value, dict):
         return [{"CMD": 3, "FHAT_ACT": ACTUATORS.index(k), "FHAT_OBSERVER": 0, "FHAT_VALUE": v} for k, v in value.items()]
     return []
+
+
+def fault_tolerance(cfg: Any, scenario: Any, i: int) -> Tolerance | None:
+    """Theorem 2 for a loss of effectiveness: with F-hat fixed (``[controller].fhat``, changed by the
+    scenario's ``fhat`` actions), the goal is kept while ``||F - F-hat|| <`` the eq. 27 bound
+    (``rig design --json`` key ``eq27_bound`` for that F-hat), so for an ``loe`` fault on one
+    actuator while ``|f - F-hat_i| <`` the bound. None for another fault, or F-hat from the observer."""
+    fa = scenario.actions[i].fault
+    ctrl = cfg.controller
+    if fa is None or fa.name != "loe" or fa.target not in ctrl.inputs or ctrl.fhat_source != "fixed":
+        return None
+    fhat = list(ctrl.fhat)
+    for a in sorted(scenario.actions, key=lambda a: a.at_s):
+        if a.fhat == "observer":
+            return None
+        if isinstance(a.fhat, dict):
+            for k, v in a.fhat.items():
+                fhat[list(ctrl.inputs).index(k)] = v
+    from nodes.cli.design import compute
+
+    bound = compute(ctrl, fhat=fhat)["eq27_bound"]
+    f0 = fhat[list(ctrl.inputs).index(fa.target)]
+    diag = ", ".join(f"{v:g}" for v in fhat)
+    return Tolerance(max(0.0, f0 - bound), min(1.0, f0 + bound),
+                     f"Theorem 2 (eq. 27): |f - {f0:g}| < {bound:.3f} (eq27_bound for F-hat = diag({diag}))")
 
 
 SIGNALS: dict[str, SignalRef] = {
@@ -107,4 +132,5 @@ PROFILE = Profile(
     commands=Commands("MON_CMD", setpoint_keys=("nh_pct", "pi_t_pct"), laws=LAWS, encode=mon_cmd,
                       answer=CommandAnswer("CORE_STATUS", seq="CMD_SEQ", result="CMD_RESULT")),
     console_panels=CONSOLE_PANELS,
+    fault_tolerance=fault_tolerance,
 )

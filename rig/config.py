@@ -149,6 +149,9 @@ def convert(tp: Any, value: Any, where: Where, expect: str | None = None) -> Any
         args = typing.get_args(tp)
         if value is None and type(None) in args:
             return None
+        real = [a for a in args if a is not type(None)]
+        if len(real) == 1:  # X | None: X's own error, which names the key inside it
+            return convert(real[0], value, where, expect)
         for a in args:
             if a is type(None):
                 continue

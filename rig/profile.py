@@ -118,6 +118,17 @@ class Commands:
 
 
 @dataclass(frozen=True)
+class Tolerance:
+    """What the theory of the system under test guarantees for a fault's ``value``: the goal is
+    kept for a value in ``[lo, hi]``; ``label`` names the result (a campaign's report draws the
+    band on its heatmaps, beside the measured verdicts)."""
+
+    lo: float
+    hi: float
+    label: str
+
+
+@dataclass(frozen=True)
 class Profile:
     """What a system under test tells the bench about itself.
 
@@ -161,6 +172,10 @@ class Profile:
     console_panels : tuple of Panel
         The strip charts of ``rig console`` (none: the console shows the schedule, the nodes,
         the faults and the commands only).
+    fault_tolerance : callable
+        ``fault_tolerance(cfg, scenario, i) -> Tolerance or None``: the band of the ``value`` of
+        the fault action ``i`` of a scenario (:class:`rig.scenario.Scenario`) within which the
+        theory guarantees the goal (None: the theory says nothing of that fault).
     """
 
     name: str
@@ -179,6 +194,7 @@ class Profile:
     latency_probe: LatencyProbe | None = None
     commands: Commands | None = None
     console_panels: tuple[Panel, ...] = ()
+    fault_tolerance: Callable[[Any, Any, int], Tolerance | None] = field(default=lambda cfg, scenario, i: None)
 
     def is_plant(self, impl: str) -> bool:
         """Whether a node's ``impl`` (``module:Class``) runs the plant."""
@@ -235,4 +251,4 @@ def cli_module_names() -> dict[str, str]:
 
 
 __all__ = ["CLI_GROUP", "CommandAnswer", "Commands", "GENERIC", "PROFILE_GROUP", "FaultStatus", "LatencyProbe", "Panel",
-           "Profile", "SignalRef", "cli_module_names", "cli_modules", "load"]
+           "Profile", "SignalRef", "Tolerance", "cli_module_names", "cli_modules", "load"]

@@ -51,11 +51,14 @@ def compute_figures(trace: Trace, sc: Scenario) -> dict[str, Any]:
             # with the smoothing of the scenario's own settle check on pi_t (sensor noise alone
             # can poke out of a 5 % band), so that the figure and the check agree
             smooth_s = next((c.smooth_s for c in sc.checks if c.kind == "settle" and c.signal == "pi_t"), 0.0)
-            fig["pi_t_settling_time_s"] = _settling_time(t, smooth(t, v, smooth_s), t_sp, step, 0.05)
+            fig["pi_t_settling_time_s"] = settling_time(t, smooth(t, v, smooth_s), t_sp, step, 0.05)
     return fig
 
 
-def _settling_time(t, v, t_step: float, step: float, tol_frac: float) -> float | None:
+def settling_time(t, v, t_step: float, step: float, tol_frac: float) -> float | None:
+    """The last time after ``t_step`` at which ``v`` is outside ``tol_frac`` x ``|step|`` of its baseline
+    (the mean over the second before ``t_step``) plus ``step``, from ``t_step``; 0 when it never
+    leaves the band, None when it is still outside at the end (or there are no samples)."""
     import numpy as np
 
     base = window_mean(t, v, t_step - 1.0, t_step)
@@ -97,7 +100,7 @@ def evaluate(c: Check, trace: Trace, sc: Scenario, m0: dict, m1: dict) -> CheckR
     if c.kind == "settle":
         t, v = trace.signal(c.signal)
         v = smooth(t, v, c.smooth_s)
-        st = _settling_time(t, v, c.step_at_s, c.step, c.tol_frac)
+        st = settling_time(t, v, c.step_at_s, c.step, c.tol_frac)
         base = window_mean(t, v, c.step_at_s - 1.0, c.step_at_s)
         m = t >= c.step_at_s + c.by_s
         err = float(np.nanmax(np.abs(v[m] - (base + c.step)))) if m.any() else math.nan
@@ -141,4 +144,4 @@ def evaluate(c: Check, trace: Trace, sc: Scenario, m0: dict, m1: dict) -> CheckR
     raise UsageError(f"check kind {c.kind!r}: expected one of {', '.join(CHECK_KINDS)}")
 
 
-__all__ = ["CheckResult", "compute_figures", "evaluate", "first_setpoint_s"]
+__all__ = ["CheckResult", "compute_figures", "evaluate", "first_setpoint_s", "settling_time"]
