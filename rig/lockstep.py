@@ -43,7 +43,7 @@ from rig.bus.arbiter import Arbiter, Pending
 from rig.dbc import Codec, Encoder
 from rig.errors import UsageError
 from rig.node import Node, build_node
-from rig.runtime import NodeShell, Out
+from rig.runtime import NodeShell
 from rig.schedule import Schedule, build_schedule
 from rig.secoc import SecOC
 
@@ -79,6 +79,22 @@ class SimBus:
         self.kick_pending = False
         self.frames = 0
         self.busy_s = 0.0
+        #: (id, extended) -> the members that take such a frame, in member order (built as frames
+        #: come; emptied when the members change)
+        self.routes: dict[tuple[int, bool], tuple[tuple[NodeShell, bool], ...]] = {}
+
+    def route(self, key: tuple[int, bool]) -> tuple[tuple[NodeShell, bool], ...]:
+        """The members (shell, echo) whose acceptance filter takes frames of ``key``."""
+        r = self.routes.get(key)
+        if r is None:
+            r = self.routes[key] = tuple((sh, echo) for sh, accept, echo in self.members
+                                         if accept is None or key in accept)
+        return r
+
+    def set_members(self, members: list[tuple[NodeShell, frozenset | None, bool]]) -> None:
+        """Change who is on the bus (a node killed or restarted)."""
+        self.members = members
+        self.routes.clear()
 
     @property
     def busy(self) -> bool:
@@ -193,37 +209,44 @@ class Lockstep:
             raise UsageError(f"bus {bus!r}: not in [bus] (expected one of {', '.join(self.buses)})")
         key = bits.arbitration_key(msg.arbitration_id, bool(msg.is_extended_id), bool(msg.is_remote_frame))
         self._seq += 1
-        sb.pending.append(Pending(self.t, key, self._seq, sb.duration(msg), msg, sender))
-        if not sb.busy and not sb.kick_pending:
+        dur = bits.frame_time_s(msg, sb.bitrate, sb.data_bitrate) if sb.bit_timing else 0.0
+        sb.pending.append(Pending(self.t, key, self._seq, dur, msg, sender))
+        if sb.arbiter.current is None and not sb.kick_pending:
             sb.kick_pending = True
             self._push(self.t, _KICK, sb)
 
     def _kick(self, sb: SimBus) -> None:
         sb.kick_pending = False
-        if sb.busy or not sb.pending:
+        arb = sb.arbiter
+        if arb.current is not None or not sb.pending:
             return
-        p = sb.pending.pop(sb.arbiter.start(sb.pending))
+        p = sb.pending.pop(arb.start(sb.pending))
         sb.busy_s += p.dur_s
-        self._push(sb.arbiter.current.end_s, _BUSEND, sb)
+        end = arb.current.end_s
+        heap = self._heap
+        if end == self.t and (not heap or (heap[0][0], heap[0][1]) > (end, _BUSEND)):
+            # a frame that takes no time, and its end would be the very next event: deliver it now
+            # (the same order as through the queue, without the round trip)
+            self._deliver(sb)
+        else:
+            self._push(end, _BUSEND, sb)
 
     def _deliver(self, sb: SimBus) -> None:
         done = sb.arbiter.finish(self.t)
         msg, sender = done.pending.frame, done.pending.meta
         sb.frames += 1
         t = self.t
+        name = sb.name
         # the frame object is the sender's own (nobody else holds it): it becomes the received frame
         msg.timestamp = t
-        msg.channel = sb.name
+        msg.channel = name
         msg.is_rx = True
         for rec in self._recorders:
-            rec(sb.name, t, msg)
-        key = (msg.arbitration_id, bool(msg.is_extended_id))
-        for sh, accept, echo in sb.members:
+            rec(name, t, msg)
+        for sh, echo in sb.route((msg.arbitration_id, bool(msg.is_extended_id))):
             if sh is sender and not echo:
                 continue
-            if accept is not None and key not in accept:
-                continue
-            sh.on_frame(sb.name, msg)
+            sh.on_frame(name, msg)
             if sh.timing_changed:
                 sh.timing_changed = False
                 self._resched(sh)
@@ -235,17 +258,22 @@ class Lockstep:
     def run_until(self, t_s: float) -> None:
         """Advance simulated time to ``t_s`` seconds, processing every event up to it."""
         heap = self._heap
+        pop = heapq.heappop
+        due_of = self._due
+        shells = self.shells
         while heap and heap[0][0] <= t_s:
-            t, kind, _, obj = heapq.heappop(heap)
+            t, kind, _, obj = pop(heap)
             if t > self.t:
                 self.t = t
             if kind == _SHELL:
                 sh, due = obj
-                if self._due.get(sh.name) != due or self.shells.get(sh.name) is not sh:
+                name = sh.name
+                if due_of.get(name) != due or shells.get(name) is not sh:
                     continue  # superseded by a later plan
-                self._due[sh.name] = None  # type: ignore[assignment]
+                due_of[name] = None  # type: ignore[assignment]
                 for o in sh.run(self.t):
-                    self._send_out(sh, o)
+                    sh.record_send(o, self.t)
+                    self._queue(o.bus, o.msg, sh)
                 self._resched(sh)
             elif kind == _BUSEND:
                 self._deliver(obj)
@@ -255,10 +283,6 @@ class Lockstep:
                 obj()
         if t_s > self.t:
             self.t = t_s
-
-    def _send_out(self, sh: NodeShell, o: Out) -> None:
-        sh.record_send(o, self.t)
-        self._queue(o.bus, o.msg, sh)
 
     def at(self, t_s: float, callback: Callable[[], Any]) -> None:
         """Call ``callback()`` at simulated time ``t_s`` (before the nodes act at that instant)."""
@@ -315,7 +339,7 @@ class Lockstep:
             raise UsageError(f"node {node!r}: not running in this lockstep (running: {', '.join(self.shells)})")
         self._due[node] = None  # type: ignore[assignment]
         for sb in self.buses.values():
-            sb.members = [m for m in sb.members if m[0] is not sh]
+            sb.set_members([m for m in sb.members if m[0] is not sh])
             sb.pending = [p for p in sb.pending if p.meta is not sh]
         self.dead[node] = sh
 
@@ -336,7 +360,7 @@ class Lockstep:
         self.dead.pop(node, None)
         for b, sb in self.buses.items():
             if b in sh.bus:
-                sb.members.append((sh, frozenset(sh.bus[b].accept), True))
+                sb.set_members(sb.members + [(sh, frozenset(sh.bus[b].accept), True)])
         self._resched(sh)
         return sh
 

@@ -53,10 +53,10 @@ def no_leaks(tmp_path_factory, monkeypatch, request):
     monkeypatch.setenv("RIG_OWNER", str(os.getpid()))
     yield root
     deadline = time.monotonic() + 5.0
-    left = procs_of(root)
+    left = _leaked(root)
     while left and time.monotonic() < deadline:
         time.sleep(0.05)
-        left = procs_of(root)
+        left = _leaked(root)
     if left:
         desc = "; ".join(f"{p}: {cmdline(p)}" for p in left)
         for p in left:
@@ -68,6 +68,22 @@ def no_leaks(tmp_path_factory, monkeypatch, request):
     socks = [str(p) for p in root.rglob("*.sock")]
     if socks:
         pytest.fail(f"test leaked socket file(s): {', '.join(socks)}")
+
+
+def _leaked(root: Path) -> list[int]:
+    """The processes of a test's run root, less this pytest process's own multiprocessing resource
+    tracker: one per interpreter, started by the first spawned child (a campaign's process pool, a
+    Dask LocalCluster's workers) and ending with pytest, not a process the test left behind."""
+    me = os.getpid()
+    return [p for p in procs_of(root) if not (_ppid(p) == me and "multiprocessing.resource_tracker" in cmdline(p))]
+
+
+def _ppid(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return int(f.read().rsplit(b")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 @pytest.fixture

@@ -96,6 +96,15 @@ class PoolExecutor:
         """The worker processes' pids (running now)."""
         return [w.proc.pid for w in self._pool if w.proc.pid is not None]
 
+    def running(self) -> dict[int, tuple[int, int]]:
+        """pid -> (cell index, attempt) of each worker running a cell now."""
+        out = {}
+        for w in list(self._pool):  # (read from another thread too: each task read once)
+            t = w.task
+            if t is not None:
+                out[w.proc.pid] = (t.index, t.attempt)
+        return out
+
     def _start(self) -> _Worker:
         ours, theirs = self._ctx.Pipe(duplex=True)
         p = self._ctx.Process(target=_worker_main, args=(theirs, os.getpid()), daemon=True,
@@ -207,7 +216,7 @@ class DaskExecutor:
             for t in tasks:
                 f = client.submit(run_cell, t, key=f"rig-cell-{t.index}-{t.attempt}-{stamp}", pure=False)
                 futures[f] = t
-            ac = as_completed(list(futures))
+            ac = as_completed(list(futures), loop=client.loop)
             for f in ac:
                 t = futures.pop(f)
                 try:

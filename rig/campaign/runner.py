@@ -105,7 +105,11 @@ def run(camp: Campaign, cells: list[Cell], selected: list[Cell], out_dir: Path, 
     todo = [c for c in selected if c.index not in done_before]
     by_index = {c.index: c for c in cells}
     summ = Summary(camp.name, executor.describe(), len(cells), len(selected), len(selected) - len(todo), len(todo))
-    prog = Progress(camp.name, len(selected), len(selected) - len(todo)) if progress else None
+    prog = None
+    if progress:
+        print(f"{camp.name}: {len(selected)} of {len(cells)} cells ({len(selected) - len(todo)} done before) on "
+              f"{executor.describe()}; results in {rd.dir}", file=sys.stderr, flush=True)
+        prog = Progress(camp.name, len(selected), len(selected) - len(todo))
     workers: set[str] = set()
     t0 = time.monotonic()
 

@@ -17,7 +17,6 @@ Exit 0 when every cell passes, 1 when one fails or is in error, 2 on bad input.
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 from rig.errors import UsageError
@@ -70,8 +69,6 @@ def _main(args) -> int:
         return 0
     executor = _executor(args)
     out = Path(args.out) if args.out else Path("results") / "campaign" / camp.name
-    print(f"{camp.name}: {len(selected)} of {len(cells)} cells on {executor.describe()}; results in {out}",
-          file=sys.stderr)
     summ, rd = cp.run(camp, cells, selected, out, executor, resume=args.resume)
     rep = report.write_report(camp, cells, selected, rd, summ)
     if args.junit:
