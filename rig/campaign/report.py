@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import textwrap
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -89,11 +90,14 @@ def _grid(rd: ResultsDir, want: set[int], a: Axis, b: Axis, column: str | None):
 
 
 def _position(ax: Axis, value: float) -> float | None:
-    """Where a value lies on an axis drawn at its value indices (None: the values are not monotonic)."""
+    """Where a value lies on an axis drawn at its value indices (None: off the axis, or the values
+    are not monotonic)."""
     import numpy as np
 
     pts = [float(v) for v in ax.points()]
     idx = list(range(len(pts)))
+    if not min(pts) <= value <= max(pts):
+        return None  # off the axis: not drawn at its end as if it were there
     if all(x < y for x, y in zip(pts, pts[1:])):
         return float(np.interp(value, pts, idx))
     if all(x > y for x, y in zip(pts, pts[1:])):
@@ -108,7 +112,7 @@ def heatmap(path: Path, m, a: Axis, b: Axis, la, lb, title: str, bands: list[Ban
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    w = min(16.0, 3.0 + 0.45 * len(lb))
+    w = min(16.0, max(5.5, 3.0 + 0.45 * len(lb)))
     h = min(16.0, 2.5 + 0.35 * len(la))
     fig, axp = plt.subplots(figsize=(w, h))
     im = axp.imshow(m, aspect="auto", origin="lower", cmap="RdYlGn" if passmap else "viridis",
@@ -129,7 +133,8 @@ def heatmap(path: Path, m, a: Axis, b: Axis, la, lb, title: str, bands: list[Ban
             if band.axis == b.name and (p := _position(b, edge)) is not None:
                 axp.axvline(p, color="magenta", ls="--", lw=1.5)
     drawn = [bd.label for bd in bands if bd.axis in (a.name, b.name)]
-    axp.set_title(title + ("\n" + "; ".join(drawn) + " (dashed)" if drawn else ""), fontsize=8)
+    text = title + ("\n" + "; ".join(drawn) + " (dashed)" if drawn else "")
+    axp.set_title("\n".join(textwrap.fill(t, int(w * 10)) for t in text.split("\n")), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
