@@ -66,6 +66,8 @@ def pick(heads: Sequence[Pending], free_s: float) -> tuple[int, float]:
     >>> pick([Pending(2.0, 0x100, 1, 0.1, None, None), Pending(1.0, 0x7FF, 2, 0.1, None, None)], 0.5)
     (1, 1.0)
     """
+    if len(heads) == 1:  # the common case (a bus mostly has one frame waiting): no contest
+        return 0, max(free_s, heads[0].t_s)
     t0 = max(free_s, min(h.t_s for h in heads))
     best = -1
     rank: tuple[int, float, int] | None = None

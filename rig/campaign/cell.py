@@ -57,6 +57,8 @@ class CellResult:
     metrics: dict[str, float | None] = field(default_factory=dict)
     error: str = ""
     wall_s: float = 0.0
+    #: CPU seconds of the worker process for the cell (beside wall_s: what a loaded machine took)
+    cpu_s: float = 0.0
     worker: str = ""
     attempts: int = 1
 
@@ -88,7 +90,7 @@ def run_cell(task: CellTask) -> CellResult:
     from rig import scenario as scn
 
     logging.getLogger("rig.runtime").setLevel(logging.ERROR)  # per-frame complaints: counted, not printed
-    w0 = time.monotonic()
+    w0, c0 = time.monotonic(), time.process_time()
     sc = task.scenario
     try:
         cfg = config_for(task.config_path, json.dumps(task.overrides, sort_keys=True))
@@ -104,10 +106,11 @@ def run_cell(task: CellTask) -> CellResult:
                 checks.append(CheckOutcome(f"metric {m.name} <= {m.max:g}", True, values[m.name], f"<= {m.max:g}"))
     except Exception as exc:  # noqa: BLE001 - any failure of the run is this cell's error, reported with it
         return CellResult(task.index, "error", error=f"{type(exc).__name__}: {exc}".replace("\n", " "),
-                          wall_s=time.monotonic() - w0, worker=worker_name(), attempts=task.attempt)
+                          wall_s=time.monotonic() - w0, cpu_s=time.process_time() - c0, worker=worker_name(),
+                          attempts=task.attempt)
     verdict = "pass" if all(c.passed for c in checks) else "fail"
-    return CellResult(task.index, verdict, checks, values, wall_s=time.monotonic() - w0, worker=worker_name(),
-                      attempts=task.attempt)
+    return CellResult(task.index, verdict, checks, values, wall_s=time.monotonic() - w0,
+                      cpu_s=time.process_time() - c0, worker=worker_name(), attempts=task.attempt)
 
 
 def _plain(v: Any) -> Any:

@@ -6,9 +6,9 @@
   rewritten in cell order. Columns: ``cell``, ``key``, one per axis (the value's label),
   ``verdict`` (pass, fail, error), ``checks_passed``, ``failed_checks``, one per metric,
   ``seed``, ``error``, then the columns of the run rather than the result, all named ``run_*``
-  (``run_attempts``, ``run_wall_s``, ``run_worker``), last and without commas, so that two runs
-  compare with them left out: ``diff <(sed -E 's/(,[^,]*){3}$//' a/results.csv) <(sed -E ...
-  b/results.csv)``, or ``df.filter(regex="^(?!run_)")`` in pandas.
+  (``run_attempts``, ``run_wall_s``, ``run_cpu_s``, ``run_worker``), last and without commas, so
+  that two runs compare with them left out: ``diff <(sed -E 's/(,[^,]*){4}$//' a/results.csv)
+  <(sed -E ... b/results.csv)``, or ``df.filter(regex="^(?!run_)")`` in pandas.
 - ``cells.jsonl``: the same cells with every check's measured value and limit (for JUnit).
 - ``campaign.json``: the campaign's name, fingerprint (a hash of what its cells run) and columns;
   ``--resume`` refuses a directory written by a different campaign.
@@ -35,7 +35,7 @@ from rig.errors import ConfigError
 RESULTS = "results.csv"
 DETAILS = "cells.jsonl"
 MANIFEST = "campaign.json"
-RUN_COLUMNS = ("run_attempts", "run_wall_s", "run_worker")
+RUN_COLUMNS = ("run_attempts", "run_wall_s", "run_cpu_s", "run_worker")
 
 
 def columns(camp: Campaign) -> list[str]:
@@ -117,7 +117,7 @@ class ResultsDir:
                                 "checks_passed": f"{sum(c.passed for c in res.checks)}/{len(res.checks)}",
                                 "failed_checks": "; ".join(res.failed_checks), "seed": cell.seed, "error": res.error,
                                 "run_attempts": res.attempts, "run_wall_s": round(res.wall_s, 3),
-                                "run_worker": res.worker}
+                                "run_cpu_s": round(res.cpu_s, 3), "run_worker": res.worker}
         vals.update(res.metrics)
         return {k: _fmt(vals.get(k)) for k in self.columns}
 

@@ -29,6 +29,8 @@ class Summary:
     failed: int = 0
     errors: int = 0
     wall_s: float = 0.0
+    #: CPU seconds the cells run now took in their workers (less than workers x wall_s on a busy machine)
+    cpu_s: float = 0.0
     retried: int = 0
     workers: list[str] = field(default_factory=list)
 
@@ -39,7 +41,7 @@ class Summary:
     def line(self) -> str:
         return (f"{self.campaign}: {self.selected} cells ({self.skipped} done before, {self.ran} run now on "
                 f"{self.executor}): {self.passed} passed, {self.failed} failed, {self.errors} errors; "
-                f"{self.wall_s:.1f} s wall, {self.cells_per_s:.3f} cells/s")
+                f"{self.wall_s:.1f} s wall, {self.cells_per_s:.3f} cells/s, {self.cpu_s:.1f} CPU s in the cells")
 
 
 class Progress:
@@ -116,6 +118,7 @@ def run(camp: Campaign, cells: list[Cell], selected: list[Cell], out_dir: Path, 
     def done(res: CellResult) -> None:
         rd.append(by_index[res.index], res)
         summ.retried += res.attempts > 1
+        summ.cpu_s += res.cpu_s
         if res.worker:
             workers.add(res.worker)
         if prog is not None:
