@@ -4,7 +4,9 @@ or a Dask distributed cluster (:class:`DaskExecutor`, ``--scheduler tcp://HOST:P
 Both take :class:`~rig.campaign.cell.CellTask` s and hand every :class:`~rig.campaign.cell.CellResult`
 to a callback as the cell finishes. A cell whose worker dies (SIGKILL, out of memory) is run
 once more, on another worker; when that one dies too the cell's verdict is ``error`` with the
-reason. An exception inside a cell's run is its ``error`` at once (the run is deterministic:
+reason. (On Dask the scheduler first reschedules a task whose worker died by itself, up to its
+``distributed.scheduler.allowed-failures``, and only then reports ``KilledWorker``: the cell
+is then submitted once more, and its second failure is its ``error``.) An exception inside a cell's run is its ``error`` at once (the run is deterministic:
 it would raise again).
 
 The pool is the rig's own (spawned processes, one cell each at a time, over a pipe) rather than
