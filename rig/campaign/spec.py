@@ -207,10 +207,12 @@ class Campaign:
                     raise ConfigError(f"{where.file}: cells[{i}].{k}: unknown axis (expected one of {', '.join(names)})")
 
     def fingerprint(self) -> str:
-        """A hash of what the cells run: the same file (or an equivalent one) gives the same."""
+        """A hash of what the cells run: the campaign file, its base scenario and the rig
+        configuration (their texts: an edit of any of them makes another campaign)."""
         data = {"axes": [dataclasses.asdict(a) for a in self.axes], "cells": self.cells,
                 "metrics": [dataclasses.asdict(m) for m in self.metrics],
-                "base": self.base_path.read_text(encoding="utf-8"), "campaign": self.path.read_text(encoding="utf-8")}
+                "base": self.base_path.read_text(encoding="utf-8"), "campaign": self.path.read_text(encoding="utf-8"),
+                "config": self.config_path.read_text(encoding="utf-8") if self.config_path else ""}
         return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
