@@ -83,6 +83,52 @@ def _settle(runner: RealTimeRunner, rt_prio: int, cpu_latency_us: int) -> str:
     return f", SCHED_FIFO {runner.rt_priority}{qos}"
 
 
+def _load(args: argparse.Namespace):
+    """The configuration under the rig's name, and the rig's name; a node not in it is a UsageError."""
+    from rig.config import load_config
+    from rig.paths import rig_name
+
+    cfg = load_config(args.config)
+    rig = rig_name(args.name or os.environ.get("RIG_NAME") or cfg.rig.name)
+    cfg = cfg.with_name(rig)
+    if args.node not in cfg.nodes:
+        raise UsageError(f"node {args.node!r}: not in [nodes] (expected one of {', '.join(sorted(cfg.nodes))})")
+    return cfg, rig
+
+
+def _handle_signals(runner: RealTimeRunner, shell: NodeShell, rd: Path) -> None:
+    """SIGTERM and SIGINT end the loop; SIGUSR2 is `rig trace` asking for the node's own events
+    in the kernel's trace (:mod:`rig.runtime.tracemark`)."""
+    signal.signal(signal.SIGTERM, runner.request_stop)
+    signal.signal(signal.SIGINT, runner.request_stop)
+    shell.marks.run_dir = rd
+    signal.signal(signal.SIGUSR2, shell.marks.refresh)
+    shell.marks.refresh()
+
+
+#: what :func:`_await_takeover` returns when the supervisor lets its standby go unused
+_RELEASED = -1.0
+
+
+def _await_takeover(node: str, rt_prio: int) -> float:
+    """A warm standby, built: wait for the supervisor's word (:func:`rig.standby.await_takeover`).
+    Returns the takeover's ``time.perf_counter()``, or :data:`_RELEASED` when told to exit."""
+    from rig.standby import await_takeover
+
+    gc.collect()  # (the settling after it then has only what the takeover builds to look at)
+    gc.freeze()
+    # (nothing is logged while it waits: the node's log is shared with the node it stands in
+    # for, whose last line must stay its own; the supervisor's log says it is ready)
+    if not await_takeover(node):
+        return _RELEASED
+    took_over = time.perf_counter()
+    background(False)
+    if rt_prio:  # what is left to do takes milliseconds: at the node's priority, not behind the tools
+        set_realtime(rt_prio)
+    log.info("%s: standby pid %d takes over", node, os.getpid())
+    return took_over
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
@@ -93,9 +139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
                         format=LOG_FORMAT)
     writer: WriterProcess | None = None
-    from rig.config import load_config
     from rig.node import build_node
-    from rig.paths import rig_name, run_dir
+    from rig.paths import run_dir
     from rig.secoc import load_or_create_key, next_freshness
 
     buses: dict[str, can.BusABC] = {}
@@ -107,11 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.standby:
         background(True)  # its start-up takes only the CPU nobody else wants
     try:
-        cfg = load_config(args.config)
-        rig = rig_name(args.name or os.environ.get("RIG_NAME") or cfg.rig.name)
-        cfg = cfg.with_name(rig)
-        if args.node not in cfg.nodes:
-            raise UsageError(f"node {args.node!r}: not in [nodes] (expected one of {', '.join(sorted(cfg.nodes))})")
+        cfg, rig = _load(args)
         nc = cfg.nodes[args.node]
         sched = build_schedule(cfg)
         rd = run_dir(rig, cfg.rig.run_root)
@@ -120,21 +161,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         _renice(args.node, nc.nice)
         set_timer_slack(1)
         writer = WriterProcess(rt_priority=1 if rt_prio else 0)
-        took_over = None
-        if args.standby:
-            from rig.standby import await_takeover
-
-            gc.collect()  # (the settling below then has only what the takeover builds to look at)
-            gc.freeze()
-            # (nothing is logged while it waits: the node's log is shared with the node it stands
-            # in for, whose last line must stay its own; the supervisor's log says it is ready)
-            if not await_takeover(args.node):
-                return 0
-            took_over = time.perf_counter()
-            background(False)
-            if rt_prio:  # what is left to do takes milliseconds: at the node's priority, not behind the tools
-                set_realtime(rt_prio)
-            log.info("%s: standby pid %d takes over", args.node, os.getpid())
+        took_over = _await_takeover(args.node, rt_prio) if args.standby else None
+        if took_over is _RELEASED:
+            return 0
         t0 = time.time()
         tt = sched.bus if sched is not None and sched.bus in nc.buses else None
         shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
@@ -152,12 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
                                 writer=writer, slot_priority=cfg.supervisor.slot_rt_priority)
         rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
-        signal.signal(signal.SIGTERM, runner.request_stop)
-        signal.signal(signal.SIGINT, runner.request_stop)
-        # `rig trace` asks for the node's own events in the kernel's trace (rig.runtime.tracemark)
-        shell.marks.run_dir = rd
-        signal.signal(signal.SIGUSR2, shell.marks.refresh)
-        shell.marks.refresh()
+        _handle_signals(runner, shell, rd)
         since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else ""
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt, since)
