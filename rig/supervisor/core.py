@@ -1,69 +1,24 @@
-"""Start, watch, restart and stop the processes of one rig.
+"""The supervisor of one rig: :class:`Supervisor` (see :mod:`rig.supervisor` for what it does).
 
-The supervisor is one process per rig (``python -m rig.supervisor``, started by ``rig up``). It
-owns every process of the registry (:mod:`rig.processes`): brokers first, then the nodes, each
-``python -m rig.runtime --config PATH --name RIG --node NODE`` with stdout and stderr appended to
-``RUN_DIR/logs/NODE.log``.
-
-Watching
-    A process that exits without being asked to is restarted after
-    ``[supervisor].restart_backoff_s[k]`` seconds (``k`` = restarts within ``restart_window_s``,
-    the last delay repeats); after ``max_restarts`` in the window it is marked ``failed``. A node
-    that exits with code 2 (a configuration error) before it ever ran is ``failed`` at once.
-    The watchdog restarts a node whose heartbeat, the mtime of ``RUN_DIR/metrics/NODE.json``, is
-    older than ``watchdog_s`` (a node that has not written one ``up_timeout_s`` after its start
-    counts as hung too). A node with ``standby = true`` has a warm standby (:mod:`rig.standby`),
-    started once the rig is up and again after each takeover: a death, a hang or a restart
-    request hands the node over to it at once, without the backoff.
-
-Files in the run directory
-    ``supervisor.pid``  the supervisor's pid, locked with ``flock`` for as long as it runs (the
-                        lock, not the file, says the rig is up);
-    ``supervisor.sock`` the control socket (mode 0600), see :mod:`rig.control`;
-    ``supervisor.json`` its state, rewritten atomically on every change and at 2 Hz;
-    ``logs/NAME.log``   per process (the previous run's as ``NAME.log.1``).
-    All but the logs and the last metrics are removed when the supervisor exits.
-
-Stopping
-    SIGTERM or SIGINT (or the ``down`` request) stops every node with SIGINT, then SIGKILL after
-    ``grace_s``; then the brokers the same way; then the supervisor removes its files and exits.
-    With an owner (``--owner PID``, :mod:`rig.owner`), the owner's death, by any signal, stops
-    the rig the same way; without one the rig runs until it is stopped.
-
-Control protocol
-    One JSON object per connection on ``supervisor.sock``, one JSON reply, e.g.
-    ``{"cmd": "signal", "node": "act_a8", "signal": "STOP"}`` -> ``{"ok": true, ...}``.
-    Requests: ``ping``, ``status``, ``down``, ``restart``, ``stop``, ``start``, ``signal``
-    (``STOP`` and ``CONT`` suspend and resume a node without the watchdog or the restart logic
-    taking it for dead; any other signal is delivered as is, so ``KILL`` is a node death that the
-    supervisor detects and restarts). :class:`rig.control.Control` is the client.
-
-Rooms
-    :mod:`rig.proctable` (one process, the restart policy), :mod:`rig.standby` (the warm
-    standbys), :mod:`rig.readiness` (membership
-    and the ``rig up`` report), :mod:`rig.control` (the control socket), :mod:`rig.rundir` (the
-    run directory's files), :mod:`rig.rigctl` (up / down / status / control for callers).
+Running it as a process (arguments, logging, its own priority) is :mod:`rig.supervisor.daemon`.
 """
 
 from __future__ import annotations
 
-import argparse
 import difflib
-import json
 import logging
 import os
 import selectors
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 from collections.abc import Callable, Mapping
 
 from rig import paths
-from rig.config import RigConfig, load_config
-from rig.control import Control, ControlServer
+from rig.config import RigConfig
+from rig.control import ControlServer
 from rig.errors import RigError, UsageError
 from rig.owner import OwnerWatch
 from rig.processes import (
@@ -73,29 +28,13 @@ from rig.processes import (
     NodeProcess,
     bus_backend,
     node_processes,
-    parse_only,
     rig_processes,
     write_effective_config,
 )
 from rig.standby import START_DELAY_S, Standby, StandbyPool, start_standby
-from rig.proctable import CONFIG_ERROR_EXIT, Proc, RestartPolicy, parse_signal, signal_name
-from rig.readiness import MEMBER_WINDOW_S, Readiness
-from rig.rundir import (
-    PID_FILE,
-    SOCK_FILE,
-    STATE_FILE,
-    SUPERVISOR_LOG,
-    AlreadyUp,
-    NotUp,
-    RunDir,
-    last_log_line,
-    not_up_message,
-    pid_alive,
-    read_json,
-    supervisor_pid,
-    unlink,
-    write_json_atomic,
-)
+from rig.proctable import Proc, RestartPolicy, parse_signal, signal_name
+from rig.readiness import Readiness
+from rig.rundir import RunDir, pid_alive, read_json, unlink, write_json_atomic
 
 log = logging.getLogger("rig.supervisor")
 
@@ -103,15 +42,6 @@ log = logging.getLogger("rig.supervisor")
 STATES = ("starting", "running", "restarting", "stopped", "failed")
 TICK_S = 0.1
 STATE_PERIOD_S = 0.5
-
-# Names that other rooms import from here (rig.inject, rig.bench, rig.cli.fault, rig.cli._buses,
-# tests); their homes are rig.rundir, rig.control, rig.proctable and rig.readiness.
-__all__ = [
-    "AlreadyUp", "CONFIG_ERROR_EXIT", "Control", "MEMBER_WINDOW_S", "NotUp", "PID_FILE", "Proc",
-    "SOCK_FILE", "STATES", "STATE_FILE", "SUPERVISOR_LOG", "Supervisor", "collect_status",
-    "last_log_line", "locate", "main", "not_up_message", "parse_signal", "pid_alive", "read_json",
-    "setup_logging", "signal_name", "supervisor_pid", "write_json_atomic",
-]
 
 
 def locate(name: str | None = None, config: str | os.PathLike | None = None) -> tuple[str, Path]:
@@ -765,72 +695,3 @@ class Supervisor:
             os.close(self._pid_fd)
             self._pid_fd = None
         log.info("rig %s down", self.rig)
-
-
-# --------------------------------------------------------------------------- daemon entry
-def own_priority(prio: int) -> None:
-    """Run the supervisor under SCHED_FIFO ``prio``, its children starting at normal scheduling
-    (each then takes the priority of the CPU plan); refused: it runs at normal priority."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(prio))
-        log.info("supervisor at SCHED_FIFO %d", prio)
-    except (OSError, AttributeError, ValueError) as exc:
-        log.info("supervisor: SCHED_FIFO %d refused (%s): normal scheduling", prio, exc)
-
-
-def setup_logging(stream) -> None:
-    """Log the supervisor's lines to ``stream`` (the daemon's log file, or stderr in the foreground)."""
-    h = logging.StreamHandler(stream)
-    h.setFormatter(logging.Formatter("%(asctime)s supervisor[%(process)d] %(levelname)s %(message)s"))
-    root = logging.getLogger("rig.supervisor")
-    root.handlers[:] = [h]
-    root.setLevel(logging.INFO)
-    root.propagate = False
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m rig.supervisor --config PATH --name RIG [--only N,..] [--bus B] [--owner PID] [--ready-fd FD]``.
-
-    The daemon form of ``rig up``; with ``--owner``, it stops the rig when process PID exits. With ``--ready-fd``, one JSON line is written to that file
-    descriptor when the rig is up or failed to come up (or an ``{"ok": false, "error": ...}``
-    line when the supervisor cannot start), and the descriptor is closed.
-    """
-    ap = argparse.ArgumentParser(prog="python -m rig.supervisor")
-    ap.add_argument("--config", required=True)
-    ap.add_argument("--name", required=True)
-    ap.add_argument("--only", default=None)
-    ap.add_argument("--bus", default=None)
-    ap.add_argument("--owner", type=int, default=None)
-    ap.add_argument("--ready-fd", type=int, default=None)
-    args = ap.parse_args(argv)
-    setup_logging(sys.stderr)
-    ready_f = os.fdopen(args.ready_fd, "w", encoding="utf-8") if args.ready_fd is not None else None
-
-    def tell(msg: dict[str, Any]) -> None:
-        nonlocal ready_f
-        if ready_f is None:
-            return
-        try:
-            ready_f.write(json.dumps(msg, default=str) + "\n")
-            ready_f.close()
-        except OSError:
-            pass  # `rig up` is gone (Ctrl-C); the rig stays up
-        ready_f = None
-
-    try:
-        cfg = load_config(args.config)
-        only = parse_only(args.only, cfg) if args.only else None
-        if cfg.supervisor.realtime and cfg.supervisor.supervisor_rt_priority:
-            own_priority(cfg.supervisor.supervisor_rt_priority)
-        sup = Supervisor(cfg, args.name, only=only, bus_override=args.bus, owner=args.owner)
-        code = sup.run(on_ready=tell)
-    except RigError as exc:
-        log.error("%s", exc)
-        tell({"ok": False, "error": str(exc), "already_up": isinstance(exc, AlreadyUp)})
-        return 2
-    tell({"ok": False, "error": "supervisor stopped before the rig was up"})
-    return code
-
-
-if __name__ == "__main__":
-    sys.exit(main())
