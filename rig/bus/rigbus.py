@@ -145,6 +145,28 @@ class RigBus(can.BusABC):
         connect_timeout_s: float = control.START_TIMEOUT_S,
         **kwargs: Any,
     ):
+        self._set_channel(channel, run_root)
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self._fd = bool(fd)
+        self._own = bool(receive_own_messages)
+        self._err = not ignore_rx_error_frames
+        self._receive = bool(receive)
+        self._lossy = bool(lossy)
+        self._name = client_name or os.path.basename(sys.argv[0] or "python") or "python"
+        self._asked = self._asked_params(channel, bitrate, data_bitrate, bit_timing, timing)
+        self._rx_max = int(rx_queue_bytes)
+        self._connect_timeout = float(connect_timeout_s)
+        self._wire_filters = self._filters_to_wire(can_filters)
+        self._init_state()
+        self._connect_first()
+        self._hello_filters = self._wire_filters
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        self._monitor_thread = threading.Thread(target=self._monitor, name=f"rigbus-monitor-{self.bus_name}", daemon=True)
+        self._monitor_thread.start()
+
+    # ------------------------------------------------------------------ opening
+    def _set_channel(self, channel: Any, run_root: str) -> None:
+        """``rig``, ``bus_name``, the broker's paths and the channel's names, from ``channel``."""
         if channel is None or channel == "":
             raise can.CanInitializationError('rigbus: a channel is needed: "BUS" or "RIG/BUS"')
         try:
@@ -153,28 +175,26 @@ class RigBus(can.BusABC):
             self._paths = control.bus_paths(self.rig, self.bus_name, run_root or "")
         except Exception as exc:  # RigError from names/paths
             raise can.CanInitializationError(f"rigbus channel {channel!r}: {exc}") from None
+        self.channel = str(channel)
+        self.channel_info = f"rigbus {self.rig}/{self.bus_name}"
+
+    @staticmethod
+    def _asked_params(channel: Any, bitrate: Any, data_bitrate: Any, bit_timing: Any, timing: Any) -> dict[str, Any]:
+        """The bus parameters the caller asked for (None: not asked; the bit rates of a python-can
+        ``timing`` object when one is given), refused when malformed."""
         if timing is not None:
             bitrate = int(getattr(timing, "nom_bitrate", None) or timing.bitrate)
             if getattr(timing, "data_bitrate", None):
                 data_bitrate = int(timing.data_bitrate)
-        self.channel = str(channel)
-        self.channel_info = f"rigbus {self.rig}/{self.bus_name}"
-        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
-        self._fd = bool(fd)
-        self._own = bool(receive_own_messages)
-        self._err = not ignore_rx_error_frames
-        self._receive = bool(receive)
-        self._lossy = bool(lossy)
-        self._name = client_name or os.path.basename(sys.argv[0] or "python") or "python"
         for key, v in (("bitrate", bitrate), ("data_bitrate", data_bitrate)):
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v <= 0):
                 raise can.CanInitializationError(f"rigbus {channel}: {key}: expected a positive integer (bit/s), got {v!r}")
         if bit_timing is not None and not isinstance(bit_timing, bool):
             raise can.CanInitializationError(f"rigbus {channel}: bit_timing: expected true or false, got {bit_timing!r}")
-        self._asked = {"bitrate": bitrate, "data_bitrate": data_bitrate, "bit_timing": bit_timing}
-        self._rx_max = int(rx_queue_bytes)
-        self._connect_timeout = float(connect_timeout_s)
-        self._wire_filters = self._filters_to_wire(can_filters)
+        return {"bitrate": bitrate, "data_bitrate": data_bitrate, "bit_timing": bit_timing}
+
+    def _init_state(self) -> None:
+        """Locks, the connection's and receive queue's state, and the public counters."""
         self._tx_lock = threading.Lock()
         self._rx_lock = threading.Lock()
         self._state_lock = threading.Lock()
@@ -202,6 +222,9 @@ class RigBus(can.BusABC):
         self.client_id = 0
         #: Pid of the broker this bus is attached to.
         self.broker_pid = 0
+
+    def _connect_first(self) -> None:
+        """Connect to the bus's broker (starting it if needed); failures are CanInitializationError."""
         try:
             sock, welcome, rest = self._open()
         except BusError as exc:
@@ -209,10 +232,6 @@ class RigBus(can.BusABC):
         except OSError as exc:
             raise can.CanInitializationError(f"{self.channel_info}: cannot reach or start the broker: {exc}") from None
         self._install(sock, welcome, rest)
-        self._hello_filters = self._wire_filters
-        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
-        self._monitor_thread = threading.Thread(target=self._monitor, name=f"rigbus-monitor-{self.bus_name}", daemon=True)
-        self._monitor_thread.start()
 
     # ------------------------------------------------------------------ connection
     @staticmethod
