@@ -165,6 +165,27 @@ def canonical_form(A, B, C) -> CanonicalForm:
     B = as_matrix("B", B, (n, None))
     C = as_matrix("C", C, (None, n))
     m, p = B.shape[1], C.shape[0]
+    _check_structure(B, C, n)
+    q = n - p
+    Tc = _output_transform(C, n)
+    L = _zeroing_block(A, B, Tc, q)
+    T2 = np.block([[np.eye(q), L], [np.zeros((p, q)), np.eye(p)]])
+    T = T2 @ Tc
+    T_inv = np.linalg.inv(T)
+    A_t = T @ A @ T_inv
+    cf = CanonicalForm(T=T, T_inv=T_inv, A_t=A_t, B_t=T @ B, C_t=C @ T_inv, n=n, m=m, p=p)
+    if not is_hurwitz(cf.A11):
+        raise DesignError(
+            f"observer design: condition 'A11 stable' fails: eigenvalues of A11 {_fmt_eigs(cf.A11)}, "
+            "expected all in the open left half-plane (the invariant zeros of (A, B, C) must be stable)"
+        )
+    return cf
+
+
+def _check_structure(B: np.ndarray, C: np.ndarray, n: int) -> None:
+    """The conditions of :func:`canonical_form` on the dimensions and ranks: ``m <= p < n``,
+    ``rank(C) = p``, ``rank(CB) = m``; raises :class:`DesignError` naming the one that fails."""
+    m, p = B.shape[1], C.shape[0]
     if not m <= p:
         raise DesignError(f"observer design: condition m <= p fails: {m} inputs, {p} outputs (reduce the inputs observed)")
     if not p < n:
@@ -177,16 +198,25 @@ def canonical_form(A, B, C) -> CanonicalForm:
             f"observer design: condition rank(CB) = m fails: rank(CB) = {rcb}, expected {m} "
             "(every observed input must act on the measured outputs)"
         )
-    q = n - p
-    zero_i = np.hstack([np.zeros((p, q)), np.eye(p)])
+
+
+def _output_transform(C: np.ndarray, n: int) -> np.ndarray:
+    """``T_c = [N_c^T; C]``, N_c an orthonormal basis of ker C (I when C is already [0 I_p])."""
+    p = C.shape[0]
+    zero_i = np.hstack([np.zeros((p, n - p)), np.eye(p)])
     if np.allclose(C, zero_i, atol=0.0):
-        Tc = np.eye(n)
-    else:
-        Nc = sla.null_space(C)
-        Tc = np.vstack([Nc.T, C])
+        return np.eye(n)
+    Nc = sla.null_space(C)
+    return np.vstack([Nc.T, C])
+
+
+def _zeroing_block(A: np.ndarray, B: np.ndarray, Tc: np.ndarray, q: int) -> np.ndarray:
+    """L of ``T = [[I, L], [0, I]] T_c``, which zeroes the first block of T B: ``-B_c1 B_c2^+``,
+    plus, for p > m when that leaves A11 unstable, the dual-LQR ``K N^T`` that stabilises it."""
     Bc = Tc @ B
     Bc1, Bc2 = Bc[:q], Bc[q:]
     L = -Bc1 @ np.linalg.pinv(Bc2)
+    m, p = B.shape[1], Bc2.shape[0]
     if p > m:
         # L is unique only up to K N^T, N^T Bc2 = 0; choose K so that A11 = Abar + K Cbar is
         # stable (dual LQR, Q = R = I), which works whenever the invariant zeros are stable
@@ -201,17 +231,7 @@ def canonical_form(A, B, C) -> CanonicalForm:
                 P = None
             if P is not None:
                 L = L - (Cbar @ P).T @ N.T
-    T2 = np.block([[np.eye(q), L], [np.zeros((p, q)), np.eye(p)]])
-    T = T2 @ Tc
-    T_inv = np.linalg.inv(T)
-    A_t = T @ A @ T_inv
-    cf = CanonicalForm(T=T, T_inv=T_inv, A_t=A_t, B_t=T @ B, C_t=C @ T_inv, n=n, m=m, p=p)
-    if not is_hurwitz(cf.A11):
-        raise DesignError(
-            f"observer design: condition 'A11 stable' fails: eigenvalues of A11 {_fmt_eigs(cf.A11)}, "
-            "expected all in the open left half-plane (the invariant zeros of (A, B, C) must be stable)"
-        )
-    return cf
+    return L
 
 
 def lyapunov_p2(A22s, Q2) -> np.ndarray:
