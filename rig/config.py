@@ -468,53 +468,79 @@ def load_config(path: str | os.PathLike | None = None, *, data: dict | None = No
     p = Path(path) if path is not None else default_config_path()
     shown = display_path(p)
     if data is None:
-        try:
-            text = p.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(f"{shown}: no such file") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{shown}: cannot read: {exc}") from None
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{shown}: not valid TOML: {exc}") from None
+        data = _read_toml(p, shown)
     root = Where(shown)
     kinds = section_types(profile)
+    _refuse_unknown_sections(data, kinds, shown)
+    sections = {name: _load_section(spec, data.get(name, {}), root.child(name)) for name, spec in kinds.items()}
+    buses = _with_dbc_paths(sections["bus"], p.resolve().parent, shown)
+    sections["bus"] = buses
+    if not buses:
+        raise ConfigError(f"{shown}: bus: expected at least one [bus.NAME] table, got none")
+    _check_nodes(sections["nodes"], buses, root)
+    cfg = RigConfig(p, sections, data)
+    for name, obj in sections.items():
+        xcheck = getattr(obj, "_check_config", None)
+        if xcheck is not None:
+            xcheck(cfg, root.child(name))
+    return cfg
+
+
+def _read_toml(p: Path, shown: str) -> dict:
+    """The parsed TOML of ``p``; unreadable or invalid: a ConfigError naming ``shown``."""
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{shown}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{shown}: cannot read: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{shown}: not valid TOML: {exc}") from None
+
+
+def _refuse_unknown_sections(data: dict, kinds: dict[str, str], shown: str) -> None:
     unknown = [k for k in data if k not in kinds]
     if unknown:
         k = unknown[0]
         close = difflib.get_close_matches(k, list(kinds), n=1)
         hint = f" (did you mean [{close[0]}]?)" if close else f" (known sections: {', '.join(kinds)})"
         raise ConfigError(f"{shown}: {k}: unknown section{hint}")
-    sections: dict[str, Any] = {}
-    for name, spec in kinds.items():
-        many = spec.endswith("*")
-        cls = _import(spec.rstrip("*"))
-        w = root.child(name)
-        value = data.get(name, {})
-        if many:
-            if not isinstance(value, dict):
-                raise w.error("a table of tables", value)
-            items = {}
-            for k, v in value.items():
-                obj = load_dataclass(cls, v, w.child(k))
-                if "name" in {f.name for f in dataclasses.fields(cls)}:
-                    obj = dataclasses.replace(obj, name=k)
-                items[k] = obj
-            sections[name] = items
-        else:
-            sections[name] = load_dataclass(cls, value, w)
-    base = p.resolve().parent
-    buses = {}
-    for k, b in sections["bus"].items():
+
+
+def _load_section(spec: str, value: Any, w: Where) -> Any:
+    """One section of type ``spec`` (``module:Class``; a trailing ``*``: a table of named tables,
+    each named by its key when the class has a ``name`` field)."""
+    cls = _import(spec.rstrip("*"))
+    if not spec.endswith("*"):
+        return load_dataclass(cls, value, w)
+    if not isinstance(value, dict):
+        raise w.error("a table of tables", value)
+    items = {}
+    for k, v in value.items():
+        obj = load_dataclass(cls, v, w.child(k))
+        if "name" in {f.name for f in dataclasses.fields(cls)}:
+            obj = dataclasses.replace(obj, name=k)
+        items[k] = obj
+    return items
+
+
+def _with_dbc_paths(buses: dict[str, Any], base: Path, shown: str) -> dict[str, Any]:
+    """The buses with ``dbc_path`` resolved against ``base``; a missing DBC file is refused."""
+    out = {}
+    for k, b in buses.items():
         dbc_path = (base / b.dbc).resolve()
         if not dbc_path.is_file():
             raise ConfigError(f"{shown}: bus.{k}.dbc: expected an existing DBC file, got {show(b.dbc)}")
-        buses[k] = dataclasses.replace(b, dbc_path=dbc_path)
-    sections["bus"] = buses
-    if not buses:
-        raise ConfigError(f"{shown}: bus: expected at least one [bus.NAME] table, got none")
-    for k, n in sections["nodes"].items():
+        out[k] = dataclasses.replace(b, dbc_path=dbc_path)
+    return out
+
+
+def _check_nodes(nodes: dict[str, Any], buses: dict[str, Any], root: Where) -> None:
+    """Every node's buses exist and its ``impl`` is ``module:Class``; no two nodes share an id."""
+    shown = root.file
+    for k, n in nodes.items():
         for i, b in enumerate(n.buses):
             if b not in buses:
                 close = difflib.get_close_matches(b, list(buses), n=1)
@@ -525,16 +551,10 @@ def load_config(path: str | os.PathLike | None = None, *, data: dict | None = No
         if ":" not in n.impl:
             raise root.child("nodes").child(k).child("impl").error('"module:Class"', n.impl)
     ids = {}
-    for k, n in sections["nodes"].items():
+    for k, n in nodes.items():
         if n.node_id:
             if n.node_id in ids:
                 raise ConfigError(
                     f"{shown}: nodes.{k}.node_id: expected an id no other node has, got {n.node_id} (also nodes.{ids[n.node_id]})"
                 )
             ids[n.node_id] = k
-    cfg = RigConfig(p, sections, data)
-    for name, obj in sections.items():
-        xcheck = getattr(obj, "_check_config", None)
-        if xcheck is not None:
-            xcheck(cfg, root.child(name))
-    return cfg
