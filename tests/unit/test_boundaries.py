@@ -5,6 +5,8 @@
   public method.
 - A node talks to the runtime only through ``step``, ``status`` and the documented hooks: no
   module of ``nodes/`` imports the runtime, the supervisor or a bus.
+- No function of ``rig/`` or ``nodes/`` is over 80 lines and no module over 800: a longer one is
+  split into named helpers (or rooms).
 """
 
 from __future__ import annotations
@@ -29,6 +31,14 @@ ALLOWED_PRIVATE = {
     ("rig/config.py", "_check"),
     ("rig/config.py", "_check_config"),
 }
+
+#: The size rules: lines of a function from its ``def`` to its last line (docstring and comments
+#: included, decorators not), and lines of a module (as ``wc -l``).
+MAX_FUNCTION_LINES = 80
+MAX_MODULE_LINES = 800
+#: Functions ("path:Qual.name") and modules ("path") allowed to be longer, each with its reason.
+#: None: every offender so far read better split.
+ALLOWED_LONG: dict[str, str] = {}
 
 
 def _sources(*dirs: str) -> list[Path]:
@@ -99,6 +109,38 @@ def test_no_code_reads_another_objects_private_attributes():
     assert not bad, "reads of another object's underscore attributes:\n" + "\n".join(bad)
 
 
+def _functions(tree: ast.AST, prefix: str = ""):
+    """(qualified name, node) of every function and method, nested ones included."""
+    for node in ast.iter_child_nodes(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            name = prefix + node.name
+            if not isinstance(node, ast.ClassDef):
+                yield name, node
+            yield from _functions(node, name + ".")
+        else:
+            yield from _functions(node, prefix)
+
+
+def _oversized(path: Path, root: Path = ROOT) -> list[str]:
+    """The module itself when over MAX_MODULE_LINES, and each function over MAX_FUNCTION_LINES."""
+    rel = path.relative_to(root).as_posix()
+    text = path.read_text(encoding="utf-8")
+    out = []
+    n = len(text.splitlines())
+    if n > MAX_MODULE_LINES and rel not in ALLOWED_LONG:
+        out.append(f"{rel}: module of {n} lines (at most {MAX_MODULE_LINES})")
+    for name, node in _functions(ast.parse(text, str(path))):
+        n = node.end_lineno - node.lineno + 1
+        if n > MAX_FUNCTION_LINES and f"{rel}:{name}" not in ALLOWED_LONG:
+            out.append(f"{rel}:{node.lineno}: {name} is {n} lines (at most {MAX_FUNCTION_LINES})")
+    return out
+
+
+def test_no_function_over_80_lines_and_no_module_over_800():
+    bad = [line for p in _sources("rig", "nodes") for line in _oversized(p)]
+    assert not bad, "split these into named helpers (docs/architecture.md, the size rules):\n" + "\n".join(bad)
+
+
 def test_the_checks_see_a_violation(tmp_path):
     """The scanners themselves find what they look for (a test that cannot fail proves nothing)."""
     p = tmp_path / "bad.py"
@@ -107,3 +149,23 @@ def test_the_checks_see_a_violation(tmp_path):
     assert [m for _, m in _imports(_tree(p))] == ["nodes.plant", "nodes", "importlib", "nodes.core"]
     found = [ln.split(": ", 1)[1] for ln in _private_reads(p, root=tmp_path)]
     assert found == ["bus._sock", "bus._fd"]
+
+
+def test_the_size_check_sees_a_violation(tmp_path):
+    """Functions (methods and nested ones too) one line over the limit and a module one line over
+    are reported, by qualified name; exactly at the limits is fine."""
+
+    def fn(name: str, lines: int, indent: str = "") -> str:  # a function of exactly `lines` lines
+        return f"{indent}def {name}():\n" + "".join(f"{indent}    x{i} = {i}\n" for i in range(lines - 1))
+
+    limit = MAX_FUNCTION_LINES
+    src = (fn("fits", limit) + "class C:\n" + fn("m", limit + 1, "    ")
+           + "def outer():\n" + fn("inner", limit + 1, "    "))
+    long = tmp_path / "long.py"
+    long.write_text(src + "\n" * (MAX_MODULE_LINES + 1 - len(src.splitlines())))
+    found = [ln.split(": ", 1)[1].split(" (")[0] for ln in _oversized(long, root=tmp_path)]
+    assert found == [f"module of {MAX_MODULE_LINES + 1} lines", f"C.m is {limit + 1} lines",
+                     f"outer is {limit + 2} lines", f"outer.inner is {limit + 1} lines"]
+    fits = tmp_path / "fits.py"
+    fits.write_text("x = 1\n" * MAX_MODULE_LINES)
+    assert _oversized(fits, root=tmp_path) == []
