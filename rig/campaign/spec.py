@@ -473,24 +473,9 @@ def _check_faults(base: _Base, camp: Campaign, cells: list[Cell]) -> None:
                 continue
             seen.add(fa)
             try:
-                cat.request(fa.name, fa.target, **fault_kwargs(fa))
+                cat.request(fa.name, fa.target, **fa.request_kwargs())
             except RigError as exc:
                 raise ConfigError(f"{base.where.file}: cell {c.key}: actions[{i}].fault: {exc}") from None
-
-
-def fault_kwargs(fa) -> dict[str, Any]:
-    """The keyword arguments of :meth:`rig.faults.FaultCatalogue.request` for a fault action."""
-    kw: dict[str, Any] = {}
-    if fa.value is not None:
-        kw["value"] = fa.value
-    if fa.value2 is not None:
-        kw["value2"] = fa.value2
-    if fa.for_s:
-        kw["duration_ms"] = fa.for_s * 1000.0
-    if fa.on_ms or fa.off_ms:
-        kw["on_ms"] = fa.on_ms
-        kw["off_ms"] = fa.off_ms
-    return kw
 
 
 def select(cells: list[Cell], text: str | None) -> list[Cell]:
@@ -511,4 +496,4 @@ def select(cells: list[Cell], text: str | None) -> list[Cell]:
 
 
 __all__ = ["Axis", "Campaign", "CampaignSpec", "Cell", "KEY_ROOTS", "METRIC_KINDS", "Metric", "Range", "expand",
-           "fault_kwargs", "load_campaign", "select", "value_label"]
+           "load_campaign", "select", "value_label"]

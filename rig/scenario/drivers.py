@@ -55,17 +55,7 @@ def _fault_request(cfg, fa: FaultAction):
     from rig import faults
 
     cat = faults.catalogue_for_config(cfg)
-    kw: dict[str, Any] = {}
-    if fa.value is not None:
-        kw["value"] = fa.value
-    if fa.value2 is not None:
-        kw["value2"] = fa.value2
-    if fa.for_s:
-        kw["duration_ms"] = fa.for_s * 1000.0
-    if fa.on_ms or fa.off_ms:
-        kw["on_ms"] = fa.on_ms
-        kw["off_ms"] = fa.off_ms
-    return cat, cat.request(fa.name, fa.target, **kw)
+    return cat, cat.request(fa.name, fa.target, **fa.request_kwargs())
 
 
 def _split_clear(cat, what: str):

@@ -34,6 +34,20 @@ class FaultAction:
     on_ms: float = num(0.0, **NON_NEGATIVE)
     off_ms: float = num(0.0, **NON_NEGATIVE)
 
+    def request_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of :meth:`rig.faults.FaultCatalogue.request` for this fault."""
+        kw: dict[str, Any] = {}
+        if self.value is not None:
+            kw["value"] = self.value
+        if self.value2 is not None:
+            kw["value2"] = self.value2
+        if self.for_s:
+            kw["duration_ms"] = self.for_s * 1000.0
+        if self.on_ms or self.off_ms:
+            kw["on_ms"] = self.on_ms
+            kw["off_ms"] = self.off_ms
+        return kw
+
 
 @dataclass(frozen=True)
 class Action:
