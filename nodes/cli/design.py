@@ -5,6 +5,9 @@ Prints T, the transformed A and B, G_l, G_n, P2 (eqs. 5, 9, 12, 47-49), ||B||,
 beside the paper's printed value where there is one. ``--json`` gives the keys ``T``, ``A_t``,
 ``B_t``, ``Gl``, ``Gn``, ``P2``, ``norm_B``, ``norm_fhat_inv_bstar``, ``eq27_bound`` and
 ``S1_eigenvalues`` (matrices as nested lists, vectors flat; a complex eigenvalue as [re, im]).
+``--clm``: the component-level model's linearisation against eq. 45 instead
+(:mod:`nodes.plant.clm.report`; JSON keys ``A``, ``B``, ``A_rel_err``, ``B_rel_err``,
+``max_abs_rel_err``, ``within_tolerance``, ``dc_gain``, ``eigenvalues_full``, ``fit``).
 """
 
 from __future__ import annotations
@@ -37,6 +40,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--config", metavar="FILE", help="configuration file (default: config/rig.toml)")
     p.add_argument("--fhat", metavar="F1,F2,F3", help="F-hat diagonal for the eq. 27 quantities (default: [controller].fhat)")
     p.add_argument("--allocation", choices=("eq34", "min_effort"), help="allocation (default: [controller].allocation)")
+    p.add_argument("--clm", action="store_true",
+                   help="the component-level model's linearisation at [plant.engine]'s design point against eq. 45 (docs/clm.md)")
+    p.add_argument("--plot", metavar="PNG", help="with --clm: also write the CLM's and eq. 45's +-1 %% step responses to PNG")
     p.set_defaults(func=run)
 
 
@@ -126,8 +132,27 @@ def compute(params, fhat=None, allocation=None) -> dict:
     return out
 
 
+def run_clm(cfg, as_json: bool, plot: str | None = None) -> int:
+    from nodes.plant.clm.report import compute as clm_compute, step_figure, text as clm_text
+
+    plant = getattr(cfg, "plant", None)
+    if plant is None:
+        raise UsageError("--clm: the configuration has no [plant] section")
+    d = clm_compute(plant.engine)
+    print(json.dumps(d) if as_json else "\n".join(clm_text(d)))
+    if plot:
+        written = step_figure(plant.engine, plot)
+        if not as_json:
+            print(f"step responses: {written}")
+    return 0
+
+
 def run(args) -> int:
     cfg = load_config(args.config)
+    if args.plot and not args.clm:
+        raise UsageError("--plot: only with --clm")
+    if args.clm:
+        return run_clm(cfg, args.json, args.plot)
     params = cfg.controller
     fhat = parse_fhat(args.fhat, len(params.inputs)) if args.fhat else None
     d = compute(params, fhat, args.allocation)

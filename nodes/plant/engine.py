@@ -3,8 +3,9 @@
 :class:`EngineModel` is what the plant needs of an engine: ``reset()``, ``step(dt, u_norm) -> x``
 and ``outputs()`` in engineering units. :class:`LinearEngine` is the paper's eq. 45; a
 component-level model can replace it by naming another ``module:Class`` in
-``[plant.engine].model`` (the class needs a ``from_params(EngineParams)`` class method), or an
-FMU with ``model = "fmu"`` (:mod:`nodes.plant.fmu`). An engine may also have ``failure`` (None,
+``[plant.engine].model`` (the class needs a ``from_params(EngineParams)`` class method), as the
+component-level model does (``model = "clm"``, :mod:`nodes.plant.clm`), or an FMU with
+``model = "fmu"`` (:mod:`nodes.plant.fmu`). An engine may also have ``failure`` (None,
 or why it stopped: the plant then reports an engine fault) and ``info()`` (for the status).
 """
 
@@ -22,6 +23,8 @@ from rig.errors import ConfigError
 if TYPE_CHECKING:  # pragma: no cover
     from nodes.plant.params import EngineParams
 
+#: Short names of ``[plant.engine].model``.
+MODEL_ALIASES = {"linear": "nodes.plant.engine:LinearEngine", "clm": "nodes.plant.clm.engine:ClmEngine"}
 #: Engineering output names every engine model gives.
 OUTPUTS = ("nh_pct", "pi_t", "p_in_kpa", "p_out_kpa", "t_gas_k")
 
@@ -198,13 +201,15 @@ class LinearEngine:
 
 
 def build_engine(p: EngineParams, step_s: float = 0.001) -> EngineModel:
-    """The engine model named by ``[plant.engine].model``: ``module:Class``, or ``"fmu"`` (an FMU
-    stepped at the plant's ``step_s``, :class:`nodes.plant.fmu.engine.FmuEngine`)."""
+    """The engine model named by ``[plant.engine].model``: ``module:Class``, ``"linear"`` (eq. 45,
+    :class:`LinearEngine`), ``"clm"`` (the component-level model,
+    :class:`nodes.plant.clm.engine.ClmEngine`) or ``"fmu"`` (an FMU stepped at the plant's
+    ``step_s``, :class:`nodes.plant.fmu.engine.FmuEngine`)."""
     if p.model == "fmu":
         from nodes.plant.fmu.engine import FmuEngine
 
         return FmuEngine(p, step_s)
-    mod, _, cls = p.model.partition(":")
+    mod, _, cls = MODEL_ALIASES.get(p.model, p.model).partition(":")
     try:
         klass = getattr(importlib.import_module(mod), cls)
     except (ImportError, AttributeError) as exc:

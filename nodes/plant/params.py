@@ -43,6 +43,8 @@ class EngineParams:
     #: ``module:Class`` of the engine model (an :class:`nodes.plant.engine.EngineModel` with a
     #: ``from_params(EngineParams)`` class method); the swap point for a component-level model.
     #: ``"fmu"``: the FMU named by ``fmu``, mapped by the ``fmu_*`` keys (nodes.plant.fmu.mapping).
+    #: ``"linear"``: eq. 45 (the default's class); ``"clm"``: the component-level model
+    #: (nodes.plant.clm, docs/clm.md).
     model: str = "nodes.plant.engine:LinearEngine"
     #: The FMU file (model = "fmu"), relative to the configuration file.
     fmu: str = ""
@@ -82,8 +84,8 @@ class EngineParams:
             raise where.child("a").error("a 2 x 2 matrix of finite numbers (eq. 45)", self.a)
         if not _matrix_ok(self.b, 2, 3):
             raise where.child("b").error("a 2 x 3 matrix of finite numbers (eq. 45: columns Wf, A8, A125)", self.b)
-        if ":" not in self.model and self.model != "fmu":
-            raise where.child("model").error('"module:Class" or "fmu"', self.model)
+        if ":" not in self.model and self.model not in ("fmu", "linear", "clm"):
+            raise where.child("model").error('"linear", "clm", "fmu" or "module:Class"', self.model)
         check_static(self, where)
         if len(self.t_gas_dx) != 2:
             raise where.child("t_gas_dx").error("2 numbers (one per state)", self.t_gas_dx)

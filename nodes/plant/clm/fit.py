@@ -1,0 +1,163 @@
+"""Offline fit of the CLM's free parameters to eq. 45; writes fit.json beside this file.
+
+The parameters the paper does not give (spool inertias, volumes, where the design point sits on
+each map, the design inner-bypass fraction and the CDFS / HPC pressure ratios) are fitted by
+bounded least squares so that the CLM's two-state reduction (:func:`nodes.plant.clm.linearise.
+linearise`) matches eq. 45 entry by entry: the residuals are ``(X - X45) / |X45|`` for the ten
+entries of A and B. Nothing is fitted to Fig. 13.
+
+    python -m nodes.plant.clm.fit [--restarts N]
+
+prints the progress and the result, and writes fit.json (parameters, bounds, residuals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from nodes.plant.clm.design import FIT_FILE, ClmParams, DesignTargets
+from nodes.plant.clm.linearise import A45, B45, linearise, relative_errors
+from nodes.plant.clm.model import DYNAMIC, ClmCore
+from rig.errors import ConfigError
+
+#: name -> (lower, upper, log-scaled). The volumes are held to sizes a duct, a combustor or a
+#: mixer of a 34 kg/s engine can have (docs/clm.md), and the two compressor-exit volumes to no
+#: less than 0.15 m3, which keeps the fastest mode (and so the Euler substeps) within bounds.
+BOUNDS: dict[str, tuple[float, float, bool]] = {
+    "j_h": (0.05, 50.0, True),
+    "j_l": (0.05, 50.0, True),
+    "v13": (0.15, 1.0, True),
+    "v21": (0.15, 0.5, True),
+    "v3": (0.03, 0.5, True),
+    "v45": (0.03, 0.5, True),
+    "v6": (0.2, 2.0, True),
+    "ib_frac": (0.05, 0.6, False),
+    "pr_cdfs": (1.15, 1.6, False),
+    "pr_hpc": (2.4, 3.4, False),
+}
+for _m in ("fan", "cdfs", "hpc"):
+    for _k in ("kwn", "kwp", "ken", "kep"):
+        BOUNDS[f"{_m}_{_k}"] = (-3.0, 3.0, False)
+for _m in ("hpt", "lpt"):
+    for _k in ("kwp", "kep"):
+        BOUNDS[f"{_m}_{_k}"] = (-3.0, 3.0, False)
+#: Each entry's scale in the fit's objective: the norm of its row of [A B] in eq. 45.
+ROW_SCALE = np.concatenate([np.linalg.norm(np.hstack([A45, B45]), axis=1).repeat(2),
+                            np.linalg.norm(np.hstack([A45, B45]), axis=1).repeat(3)])
+#: Weight of the adaptation factors in the fit (a small pull towards the maps as they are).
+REG = 0.02
+NAMES = tuple(BOUNDS)
+FAIL = 10.0
+
+
+def _to_params(z: np.ndarray, base: ClmParams, names=NAMES) -> ClmParams:
+    vals = {n: (math.exp(v) if BOUNDS[n][2] else float(v)) for n, v in zip(names, z)}
+    return base.with_values(vals)
+
+
+def _to_z(cp: ClmParams, names=NAMES) -> np.ndarray:
+    return np.array([math.log(getattr(cp, n)) if BOUNDS[n][2] else getattr(cp, n) for n in names])
+
+
+def _bounds(names=NAMES) -> tuple[np.ndarray, np.ndarray]:
+    lo = [math.log(BOUNDS[n][0]) if BOUNDS[n][2] else BOUNDS[n][0] for n in names]
+    hi = [math.log(BOUNDS[n][1]) if BOUNDS[n][2] else BOUNDS[n][1] for n in names]
+    return np.array(lo), np.array(hi)
+
+
+def residuals(cp: ClmParams, tg: DesignTargets, f: float, core: ClmCore | None = None) -> np.ndarray:
+    """The ten relative errors of A and B against eq. 45 (FAIL each where the model has none);
+    ``core``: an engine with the same maps to retime (when only the dynamics change)."""
+    try:
+        lin = linearise(core.retimed(cp) if core is not None else ClmCore(cp, tg), f)
+    except (ConfigError, ValueError, ZeroDivisionError, np.linalg.LinAlgError):
+        return np.full(10, FAIL)
+    ea, eb = relative_errors(lin)
+    r = np.concatenate([ea.ravel(), eb.ravel()])
+    if not np.all(np.isfinite(r)) or np.any(lin.eigenvalues.real >= 0):
+        return np.full(10, FAIL)
+    return r
+
+
+class _Budget(Exception):
+    pass
+
+
+def fit(base: ClmParams, tg: DesignTargets, f: float, restarts: int, budget_s: float, seed: int = 0,
+        save=None, names=NAMES, out=sys.stderr):
+    """Bounded least squares of ``names`` from ``base`` (and ``restarts`` random starts) for at
+    most ``budget_s``; ``save(params, residuals)`` is called at each new best."""
+    lo, hi = _bounds(names)
+    core = ClmCore(base, tg) if set(names) <= set(DYNAMIC) else None
+    rng = np.random.default_rng(seed)
+    best: list = [math.inf, base, None]
+    t0 = time.monotonic()
+    starts = [np.clip(_to_z(base, names), lo, hi)] + [lo + (hi - lo) * rng.random(len(lo)) for _ in range(restarts)]
+    n_eval = [0]
+
+    def fun(z):
+        if time.monotonic() - t0 > budget_s:
+            raise _Budget
+        n_eval[0] += 1
+        cp = _to_params(z, base, names)
+        r = residuals(cp, tg, f, core)
+        # the objective weighs each entry's error by its row's size in eq. 45 (not by the entry's
+        # own, so that the small couplings A12, A21 do not swamp the rest); the record keeps the
+        # relative errors
+        obj = r * np.abs(np.concatenate([A45.ravel(), B45.ravel()])) / ROW_SCALE
+        cost = float(np.sum(obj ** 2))
+        if cost < best[0]:
+            best[:] = [cost, cp, r]
+            if save is not None:
+                save(cp, r)
+        print(f"\rfit: {n_eval[0]} evaluations, max |relative error| {float(np.abs(r).max()):.3f}, "
+              f"objective {cost:.4g} (best {best[0]:.4g}), {time.monotonic() - t0:.0f} s   ", end="", file=out, flush=True)
+        pull = [REG * v for n, v in zip(names, z) if n[-3:] in ("kwn", "kwp", "ken", "kep")]
+        return np.concatenate([obj, pull])
+
+    for z0 in starts:
+        try:
+            least_squares(fun, z0, bounds=(lo, hi), x_scale="jac", diff_step=1e-3, xtol=1e-10, ftol=1e-10)
+        except _Budget:
+            break
+    print(file=out)
+    return best[1], best[2]
+
+
+def write_fit(cp: ClmParams, r: np.ndarray, path=FIT_FILE) -> None:
+    data = {
+        "about": "CLM parameters fitted to eq. 45 by nodes/plant/clm/fit.py; residuals (X - X45)/|X45| of A, B",
+        "params": {n: getattr(cp, n) for n in NAMES},
+        "bounds": {n: list(b[:2]) for n, b in BOUNDS.items()},
+        "residuals": {"A": np.asarray(r[:4]).reshape(2, 2).tolist(), "B": np.asarray(r[4:]).reshape(2, 3).tolist()},
+        "max_abs_residual": float(np.abs(r).max()),
+    }
+    Path(path).write_text(json.dumps(data, indent=1) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--restarts", type=int, default=0)
+    ap.add_argument("--budget-s", type=float, default=1800.0, help="stop after this long (default 1800 s)")
+    ap.add_argument("--dynamics-only", action="store_true", help="fit the inertias and volumes only")
+    ap.add_argument("--from-defaults", action="store_true", help="start at ClmParams() rather than fit.json")
+    args = ap.parse_args(argv)
+    base = ClmParams() if args.from_defaults or not FIT_FILE.exists() else ClmParams.fitted()
+    tg, f = DesignTargets(), 0.185
+    names = DYNAMIC if args.dynamics_only else NAMES
+    cp, r = fit(base, tg, f, args.restarts, args.budget_s, save=write_fit, names=names)
+    print(json.dumps({"A": np.asarray(r[:4]).reshape(2, 2).tolist(), "B": np.asarray(r[4:]).reshape(2, 3).tolist()}),
+          f"max {float(np.abs(r).max()):.4f} -> {FIT_FILE}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - offline tool
+    raise SystemExit(main())

@@ -1,0 +1,180 @@
+"""The component-level engine (nodes.plant.clm): its maps, its design point as an equilibrium
+of the state equations, its linearisation against eq. 45 and the stored fit, its steps, and the
+plant and the configuration with ``[plant.engine] model = "clm"``."""
+
+from __future__ import annotations
+
+import dataclasses
+import doctest
+import json
+
+import numpy as np
+import pytest
+
+import nodes.plant.clm.engine as clm_engine_mod
+from nodes.plant.clm.design import FIT_FILE, ClmParams, DesignTargets, solve_design
+from nodes.plant.clm.engine import ClmEngine
+from nodes.plant.clm.linearise import A45, B45, linearise, relative_errors
+from nodes.plant.clm.model import ClmCore
+from nodes.plant.clm.tables import CompressorMap, TurbineMap, load_raw
+from nodes.plant.engine import OUTPUTS, EngineModel, build_engine
+from nodes.plant.node import PlantNode
+from nodes.plant.params import EngineParams, PlantParams
+from rig.cli.main import main
+from rig.errors import ConfigError
+from test_plant import PiLoop, run
+
+F = 0.185
+
+
+@pytest.fixture(scope="module")
+def core() -> ClmCore:
+    return ClmCore(ClmParams.fitted(), DesignTargets.from_engine(EngineParams()))
+
+
+@pytest.fixture(scope="module")
+def lin(core):
+    return linearise(core, F)
+
+
+def test_doctests():
+    assert doctest.testmod(clm_engine_mod).failed == 0
+
+
+def test_the_maps_are_pycycles_and_pass_through_the_design_point():
+    for name in ("fan", "cdfs", "hpc", "hpt", "lpt"):
+        assert "om-pycycle 4.4.0 pycycle/maps/" in str(load_raw(name)["source"])
+    m = CompressorMap("hpc", 3.0, 0.86, 0.976, 2.05)
+    w, e = m(1.0, 3.0)
+    assert w == pytest.approx(1.0, abs=1e-12) and e == pytest.approx(0.86, abs=1e-12)
+    w_hi, _ = m(1.02, 3.0)
+    _, e_choke = m(1.0, 2.0)
+    assert w_hi > 1.0 and e_choke < 0.86  # more speed, more flow; off the design PR, less efficiency
+    t = TurbineMap("hpt", 2.0, 0.88, 100.0, 6.0)
+    assert t(1.0, 2.0) == (pytest.approx(1.0), pytest.approx(0.88, abs=1e-12))
+
+
+def test_the_design_point_is_the_rigs_and_an_equilibrium(core):
+    dx, flows = core.derivatives(core.x_design(), core.design.wf, 0.09712, 0.01370)
+    scale = np.abs(core.x_design())
+    assert np.all(np.abs(dx) / scale < 1e-9)
+    eng = ClmEngine(core, F)
+    y = eng.outputs()
+    p = EngineParams()
+    assert y["nh_pct"] == pytest.approx(p.nh_design_pct) and y["pi_t"] == pytest.approx(p.pi_t_design, rel=1e-12)
+    assert y["p_out_kpa"] == pytest.approx(p.p_out_design_kpa) and y["t_gas_k"] == pytest.approx(p.t_gas_design_k)
+    assert y["p_in_kpa"] == pytest.approx(p.pi_t_design * p.p_out_design_kpa)
+    # mass is conserved through the engine: what the nozzle passes is the air in plus the fuel
+    assert flows.w_noz == pytest.approx(flows.w_fan + core.design.wf, rel=1e-9)
+
+
+def test_an_impossible_design_point_is_a_config_error():
+    with pytest.raises(ConfigError, match="CLM design"):
+        solve_design(ClmParams(pr_cdfs=1.8, pr_hpc=3.4), DesignTargets())
+
+
+def test_the_stored_fit_is_what_the_model_gives(lin):
+    """fit.json's residuals are recomputed from the model, entry by entry (the record is true)."""
+    stored = json.loads(FIT_FILE.read_text())
+    ea, eb = relative_errors(lin)
+    np.testing.assert_allclose(ea, stored["residuals"]["A"], atol=1e-6)
+    np.testing.assert_allclose(eb, stored["residuals"]["B"], atol=1e-6)
+    assert stored["max_abs_residual"] == pytest.approx(max(np.abs(ea).max(), np.abs(eb).max()), abs=1e-6)
+
+
+def test_the_steady_state_gains_are_eq45s(lin):
+    """-C J^-1 G of the CLM against -A^-1 B of eq. 45: each within 1 %, signs and all."""
+    dc45 = -np.linalg.solve(A45, B45)
+    np.testing.assert_allclose(lin.dc_gain_full(), dc45, rtol=0.01)
+
+
+def test_the_linearisation_is_stable_and_each_input_acts_as_in_eq45(lin):
+    assert np.all(lin.eigenvalues.real < 0)
+    assert np.array_equal(np.sign(lin.B), np.sign(B45))
+
+
+@pytest.mark.parametrize("j", [0, 1, 2])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_one_percent_step_settles_where_the_linearisation_says(lin, j, sign):
+    """The nonlinear model, stepped at 1 ms, against its own linearisation: +-1 % in each input."""
+    eng = build_engine(EngineParams(model="clm"), 0.001)
+    u = np.zeros(3)
+    u[j] = sign * 0.01 / F
+    for _ in range(4000):
+        x = eng.step(0.001, u)
+    want = lin.dc_gain_full() @ u
+    np.testing.assert_allclose(x, want, rtol=0.08, atol=2e-4)
+    assert eng.failure is None
+
+
+def test_clm_is_selected_by_name_and_is_an_engine_model():
+    eng = build_engine(EngineParams(model="clm"), 0.001)
+    assert isinstance(eng, ClmEngine) and isinstance(eng, EngineModel)
+    assert set(eng.outputs()) == set(OUTPUTS)
+    assert eng.substeps(0.001) >= 1 and eng.info()["model"] == "clm"
+    assert build_engine(EngineParams(model="linear"), 0.001).__class__.__name__ == "LinearEngine"
+
+
+def test_reset_refuses_a_state_it_cannot_place():
+    eng = build_engine(EngineParams(model="clm"), 0.001)
+    eng.reset([0.0, 0.0])
+    with pytest.raises(ValueError, match="design point"):
+        eng.reset([0.1, 0.0])
+
+
+def test_a_negative_fuel_flow_stops_the_engine_and_holds_its_outputs():
+    eng = build_engine(EngineParams(model="clm"), 0.001)
+    for _ in range(10):
+        eng.step(0.001, [0.0, 0.0, 0.0])
+    y = eng.outputs()
+    eng.step(0.001, [-6.0, 0.0, 0.0])  # Wf = design (1 - 1.11): below zero
+    assert eng.failure is not None and "fuel flow >= 0" in eng.failure and eng.failed_at_s == pytest.approx(0.011)
+    eng.step(0.001, [0.0, 0.0, 0.0])
+    assert eng.outputs() == y
+
+
+def test_the_plant_runs_the_clm_in_closed_loop():
+    base = PlantParams(noise=False)
+    plant = PlantNode(params=dataclasses.replace(base, engine=dataclasses.replace(base.engine, model="clm")))
+    loops = [PiLoop("wf", plant.cal, 5.0), PiLoop("a8", plant.cal, -20.0), PiLoop("a125", plant.cal, 10.0)]
+    run(plant, 1.0, loops=loops)
+    st = plant.status()
+    assert st["engine_model"]["model"] == "clm" and st["engine_model"]["failure"] is None
+    assert st["engine_model"]["step_calls"] == plant.k
+    assert abs(plant.x_norm[0]) > 1e-4 and np.all(np.isfinite(plant.x_norm))
+
+
+def test_config_names_the_model(tmp_path, capsys):
+    from rig.processes import dump_toml
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    raw = tomllib.loads((root / "config" / "rig.toml").read_text())
+    from rig.processes import absolutise_paths
+
+    raw = absolutise_paths(raw, root / "config")
+    raw["plant"]["engine"]["model"] = "clm"
+    good = tmp_path / "clm.toml"
+    good.write_text(dump_toml(raw))
+    assert main(["config", "check", str(good)]) == 0
+    raw["plant"]["engine"]["model"] = "nonlinear"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(dump_toml(raw))
+    assert main(["config", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "plant.engine.model" in err and '"linear", "clm", "fmu" or "module:Class"' in err
+
+
+def test_rig_design_clm_json(capsys):
+    assert main(["design", "--clm", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert np.array(d["A"]).shape == (2, 2) and np.array(d["B"]).shape == (2, 3)
+    assert d["A_eq45"] == A45.tolist() and d["B_eq45"] == B45.tolist()
+    stored = json.loads(FIT_FILE.read_text())
+    assert d["max_abs_rel_err"] == pytest.approx(stored["max_abs_residual"], abs=1e-5)
+    assert d["within_tolerance"] == (d["max_abs_rel_err"] <= 0.05)
+    np.testing.assert_allclose(d["dc_gain"], d["dc_gain_eq45"], rtol=0.01)
+    assert main(["design", "--clm"]) == 0
+    out = capsys.readouterr().out
+    assert "A21" in out and "steady-state gains" in out and "eigenvalues of the full model (9 states)" in out
