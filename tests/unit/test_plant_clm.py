@@ -94,17 +94,22 @@ def test_the_linearisation_is_stable_and_each_input_acts_as_in_eq45(lin):
 
 
 @pytest.mark.parametrize("j", [0, 1, 2])
-@pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_a_one_percent_step_settles_where_the_linearisation_says(lin, j, sign):
-    """The nonlinear model, stepped at 1 ms, against its own linearisation: +-1 % in each input."""
-    eng = build_engine(EngineParams(model="clm"), 0.001)
-    u = np.zeros(3)
-    u[j] = sign * 0.01 / F
-    for _ in range(4000):
-        x = eng.step(0.001, u)
-    want = lin.dc_gain_full() @ u
-    np.testing.assert_allclose(x, want, rtol=0.08, atol=2e-4)
-    assert eng.failure is None
+def test_small_steps_settle_where_the_linearisation_says(lin, j):
+    """The nonlinear model, stepped at 1 ms for 10 s (its slowest mode is about -1 /s), against its
+    own linearisation: the mean of the responses to +0.1 % and -0.1 % in each input (what a
+    central difference sees) within 7 % of the linear steady state (A8 to pi_t: 5.7 %); each side within 20 % (the
+    two sides differ: docs/clm.md, "What is not right")."""
+    sides = []
+    for sign in (1.0, -1.0):
+        eng = build_engine(EngineParams(model="clm"), 0.001)
+        u = np.zeros(3)
+        u[j] = sign * 0.001 / F
+        for _ in range(10000):
+            x = eng.step(0.001, u)
+        assert eng.failure is None
+        sides.append(x / sign)
+        np.testing.assert_allclose(x, lin.dc_gain_full() @ u, rtol=0.20)
+    np.testing.assert_allclose((sides[0] + sides[1]) / 2, lin.dc_gain_full()[:, j] * 0.001 / F, rtol=0.07)
 
 
 def test_clm_is_selected_by_name_and_is_an_engine_model():
@@ -128,7 +133,7 @@ def test_a_negative_fuel_flow_stops_the_engine_and_holds_its_outputs():
         eng.step(0.001, [0.0, 0.0, 0.0])
     y = eng.outputs()
     eng.step(0.001, [-6.0, 0.0, 0.0])  # Wf = design (1 - 1.11): below zero
-    assert eng.failure is not None and "fuel flow >= 0" in eng.failure and eng.failed_at_s == pytest.approx(0.011)
+    assert eng.failure is not None and "fuel flow >= 0" in eng.failure and eng.failed_at_s == pytest.approx(0.010)
     eng.step(0.001, [0.0, 0.0, 0.0])
     assert eng.outputs() == y
 

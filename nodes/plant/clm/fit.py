@@ -91,8 +91,14 @@ class _Budget(Exception):
     pass
 
 
+#: The entries of [A.ravel(), B.ravel()] of the n_h row (A11, A12, B11, B12, B13).
+NH_ROW = (0, 1, 4, 5, 6)
+#: What ``--inertias`` fits.
+INERTIAS = ("j_h", "j_l")
+
+
 def fit(base: ClmParams, tg: DesignTargets, f: float, restarts: int, budget_s: float, seed: int = 0,
-        save=None, names=NAMES, out=sys.stderr):
+        save=None, names=NAMES, entries=tuple(range(10)), out=sys.stderr):
     """Bounded least squares of ``names`` from ``base`` (and ``restarts`` random starts) for at
     most ``budget_s``; ``save(params, residuals)`` is called at each new best."""
     lo, hi = _bounds(names)
@@ -112,7 +118,7 @@ def fit(base: ClmParams, tg: DesignTargets, f: float, restarts: int, budget_s: f
         # the objective weighs each entry's error by its row's size in eq. 45 (not by the entry's
         # own, so that the small couplings A12, A21 do not swamp the rest); the record keeps the
         # relative errors
-        obj = r * np.abs(np.concatenate([A45.ravel(), B45.ravel()])) / ROW_SCALE
+        obj = (r * np.abs(np.concatenate([A45.ravel(), B45.ravel()])) / ROW_SCALE)[list(entries)]
         cost = float(np.sum(obj ** 2))
         if cost < best[0]:
             best[:] = [cost, cp, r]
@@ -148,12 +154,15 @@ def main(argv=None) -> int:
     ap.add_argument("--restarts", type=int, default=0)
     ap.add_argument("--budget-s", type=float, default=1800.0, help="stop after this long (default 1800 s)")
     ap.add_argument("--dynamics-only", action="store_true", help="fit the inertias and volumes only")
+    ap.add_argument("--inertias", action="store_true",
+                    help="fit the spool inertias only, to eq. 45's n_h row (the volumes as they are)")
     ap.add_argument("--from-defaults", action="store_true", help="start at ClmParams() rather than fit.json")
     args = ap.parse_args(argv)
     base = ClmParams() if args.from_defaults or not FIT_FILE.exists() else ClmParams.fitted()
     tg, f = DesignTargets(), 0.185
-    names = DYNAMIC if args.dynamics_only else NAMES
-    cp, r = fit(base, tg, f, args.restarts, args.budget_s, save=write_fit, names=names)
+    names = INERTIAS if args.inertias else DYNAMIC if args.dynamics_only else NAMES
+    entries = NH_ROW if args.inertias else tuple(range(10))
+    cp, r = fit(base, tg, f, args.restarts, args.budget_s, save=write_fit, names=names, entries=entries)
     print(json.dumps({"A": np.asarray(r[:4]).reshape(2, 2).tolist(), "B": np.asarray(r[4:]).reshape(2, 3).tolist()}),
           f"max {float(np.abs(r).max()):.4f} -> {FIT_FILE}")
     return 0
