@@ -183,3 +183,26 @@ def test_rig_design_clm_json(capsys):
     assert main(["design", "--clm"]) == 0
     out = capsys.readouterr().out
     assert "A21" in out and "steady-state gains" in out and "eigenvalues of the full model (9 states)" in out
+
+
+def _result(name: str, mode: str, ss: dict):
+    from rig.scenario.runner import Result
+
+    return Result(scenario=name, mode=mode, passed=True, checks=[], figures={"steady_state_pct": ss, "pi_t_settling_time_s": 1.2},
+                  actions=[], duration_s=8.0, wall_s=1.0)
+
+
+def test_the_demo_table_gains_the_clm_rows_and_keeps_the_others():
+    from nodes.cli.demo import SCENARIOS, table
+
+    ss = {"wf": -1.5, "a8": 3.0, "a125": -5.0, "pi_t": 1.85, "nh": 0.0}
+    far = dict(ss, wf=-2.0)
+    results = {n: {"lockstep": _result(n, "lockstep", ss), "hil": _result(n, "hil", ss)} for n in SCENARIOS}
+    plain = table(results)
+    for n in SCENARIOS:
+        results[n]["clm-lockstep"] = _result(n, "lockstep", ss)
+        results[n]["clm-hil"] = _result(n, "hil", far)
+    lines = table(results, {"clm-lockstep": "CLM lockstep", "clm-hil": "CLM HIL"})
+    assert [ln for ln in lines if "CLM" not in ln] == plain  # the usual rows are unchanged
+    assert sum("CLM lockstep" in ln for ln in lines) == 2 and sum(ln.lstrip().startswith("CLM HIL  ") for ln in lines) == 2
+    assert sum("CLM HIL vs LS" in ln and "no (wf differ)" in ln for ln in lines) == 2

@@ -95,16 +95,16 @@ def step_responses_pct(engine_params, step_pct: float = 1.0, span_s: float = 2.0
     return out
 
 
-def step_figure(engine_params, path, step_pct: float = 1.0) -> str:
+def step_figure(engine_params, path, step_pct: float = 1.0, span_s: float = 4.0) -> str:
     """A PNG of :func:`step_responses_pct`: rows n_h and pi_t, a column per input."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = step_responses_pct(engine_params, step_pct)
+    data = step_responses_pct(engine_params, step_pct, span_s)
     fig, axes = plt.subplots(2, 3, figsize=(12, 6.5), sharex=True)
-    labels = {"wf": "W_f", "a8": "A_8", "a125": "A_125"}
+    labels = {"wf": "W_f", "a8": "A_8", "a125": "A_{125}"}
     for c, name in enumerate(("wf", "a8", "a125")):
         for sign, ls in ((1.0, "-"), (-1.0, "--")):
             t, yc, yl = data[(name, sign)]
