@@ -206,3 +206,17 @@ def test_the_demo_table_gains_the_clm_rows_and_keeps_the_others():
     assert [ln for ln in lines if "CLM" not in ln] == plain  # the usual rows are unchanged
     assert sum("CLM lockstep" in ln for ln in lines) == 2 and sum(ln.lstrip().startswith("CLM HIL  ") for ln in lines) == 2
     assert sum("CLM HIL vs LS" in ln and "no (wf differ)" in ln for ln in lines) == 2
+
+
+def test_the_plant_step_converges():
+    """1 s of a rich input at the plant's 1 ms step against the same at 0.1 ms: the explicit
+    integration's error is small against the motion (module docstring of nodes.plant.clm.engine)."""
+    coarse, fine = (build_engine(EngineParams(model="clm"), 0.001) for _ in range(2))
+    worst = scale = 0.0
+    for k in range(1000):
+        u = [0.054 * np.sin(k / 150), 0.03 * np.cos(k / 80), -0.04 * np.sin(k / 40)]
+        xc = coarse.step(0.001, u)
+        for _ in range(10):
+            xf = fine.step(0.0001, u)
+        worst, scale = max(worst, float(np.abs(xc - xf).max())), max(scale, float(np.abs(xf).max()))
+    assert scale > 0.01 and worst < 0.02 * scale, (worst, scale)

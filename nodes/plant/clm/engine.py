@@ -32,8 +32,9 @@ from nodes.plant.clm.design import ClmParams, DesignTargets
 from nodes.plant.clm.model import STATE_NAMES, ClmCore
 
 log = logging.getLogger(__name__)
-#: Largest ``h_sub |lambda_max|`` of a forward Euler substep.
-EULER_MARGIN = 0.5
+#: Largest ``h_sub |lambda_max|`` of a forward Euler substep: below 1 the fastest mode decays
+#: without changing sign (stability needs < 2).
+EULER_MARGIN = 1.0
 #: Spool speed range (fraction of design) outside which the engine stops.
 SPEED_RANGE = (0.3, 1.5)
 
