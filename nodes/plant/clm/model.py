@@ -98,9 +98,11 @@ class ClmCore:
         self.k_lpt = d.w4 * math.sqrt(d.t45) / (d.p45 * math.sqrt(1.0 - d.pr_lpt ** -2))
         self.g6 = gamma(d.cp6)
         self.cv6 = d.cp6 - R_GAS
-        self._set_dynamics(cp)
+        self.set_dynamics(cp)
 
-    def _set_dynamics(self, cp: ClmParams) -> None:
+    def set_dynamics(self, cp: ClmParams) -> None:
+        """Take the inertias and volumes (and the rest of the parameters) from ``cp``; only the
+        dynamics follow (the maps and the design point stay): use :meth:`retimed`."""
         self.cp = cp
         w_h = cp.nh_rpm * math.pi / 30.0
         w_l = cp.nl_rpm * math.pi / 30.0
@@ -114,7 +116,7 @@ class ClmCore:
         if other != {k: v for k, v in self.cp.as_dict().items() if k not in DYNAMIC}:
             raise ValueError("ClmCore.retimed: only the inertias and volumes may change")
         twin = copy.copy(self)
-        twin._set_dynamics(cp)
+        twin.set_dynamics(cp)
         return twin
 
     def x_design(self) -> list[float]:
