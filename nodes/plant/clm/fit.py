@@ -1,14 +1,23 @@
 """Offline fit of the CLM's free parameters to eq. 45; writes fit.json beside this file.
 
-The parameters the paper does not give (spool inertias, volumes, where the design point sits on
-each map, the design inner-bypass fraction and the CDFS / HPC pressure ratios) are fitted by
-bounded least squares so that the CLM's two-state reduction (:func:`nodes.plant.clm.linearise.
-linearise`) matches eq. 45 entry by entry: the residuals are ``(X - X45) / |X45|`` for the ten
-entries of A and B. Nothing is fitted to Fig. 13.
+The parameters the paper does not give are fitted by bounded least squares in two stages; the
+stored fit.json was made by exactly these two commands, from the defaults of
+:class:`nodes.plant.clm.design.ClmParams` with the volumes at their physical sizes
+(V13 0.3, V21 0.2, V3 0.1, V45 0.1, V6 1.0 m3) and J_h 1, J_l 2 kg m2::
 
-    python -m nodes.plant.clm.fit [--restarts N]
+    python -m nodes.plant.clm.fit --steady-state   # the design split, PRs, map adaptation
+    python -m nodes.plant.clm.fit --inertias --restarts 2 --budget-s 300   # J_h, J_l to eq. 45's n_h row
 
-prints the progress and the result, and writes fit.json (parameters, bounds, residuals).
+1. ``--steady-state``: the design inner-bypass fraction, the CDFS and HPC design pressure
+   ratios and the map adaptation factors, so that the full model's steady-state gains
+   ``-C J^-1 G`` equal eq. 45's ``-A^-1 B`` (with a small pull of the adaptation towards 0);
+2. ``--inertias``: the spool inertias, so that the two-state reduction
+   (:func:`nodes.plant.clm.linearise.linearise`) matches eq. 45's n_h row (A11, A12, B11..B13).
+
+``--dynamics-only`` (inertias and volumes) and the default (everything) fit all ten entries;
+they found no better engine (docs/clm.md). Each entry's error in the objective is weighed by
+its row's size in eq. 45; the record keeps the relative errors ``(X - X45) / |X45|``. Nothing
+is fitted to Fig. 13.
 """
 
 from __future__ import annotations
@@ -138,6 +147,39 @@ def fit(base: ClmParams, tg: DesignTargets, f: float, restarts: int, budget_s: f
     return best[1], best[2]
 
 
+#: What ``--steady-state`` fits: the design split and pressure ratios, and the map adaptation.
+STATIC = tuple(n for n in NAMES if n not in DYNAMIC)
+
+
+def dc_residuals(cp: ClmParams, tg: DesignTargets, f: float) -> np.ndarray:
+    """The six relative errors of the full model's steady-state gains ``-C J^-1 G`` against
+    eq. 45's ``-A^-1 B`` (FAIL each where the model has none or is unstable)."""
+    from nodes.plant.clm.linearise import jacobian
+
+    try:
+        J, G, C = jacobian(ClmCore(cp, tg), f)
+        if np.any(np.linalg.eigvals(J).real >= 0):
+            return np.full(6, FAIL)
+        dc = -C @ np.linalg.solve(J, G)
+    except (ConfigError, ValueError, ZeroDivisionError, np.linalg.LinAlgError):
+        return np.full(6, FAIL)
+    dc45 = -np.linalg.solve(A45, B45)
+    return ((dc - dc45) / np.abs(dc45)).ravel()
+
+
+def fit_steady_state(base: ClmParams, tg: DesignTargets, f: float) -> ClmParams:
+    """Stage 1: the ``STATIC`` parameters so that the steady-state gains are eq. 45's (with the
+    pull of ``REG`` on the adaptation factors towards the maps as they are)."""
+    lo, hi = _bounds(STATIC)
+
+    def fun(z):
+        pull = [REG * v for n, v in zip(STATIC, z) if n[-3:] in ("kwn", "kwp", "ken", "kep")]
+        return np.concatenate([dc_residuals(_to_params(z, base, STATIC), tg, f), pull])
+
+    res = least_squares(fun, np.clip(_to_z(base, STATIC), lo, hi), bounds=(lo, hi), diff_step=1e-4)
+    return _to_params(res.x, base, STATIC)
+
+
 def write_fit(cp: ClmParams, r: np.ndarray, path=FIT_FILE) -> None:
     data = {
         "about": "CLM parameters fitted to eq. 45 by nodes/plant/clm/fit.py; residuals (X - X45)/|X45| of A, B",
@@ -156,15 +198,25 @@ def main(argv=None) -> int:
     ap.add_argument("--dynamics-only", action="store_true", help="fit the inertias and volumes only")
     ap.add_argument("--inertias", action="store_true",
                     help="fit the spool inertias only, to eq. 45's n_h row (the volumes as they are)")
+    ap.add_argument("--steady-state", action="store_true",
+                    help="stage 1: fit the design split, pressure ratios and map adaptation to eq. 45's steady-state gains")
     ap.add_argument("--from-defaults", action="store_true", help="start at ClmParams() rather than fit.json")
+    ap.add_argument("-o", "--out", default=str(FIT_FILE), help="where to write the fit (default: fit.json)")
     args = ap.parse_args(argv)
     base = ClmParams() if args.from_defaults or not FIT_FILE.exists() else ClmParams.fitted()
     tg, f = DesignTargets(), 0.185
-    names = INERTIAS if args.inertias else DYNAMIC if args.dynamics_only else NAMES
-    entries = NH_ROW if args.inertias else tuple(range(10))
-    cp, r = fit(base, tg, f, args.restarts, args.budget_s, save=write_fit, names=names, entries=entries)
+    save = lambda cp, r: write_fit(cp, r, args.out)  # noqa: E731
+    if args.steady_state:
+        cp = fit_steady_state(base, tg, f)
+        r = residuals(cp, tg, f)
+        save(cp, r)
+        print("steady-state gains, relative errors:", np.round(dc_residuals(cp, tg, f), 6).tolist())
+    else:
+        names = INERTIAS if args.inertias else DYNAMIC if args.dynamics_only else NAMES
+        entries = NH_ROW if args.inertias else tuple(range(10))
+        cp, r = fit(base, tg, f, args.restarts, args.budget_s, save=save, names=names, entries=entries)
     print(json.dumps({"A": np.asarray(r[:4]).reshape(2, 2).tolist(), "B": np.asarray(r[4:]).reshape(2, 3).tolist()}),
-          f"max {float(np.abs(r).max()):.4f} -> {FIT_FILE}")
+          f"max {float(np.abs(r).max()):.4f} -> {args.out}")
     return 0
 
 
