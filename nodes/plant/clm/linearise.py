@@ -4,11 +4,11 @@
 in eq. 45's normalised units) and the output map ``dy = C dz`` to ``[dn_h, dpi_t]`` (normalised
 the same way), by central differences of the state equations.
 
-:func:`reduce_ls` brings it to eq. 45's two states as the paper did ("linearizing the component
+:func:`reduce_oe` brings it to eq. 45's two states as the paper did ("linearizing the component
 level model about the design point with a least square method"): the responses of
-``[dn_h, dpi_t]`` to a step in each input are sampled (every ``sample_s`` over ``span_s``), and
-``y[k+1] = A_d y[k] + B_d u[k]`` is fitted to all of them by least squares; ``(A, B)`` are the
-continuous-time matrices of that ``(A_d, B_d)`` (the matrix logarithm of the ZOH form).
+``[dn_h, dpi_t]`` to a unit step in each input are sampled (every ``sample_s`` over
+``span_s``), and the two-state ``(A, B)`` whose own step responses are closest to them in the
+least-squares sense (each response scaled by its largest value) is found, starting from eq. 45.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, logm
+from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from nodes.plant.clm.model import ClmCore
@@ -37,7 +37,7 @@ class Linearisation:
     C: np.ndarray
     A: np.ndarray
     B: np.ndarray
-    #: RMS of the reduced model's one-step residual over the samples, normalised units.
+    #: RMS of the reduced model's step responses against the CLM's, normalised units.
     ls_rms: float
 
     @property
@@ -124,27 +124,6 @@ def reduce_oe(J, G, C, sample_s: float = 0.02, span_s: float = 1.5) -> tuple[np.
     a, b = res.x[:4].reshape(2, 2), res.x[4:].reshape(2, m)
     rms = float(np.sqrt(np.mean((_two_state(res.x, sample_s, k, m) - ys) ** 2)))
     return a, b, rms
-
-
-def reduce_ls(J, G, C, sample_s: float = 0.005, span_s: float = 1.5) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(A, B, rms)``: the two-state model fitted to the step responses (module docstring)."""
-    ys = step_responses(J, G, C, sample_s, span_s)
-    m = G.shape[1]
-    rows, targets = [], []
-    for j in range(m):
-        u = np.zeros(m)
-        u[j] = 1.0
-        for k in range(ys.shape[1] - 1):
-            rows.append(np.concatenate([ys[j, k], u]))
-            targets.append(ys[j, k + 1])
-    X, Y = np.array(rows), np.array(targets)
-    theta, *_ = np.linalg.lstsq(X, Y, rcond=None)
-    ad, bd = theta[:2].T, theta[2:].T
-    rms = float(np.sqrt(np.mean((X @ theta - Y) ** 2)))
-    big = np.eye(2 + m)
-    big[:2, :2], big[:2, 2:] = ad, bd
-    lg = np.real(logm(big)) / sample_s
-    return lg[:2, :2], lg[:2, 2:], rms
 
 
 def linearise(core: ClmCore, f: float = 0.185) -> Linearisation:
