@@ -175,7 +175,7 @@ class ClmEngine:
     def info(self) -> dict[str, Any]:
         n = self.step_calls
         return {
-            "model": "clm", "states": len(self.z), "step_s": None, "t_s": self.t_s, "failure": self.failure,
+            "model": "clm", "states": len(self.z), "t_s": self.t_s, "failure": self.failure,
             "substeps": dict(self._substeps), "design_wf_kg_s": self.core.design.wf,
             "n_l": self.z[1], "step_calls": n, "step_us_mean": (self.step_ns / n / 1e3) if n else None,
             "step_us_max": self.step_max_ns / 1e3 if n else None,
