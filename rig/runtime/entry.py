@@ -145,10 +145,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     buses: dict[str, can.BusABC] = {}
     runner: RealTimeRunner | None = None
-    # started under SCHED_FIFO (the supervisor's rt_priority): initialise at the lowest real-time
-    # priority (the imports, the DBC and the node's set-up take most of a second of CPU, which at
-    # the node's own priority would hold up the running nodes on that CPU; at normal priority it
-    # would wait for every other process), then take the priority back to run
+    # started under SCHED_FIFO (the supervisor's rt_priority): initialise at normal priority (the
+    # imports, the DBC and the node's set-up take most of a second of CPU, which at a real-time
+    # priority would hold up the running nodes on that CPU), then take the priority back to run
     rt_prio = drop_realtime()
     if args.standby:
         background(True)  # its start-up takes only the CPU nobody else wants

@@ -31,27 +31,14 @@ def set_timer_slack(ns: int = 1) -> bool:
         return False
 
 
-#: While a node started under SCHED_FIFO initialises (imports, configuration, DBC, the node's
-#: set-up: most of a second of CPU), it runs at this SCHED_FIFO priority: below every real-time
-#: priority of the rig's CPU plan (its brokers, steps and slots run at 30 and above), so it holds
-#: up no running node, and above every process at normal scheduling, so that a restart does not
-#: wait for the tools, builds and tests beside the rig (measured: a SIGKILLed act_a8 back on the
-#: bus 4.9 s after the kill while other work kept the load average near 10).
-INIT_RT_PRIORITY = 1
-
-
-def drop_realtime(init_priority: int = INIT_RT_PRIORITY) -> int:
-    """If this process runs under SCHED_FIFO above ``init_priority``, switch it to SCHED_FIFO
-    ``init_priority`` (0: normal scheduling) and return the priority it had (0: it was not
-    real-time)."""
+def drop_realtime() -> int:
+    """If this process runs under SCHED_FIFO, switch it to normal scheduling and return its
+    priority (0: it was not real-time)."""
     try:
         if os.sched_getscheduler(0) != os.SCHED_FIFO:
             return 0
         prio = os.sched_getparam(0).sched_priority
-        if 0 < init_priority < prio:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(init_priority))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         return prio
     except (OSError, AttributeError):
         return 0
