@@ -246,3 +246,26 @@ def engine_info(engine: EngineModel) -> dict:
     if callable(info):
         return info()
     return {"model": f"{type(engine).__module__}:{type(engine).__name__}"}
+
+
+def write_engine_config(source, out, engine: dict, header: str):
+    """Write ``out``: the configuration ``source`` with ``engine``'s keys set in its
+    ``[plant.engine]`` (file names made absolute, so that it loads from anywhere), under the
+    comment line(s) ``header``; returns its path. ConfigError when ``source`` cannot be read."""
+    import tomllib
+    from pathlib import Path
+
+    from rig.errors import ConfigError
+    from rig.processes import absolutise_paths, dump_toml
+
+    src = Path(source)
+    try:
+        raw = tomllib.loads(src.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{src}: cannot read: {exc}") from None
+    raw = absolutise_paths(raw, src.resolve().parent)
+    raw.setdefault("plant", {}).setdefault("engine", {}).update(engine)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(header + "\n\n" + dump_toml(raw), encoding="utf-8")
+    return out

@@ -185,21 +185,9 @@ class ClmEngine:
 def write_clm_config(source, out):
     """Write ``out``: the configuration ``source`` with ``[plant.engine] model = "clm"`` (file
     names made absolute, so that it loads from anywhere); returns its path."""
-    import tomllib
     from pathlib import Path
 
-    from rig.errors import ConfigError
-    from rig.processes import absolutise_paths, dump_toml
+    from nodes.plant.engine import write_engine_config
 
-    src = Path(source)
-    try:
-        raw = tomllib.loads(src.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{src}: cannot read: {exc}") from None
-    raw = absolutise_paths(raw, src.resolve().parent)
-    raw.setdefault("plant", {}).setdefault("engine", {})["model"] = "clm"
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(f"# Written from {src.resolve()}: its plant runs the component-level model (model = \"clm\").\n\n"
-                   + dump_toml(raw), encoding="utf-8")
-    return out
+    return write_engine_config(source, out, {"model": "clm"},
+                               f"# Written from {Path(source).resolve()}: its plant runs the component-level model (model = \"clm\").")

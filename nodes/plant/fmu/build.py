@@ -220,19 +220,9 @@ SHIPPED_MAPPING = {
 def write_config(source: str | os.PathLike, fmu: str | os.PathLike, out: str | os.PathLike) -> Path:
     """Write ``out``: the configuration ``source`` with its plant's engine the FMU ``fmu``, mapped
     by :data:`SHIPPED_MAPPING` (file names made absolute, so that it loads from anywhere)."""
-    import tomllib
+    from nodes.plant.engine import write_engine_config
 
-    from rig.processes import absolutise_paths, dump_toml
-
-    src = Path(source)
-    try:
-        raw = tomllib.loads(src.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{src}: cannot read: {exc}") from None
-    raw = absolutise_paths(raw, src.resolve().parent)
-    eng = raw.setdefault("plant", {}).setdefault("engine", {})
-    eng.update(SHIPPED_MAPPING, fmu=str(Path(fmu).resolve()))
-    out = Path(out)
-    out.write_text(f"# Written by `rig fmu build` from {src.resolve()}: its plant runs the FMU {Path(fmu).resolve()}.\n"
-                   "# Rewritten by every `rig fmu build`.\n\n" + dump_toml(raw), encoding="utf-8")
-    return out
+    fmu_path = Path(fmu).resolve()
+    return write_engine_config(source, out, {**SHIPPED_MAPPING, "fmu": str(fmu_path)},
+                               f"# Written by `rig fmu build` from {Path(source).resolve()}: its plant runs the FMU {fmu_path}.\n"
+                               "# Rewritten by every `rig fmu build`.")
