@@ -80,7 +80,8 @@ class ManagedProcess:
     nice : int
         Niceness increment applied in the child before exec.
     rt_priority : int
-        SCHED_FIFO priority applied in the child before exec (0: normal scheduling).
+        SCHED_FIFO priority (0: normal scheduling): a broker's is applied in the child before exec,
+        a node takes its own when its start-up is done (``$RIG_RT_PRIORITY``).
     cpus : tuple of int
         CPU affinity applied in the child before exec (empty: any CPU).
     """

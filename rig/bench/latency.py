@@ -26,6 +26,7 @@ import numpy as np
 
 from rig.bench.figures import NO_SAMPLES, pct, rounded
 from rig.bench.machine import bench_child
+from rig.rtprio import realtime_env
 from rig.errors import ConfigError, RigError
 from rig.profile import LatencyProbe
 
@@ -273,6 +274,7 @@ def monitor(config: str, rig: str, out: str) -> int:
     """
     from rig import profile
     from rig.config import load_config
+    from rig.runtime.osrt import take_deferred_realtime
 
     probe = profile.load().latency_probe
     if probe is None:
@@ -283,6 +285,7 @@ def monitor(config: str, rig: str, out: str) -> int:
     rec = Recording()
     stop = threading.Event()
     buses = _open_buses(cfg, rig, chain)
+    take_deferred_realtime()  # (its priority, passed by the bench, taken after the start-up)
     try:
         threads = [threading.Thread(target=_read, args=(buses[b], ids, rec, stop), daemon=True)
                    for b, ids in chain.roles.items()]
@@ -319,7 +322,7 @@ class MonitorProcess:
         with open(self.log, "wb") as logf:
             self.proc = subprocess.Popen([sys.executable, "-m", "rig.bench", "--monitor", str(config), rig, str(self.out)],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf,
-                                         preexec_fn=bench_child(prio))
+                                         env=realtime_env(prio), preexec_fn=bench_child())
         self._th = threading.Thread(target=self._follow, daemon=True)
         self._th.start()
 

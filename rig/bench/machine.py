@@ -75,31 +75,19 @@ def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
     return out
 
 
-def fifo(prio: int) -> Callable[[], None] | None:
-    """A ``preexec_fn`` giving the child SCHED_FIFO at ``prio`` when permitted (None for 0)."""
-    if prio <= 0:
-        return None
-
-    def setup() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (OSError, AttributeError):
-            pass
-    return setup
-
-
 #: prctl(2) option: the signal a process gets when the thread that started it dies.
 _PR_SET_PDEATHSIG = 1
 
 
-def bench_child(prio: int) -> Callable[[], None]:
-    """A ``preexec_fn`` for the bench's own processes: SCHED_FIFO at ``prio`` (when permitted,
-    and ``prio`` > 0), and SIGKILL when the bench dies (a bench ended by SIGTERM or SIGKILL
-    leaves no bare loop or node of its own spinning: Linux's parent-death signal)."""
+def bench_child() -> Callable[[], None]:
+    """A ``preexec_fn`` for the bench's own processes: SIGKILL when the bench dies (a bench ended
+    by SIGTERM or SIGKILL leaves no bare loop or node of its own spinning: Linux's parent-death
+    signal). A real-time one gets its priority through its environment
+    (:func:`rig.rtprio.realtime_env`) and takes it when started, not here: its start-up at that
+    priority would hold up the rig it measures."""
     import ctypes
     import signal
 
-    rt = fifo(prio)
     parent = os.getpid()
     kill = int(signal.SIGKILL)
     try:  # looked up here: the child, between fork and exec, only calls it
@@ -112,8 +100,6 @@ def bench_child(prio: int) -> Callable[[], None]:
             prctl(_PR_SET_PDEATHSIG, kill, 0, 0, 0)
         if os.getppid() != parent:  # the bench died before the signal was set
             os._exit(1)
-        if rt is not None:
-            rt()
     return setup
 
 

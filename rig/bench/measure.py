@@ -22,6 +22,7 @@ import numpy as np
 
 from rig.bench.figures import NO_SAMPLES, Samples, delta, merge_windows, pct, ratio, rounded, total, window_samples
 from rig.bench.latency import MonitorProcess, find_chain, latency_figures
+from rig.rtprio import realtime_env
 from rig.bench.machine import ProcCpu, bench_child, cpu_pct, machine_busy_s, proc_cpu_s, realtime_processes
 from rig.bench.progress import Progress
 from rig.bench.session import RigSession, Scheduled, restarts, scheduled
@@ -78,7 +79,7 @@ class Helpers:
         self.bare = subprocess.Popen(
             [sys.executable, "-c", "import sys; from rig.bench.schedule import bare_loop; "
              f"sys.exit(bare_loop({measure_s!r}, {str(self.bare_out)!r}, period_s={cycle_s!r}))"],
-            preexec_fn=bench_child(prio))
+            env=realtime_env(prio), preexec_fn=bench_child())
 
     def pids(self) -> dict[str, int]:
         out = {"monitor": self.monitor.pid} if self.monitor is not None else {}

@@ -47,6 +47,7 @@ import numpy as np
 
 from rig.bench.figures import pct
 from rig.bench.machine import bench_child, proc_cpu_s
+from rig.rtprio import realtime_env
 from rig.node import Node, Tx
 from rig.rundir import RunDir
 
@@ -137,7 +138,9 @@ def wake_errors(duration_s: float, period_s: float = PERIOD_S, first_due: float 
 def bare_loop(duration_s: float, out: str, period_s: float = PERIOD_S) -> int:
     """The baseline: ``due += period; sleep(due - now)``, wake-up error recorded (worker role)."""
     from rig.runtime import set_timer_slack
+    from rig.runtime.osrt import take_deferred_realtime
 
+    take_deferred_realtime()  # (its priority, passed by the bench, taken after the imports)
     set_timer_slack(1)
     Path(out).write_text(json.dumps(wake_errors(duration_s, period_s)))
     return 0
@@ -262,7 +265,8 @@ def _start_nodes(setup: _Setup, procs: _Procs, prog: Any) -> None:
         with open(setup.tmp / f"{n}.log", "wb") as log:
             procs.nodes[n] = subprocess.Popen(
                 [sys.executable, "-m", "rig.runtime", "--config", str(setup.path), "--name", setup.rig, "--node", n],
-                stdout=log, stderr=subprocess.STDOUT, env=setup.env, preexec_fn=bench_child(setup.prios[n]))
+                stdout=log, stderr=subprocess.STDOUT, env=realtime_env(setup.prios[n], setup.env),
+                preexec_fn=bench_child())
 
 
 def _fully_synced(setup: _Setup) -> bool:
@@ -308,7 +312,8 @@ def _bare_out(setup: _Setup) -> Path:
 
 def _start_bare_loop(setup: _Setup, procs: _Procs, duration: float) -> None:
     procs.bare = subprocess.Popen([sys.executable, "-m", "rig.schedule_bench", "--bare-loop", str(duration),
-                                   str(_bare_out(setup))], preexec_fn=bench_child(max(setup.prios.values(), default=0)))
+                                   str(_bare_out(setup))], env=realtime_env(max(setup.prios.values(), default=0)),
+                                  preexec_fn=bench_child())
 
 
 def _measured_pids(setup: _Setup, procs: _Procs) -> dict[str, int]:

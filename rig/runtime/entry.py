@@ -16,7 +16,7 @@ import can
 
 from rig.errors import RigError, UsageError
 from rig.metrics import WriterProcess
-from rig.runtime.osrt import background, drop_realtime, request_cpu_latency, set_realtime, set_timer_slack
+from rig.runtime.osrt import background, deferred_realtime, request_cpu_latency, set_realtime, set_timer_slack
 from rig.runtime.realtime import RealTimeRunner
 from rig.runtime.shell import NodeShell
 from rig.schedule import build_schedule
@@ -145,10 +145,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     buses: dict[str, can.BusABC] = {}
     runner: RealTimeRunner | None = None
-    # started under SCHED_FIFO (the supervisor's rt_priority): initialise at normal priority (the
-    # imports, the DBC and the node's set-up take most of a second of CPU, which at a real-time
-    # priority would hold up the running nodes on that CPU), then take the priority back to run
-    rt_prio = drop_realtime()
+    # the priority to run at ($RIG_RT_PRIORITY from the supervisor): initialise at normal priority
+    # (the imports, the DBC and the node's set-up take most of a second of CPU, which at a
+    # real-time priority would hold up the running nodes on that CPU), then take it to run
+    rt_prio = deferred_realtime()
     if args.standby:
         background(True)  # its start-up takes only the CPU nobody else wants
     try:

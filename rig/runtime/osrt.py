@@ -8,7 +8,10 @@ import logging
 import os
 import sys
 
+from rig.rtprio import priority_from_env
+
 log = logging.getLogger("rig.runtime")
+
 
 def set_realtime(priority: int) -> bool:
     """Run this process with SCHED_FIFO at ``priority`` (1..99); False when not permitted."""
@@ -42,6 +45,22 @@ def drop_realtime() -> int:
         return prio
     except (OSError, AttributeError):
         return 0
+
+
+def deferred_realtime() -> int:
+    """The SCHED_FIFO priority this process is to run at once its start-up is done (0: none):
+    the one its starter passed (:mod:`rig.rtprio`), else, when it was started under SCHED_FIFO
+    anyway (by hand, ``chrt``), that one, dropped to normal scheduling for the start-up."""
+    passed = priority_from_env()
+    dropped = drop_realtime()
+    return passed or dropped
+
+
+def take_deferred_realtime() -> int:
+    """For a helper process, once its start-up is done: take the priority of
+    :func:`deferred_realtime`. Returns the priority it runs at (0: normal scheduling)."""
+    prio = deferred_realtime()
+    return prio if prio and set_realtime(prio) else 0
 
 
 def background(on: bool) -> bool:

@@ -14,7 +14,7 @@ import pytest
 BENCH = """
 import subprocess, sys, time
 from rig.bench.machine import bench_child
-p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], preexec_fn=bench_child(0))
+p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], preexec_fn=bench_child())
 print(p.pid, flush=True)
 time.sleep(120)
 """

@@ -1,0 +1,64 @@
+"""A real-time child starts at normal scheduling and takes its priority itself (rig.rtprio).
+
+The supervisor passes a node its SCHED_FIFO priority in $RIG_RT_PRIORITY instead of applying it
+before exec: at that priority the node's start-up (a second of CPU) held up every process below
+it on its CPU, the metrics writers too, and the watchdog restarted healthy nodes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import pytest
+
+from rig.processes import BrokerProcess, NodeProcess
+from rig.proctable import Proc, popen_logged
+from rig.rtprio import RT_PRIORITY_ENV, priority_from_env, realtime_env
+from rig.runtime.osrt import deferred_realtime
+
+_PROBE = ("import json, os; print(json.dumps([os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), "
+          f"os.sched_getparam(0).sched_priority, os.environ.get({RT_PRIORITY_ENV!r})]))")
+
+
+def test_realtime_env_sets_and_clears_the_variable():
+    base = {"A": "1", RT_PRIORITY_ENV: "7"}
+    assert realtime_env(20, base) == {"A": "1", RT_PRIORITY_ENV: "20"}
+    assert realtime_env(0, base) == {"A": "1"}
+    assert base == {"A": "1", RT_PRIORITY_ENV: "7"}  # (a copy)
+
+
+@pytest.mark.parametrize("raw, want", [("20", 20), ("99", 99), ("1", 1), ("0", 0), ("100", 0), ("x", 0), ("", 0)])
+def test_the_passed_priority_is_read_once_and_checked(monkeypatch, raw, want):
+    monkeypatch.setenv(RT_PRIORITY_ENV, raw)
+    assert priority_from_env() == want
+    assert RT_PRIORITY_ENV not in os.environ  # the process's own children do not take it
+    assert priority_from_env() == 0
+
+
+def test_deferred_realtime_prefers_the_passed_priority(monkeypatch):
+    monkeypatch.setenv(RT_PRIORITY_ENV, "33")
+    assert deferred_realtime() == 33
+    assert os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_OTHER
+
+
+def _started(tmp_path, spec):
+    p = Proc(spec, log_path=tmp_path / f"{spec.name}.log", metrics_path=None)
+    popen = popen_logged(p, [sys.executable, "-c", _PROBE], dict(os.environ), tmp_path, "(test)")
+    assert popen.wait(60) == 0
+    return json.loads(p.log_path.read_text().splitlines()[-1])
+
+
+def test_a_node_starts_at_normal_scheduling_with_its_priority_passed(tmp_path):
+    policy, prio, passed = _started(tmp_path, NodeProcess("act_a8", rt_priority=40))
+    assert (policy, prio, passed) == (os.SCHED_OTHER, 0, "40")
+    policy, prio, passed = _started(tmp_path, NodeProcess("daq1", rt_priority=0))
+    assert (policy, passed) == (os.SCHED_OTHER, None)
+
+
+def test_a_broker_still_starts_at_its_priority(tmp_path):
+    policy, prio, passed = _started(tmp_path, BrokerProcess("bus-dcs", bus="dcs", rt_priority=45))
+    if policy == os.SCHED_OTHER:
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert (policy, prio, passed) == (os.SCHED_FIFO, 45, None)
