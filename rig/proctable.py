@@ -27,7 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 from rig.errors import UsageError
 from rig.processes import BrokerProcess, ManagedProcess
 from rig.rundir import LOG_MARK, last_log_line, pid_alive
-from rig.rtprio import realtime_env
+from rig.rtprio import START_NICE, realtime_env
 
 #: Exit code of a process that failed on its configuration (rig.cli.main convention).
 CONFIG_ERROR_EXIT = 2
@@ -99,11 +99,12 @@ def popen_logged(p: Proc, argv: list[str], env: Mapping[str, str], cwd: Path, no
     """Start ``argv`` for ``p`` (its CPU plan and priority applied, in a session of its own, dying
     with the supervisor), its output appended to ``p``'s log after a start line with ``note``.
     A node's SCHED_FIFO priority is not applied here but passed in ``$RIG_RT_PRIORITY``: the
-    node takes it when its start-up is done (:mod:`rig.rtprio`).
+    node runs its start-up at niceness START_NICE and takes the priority, and its configured
+    niceness, when its start-up is done (:mod:`rig.rtprio`).
     Raises OSError when it cannot start."""
-    prio = p.spec.rt_priority
-    if p.spec.kind == "node":
-        env, prio = realtime_env(prio, dict(env)), 0
+    prio, nice = p.spec.rt_priority, p.spec.nice
+    if p.spec.kind == "node" and prio:  # (its start-up at START_NICE; it sets its own niceness after)
+        env, prio, nice = realtime_env(prio, dict(env)), 0, START_NICE
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime())
     with open(p.log_path, "ab") as logf:
         logf.write(f"{LOG_MARK} start {p.name} {note} at {stamp}: {' '.join(argv)}\n".encode())
@@ -116,7 +117,7 @@ def popen_logged(p: Proc, argv: list[str], env: Mapping[str, str], cwd: Path, no
             env=dict(env),
             cwd=str(cwd),
             start_new_session=True,
-            preexec_fn=child_setup(p.spec.nice, os.getpid(), prio, p.spec.cpus),
+            preexec_fn=child_setup(nice, os.getpid(), prio, p.spec.cpus),
             close_fds=True,
         )
 

@@ -20,6 +20,13 @@ log = logging.getLogger("rig.runtime")
 #: the environment variable that carries the priority
 RT_PRIORITY_ENV = "RIG_RT_PRIORITY"
 
+#: The niceness at which such a child runs its start-up: above the normally scheduled processes
+#: beside the rig (a test's harness, the CLI), so that a node restarted on a loaded machine is
+#: back in about the CPU time its start-up needs, yet below every real-time process (it holds up
+#: no running node, writer or supervisor) and not above the tools altogether (CFS still gives a
+#: nice-0 process about a tenth of what it gives this one).
+START_NICE = -10
+
 
 def realtime_env(priority: int, env: Mapping[str, str] | None = None) -> dict[str, str]:
     """``env`` (default: this process's environment) with ``$RIG_RT_PRIORITY`` set to
@@ -46,4 +53,4 @@ def priority_from_env() -> int:
     return prio
 
 
-__all__ = ["RT_PRIORITY_ENV", "priority_from_env", "realtime_env"]
+__all__ = ["RT_PRIORITY_ENV", "START_NICE", "priority_from_env", "realtime_env"]

@@ -55,11 +55,13 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _renice(node: str, nice: int) -> None:
-    if nice:
-        try:
-            os.nice(nice)
-        except OSError as exc:
-            log.info("%s: nice %+d refused: %s", node, nice, exc)
+    """The node's configured niceness ([nodes.*].nice, relative to the supervisor's, which runs
+    at 0), set once its start-up is done (it may have started at rig.rtprio.START_NICE)."""
+    try:
+        if os.getpriority(os.PRIO_PROCESS, 0) != nice:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        log.info("%s: nice %+d refused: %s", node, nice, exc)
 
 
 def _settle(runner: RealTimeRunner, rt_prio: int, cpu_latency_us: int) -> str:
@@ -158,7 +160,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         rd = run_dir(rig, cfg.rig.run_root)
         key = load_or_create_key(rd)
         node = build_node(cfg, args.node)
-        _renice(args.node, nc.nice)
         set_timer_slack(1)
         writer = WriterProcess(rt_priority=1 if rt_prio else 0)
         took_over = _await_takeover(args.node, rt_prio) if args.standby else None
@@ -181,6 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
                                 writer=writer, slot_priority=cfg.supervisor.slot_rt_priority)
         rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
+        _renice(args.node, nc.nice)
         _handle_signals(runner, shell, rd)
         since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else ""
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s%s)", args.node, nc.node_id, nc.rate_hz,

@@ -99,6 +99,13 @@ def test_can_logger_records_the_rigs_bus_to_asc(toy_rig, tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "rigbus", "-c", "dcs", "-f", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env(), text=True)
     try:
+        # python-can's logger imports its MF4 support (asammdf, pandas) before it opens the bus,
+        # seconds of CPU on a loaded machine: wait until it writes frames, then record 3 s more
+        deadline = time.monotonic() + 120
+        while not (out.exists() and out.stat().st_size > 4096):
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() < deadline, "can.logger wrote no frames within 120 s"
+            time.sleep(0.1)
         time.sleep(3.0)
         assert p.poll() is None, p.communicate()
         p.send_signal(signal.SIGINT)

@@ -25,6 +25,8 @@ import can
 import cantools
 import pytest
 
+from rig.rtprio import realtime_env
+
 HERE = Path(__file__).resolve().parent
 UNIT = HERE.parent / "unit"
 sys.path.insert(0, str(UNIT))
@@ -135,12 +137,13 @@ class Rig:
         self._thread = None
 
     def start(self, name: str) -> None:
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(UNIT), os.environ.get("PYTHONPATH", "")]))
+        # its SCHED_FIFO priority passed as the supervisor passes it: taken when its start-up is done
+        env = realtime_env(self.cfg.nodes[name].rt_priority,
+                           dict(os.environ, PYTHONPATH=os.pathsep.join([str(UNIT), os.environ.get("PYTHONPATH", "")])))
         log = open(self.tmp / f"{name}.log", "ab")
-        prio = self.cfg.nodes[name].rt_priority
         self.procs[name] = subprocess.Popen(
             [sys.executable, "-c", RUNTIME_LAUNCHER, "--config", str(self.path), "--name", self.rig, "--node", name],
-            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=self.tmp, preexec_fn=lambda: realtime(0, prio))
+            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=self.tmp)
         log.close()
 
     def broker_priority(self) -> None:

@@ -15,11 +15,11 @@ import pytest
 
 from rig.processes import BrokerProcess, NodeProcess
 from rig.proctable import Proc, popen_logged
-from rig.rtprio import RT_PRIORITY_ENV, priority_from_env, realtime_env
+from rig.rtprio import RT_PRIORITY_ENV, START_NICE, priority_from_env, realtime_env
 from rig.runtime.osrt import deferred_realtime
 
 _PROBE = ("import json, os; print(json.dumps([os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), "
-          f"os.sched_getparam(0).sched_priority, os.environ.get({RT_PRIORITY_ENV!r})]))")
+          f"os.sched_getparam(0).sched_priority, os.environ.get({RT_PRIORITY_ENV!r}), os.nice(0)]))")
 
 
 def test_realtime_env_sets_and_clears_the_variable():
@@ -51,14 +51,16 @@ def _started(tmp_path, spec):
 
 
 def test_a_node_starts_at_normal_scheduling_with_its_priority_passed(tmp_path):
-    policy, prio, passed = _started(tmp_path, NodeProcess("act_a8", rt_priority=40))
+    policy, prio, passed, nice = _started(tmp_path, NodeProcess("act_a8", rt_priority=40, nice=3))
     assert (policy, prio, passed) == (os.SCHED_OTHER, 0, "40")
-    policy, prio, passed = _started(tmp_path, NodeProcess("daq1", rt_priority=0))
-    assert (policy, passed) == (os.SCHED_OTHER, None)
+    if os.geteuid() == 0:  # (raising a niceness needs the privilege)
+        assert nice == os.nice(0) + START_NICE  # its start-up above the tools, below the rig
+    policy, prio, passed, nice = _started(tmp_path, NodeProcess("daq1", rt_priority=0, nice=3))
+    assert (policy, passed, nice) == (os.SCHED_OTHER, None, os.nice(0) + 3)  # not real-time: as configured
 
 
 def test_a_broker_still_starts_at_its_priority(tmp_path):
-    policy, prio, passed = _started(tmp_path, BrokerProcess("bus-dcs", bus="dcs", rt_priority=45))
+    policy, prio, passed, _ = _started(tmp_path, BrokerProcess("bus-dcs", bus="dcs", rt_priority=45))
     if policy == os.SCHED_OTHER:
         pytest.skip("SCHED_FIFO not permitted here")
     assert (policy, prio, passed) == (os.SCHED_FIFO, 45, None)
