@@ -14,7 +14,7 @@ import pytest
 import nodes.plant.clm.engine as clm_engine_mod
 from nodes.plant.clm.design import FIT_FILE, ClmParams, DesignTargets, solve_design
 from nodes.plant.clm.engine import ClmEngine
-from nodes.plant.clm.linearise import A45, B45, linearise, relative_errors
+from nodes.plant.clm.linearise import A45, B45, jacobian, linearise, quasi_steady, relative_errors
 from nodes.plant.clm.model import ClmCore
 from nodes.plant.clm.tables import CompressorMap, TurbineMap, load_raw
 from nodes.plant.engine import OUTPUTS, EngineModel, build_engine
@@ -86,6 +86,42 @@ def test_the_steady_state_gains_are_eq45s(lin):
     """-C J^-1 G of the CLM against -A^-1 B of eq. 45: each within 1 %, signs and all."""
     dc45 = -np.linalg.solve(A45, B45)
     np.testing.assert_allclose(lin.dc_gain_full(), dc45, rtol=0.01)
+
+
+def test_what_the_fit_meets_is_what_docs_clm_says(lin):
+    """docs/clm.md: of the ten entries of A and B, only B11 is within 5 % of eq. 45 (computed here)."""
+    ea, eb = relative_errors(lin)
+    names = ["A11", "A12", "A21", "A22", "B11", "B12", "B13", "B21", "B22", "B23"]
+    within = {n for n, e in zip(names, np.concatenate([ea.ravel(), eb.ravel()])) if abs(e) <= 0.05}
+    assert within == {"B11"}
+
+
+def test_pi_t_jumps_before_the_spools_move(lin):
+    """What blocks eq. 45's pi_t row (docs/clm.md): with the volumes at their quasi-steady values
+    and the spools not yet moved, pi_t already moves by more than its steady-state gain, with its
+    sign, for each input; eq. 45 (no feedthrough) has it start from 0. The quasi-steady model
+    keeps the full model's steady-state gains, and n_h (a state) does not jump."""
+    qs = quasi_steady(lin.J, lin.G, lin.C)
+    np.testing.assert_allclose(qs.dc_gain(), lin.dc_gain_full(), rtol=1e-9)
+    np.testing.assert_allclose(qs.D[0], 0.0, atol=1e-12)
+    ratio = qs.D[1] / lin.dc_gain_full()[1]
+    assert np.all(ratio > 1.2), ratio
+    assert np.all(np.linalg.eigvals(qs.A).real < -1.0)
+
+
+def test_the_study_retimes_by_scaling_rows(core):
+    """nodes.plant.clm.study: another engine's inertias and volumes scale whole rows of the
+    Jacobian (exact), and the fuel lag adds a state that keeps the steady-state gains."""
+    from nodes.plant.clm.study import retimed, with_fuel_lag
+
+    J0, G0, C = jacobian(core, F)
+    values = dict(j_h=0.3, j_l=1.0, v13=0.5, v21=0.3, v3=0.2, v45=0.2, v6=2.0)
+    J1, G1, _ = jacobian(core.retimed(core.cp.with_values(values)), F)
+    J, G = retimed(J0, G0, core.cp, values)
+    np.testing.assert_allclose(J, J1, rtol=1e-6, atol=1e-9 * np.abs(J1).max())
+    np.testing.assert_allclose(G, G1, rtol=1e-6, atol=1e-9 * np.abs(G1).max())
+    ja, ga, ca = with_fuel_lag(J0, G0, C, 0.02)
+    np.testing.assert_allclose(-ca @ np.linalg.solve(ja, ga), -C @ np.linalg.solve(J0, G0), rtol=1e-9)
 
 
 def test_the_linearisation_is_stable_and_each_input_acts_as_in_eq45(lin):
@@ -183,6 +219,9 @@ def test_rig_design_clm_json(capsys):
     assert main(["design", "--clm"]) == 0
     out = capsys.readouterr().out
     assert "A21" in out and "steady-state gains" in out and "eigenvalues of the full model (9 states)" in out
+    assert "pi_t at once" in out
+    q = d["quasi_steady"]
+    assert np.array(q["D"]).shape == (2, 3) and len(q["pi_t_jump_over_dc_gain"]) == 3
 
 
 def _result(name: str, mode: str, ss: dict):

@@ -9,6 +9,11 @@ level model about the design point with a least square method"): the responses o
 ``[dn_h, dpi_t]`` to a unit step in each input are sampled (every ``sample_s`` over
 ``span_s``), and the two-state ``(A, B)`` whose own step responses are closest to them in the
 least-squares sense (each response scaled by its largest value) is found, starting from eq. 45.
+
+:func:`quasi_steady` is the singular-perturbation view of the same model: the seven volume
+states held at their quasi-steady values (``dz_fast' = 0``), the two spools kept. Its
+feedthrough ``D`` is what ``[dn_h, dpi_t]`` do at once, before either spool has moved: the
+row of pi_t is the jump that eq. 45 (no feedthrough) does not have (docs/clm.md).
 """
 
 from __future__ import annotations
@@ -124,6 +129,34 @@ def reduce_oe(J, G, C, sample_s: float = 0.02, span_s: float = 1.5) -> tuple[np.
     a, b = res.x[:4].reshape(2, 2), res.x[4:].reshape(2, m)
     rms = float(np.sqrt(np.mean((_two_state(res.x, sample_s, k, m) - ys) ** 2)))
     return a, b, rms
+
+
+#: The CLM's slow states (the two spools); the rest are volumes (filling times of milliseconds).
+SPOOLS = (0, 1)
+
+
+@dataclass(frozen=True)
+class QuasiSteady:
+    """``dz_s' = A z_s + B du``, ``dy = C z_s + D du``: the spools, with the volumes residualised."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+
+    def dc_gain(self) -> np.ndarray:
+        return self.D - self.C @ np.linalg.solve(self.A, self.B)
+
+
+def quasi_steady(J, G, C, slow=SPOOLS) -> QuasiSteady:
+    """Residualise every state not in ``slow`` (singular perturbation at the fast states'
+    quasi-steady values). The steady-state gain is the full model's, exactly."""
+    s = list(slow)
+    f = [i for i in range(J.shape[0]) if i not in s]
+    jfs = np.linalg.solve(J[np.ix_(f, f)], J[np.ix_(f, s)])
+    gf = np.linalg.solve(J[np.ix_(f, f)], G[f])
+    return QuasiSteady(A=J[np.ix_(s, s)] - J[np.ix_(s, f)] @ jfs, B=G[s] - J[np.ix_(s, f)] @ gf,
+                       C=C[:, s] - C[:, f] @ jfs, D=-C[:, f] @ gf)
 
 
 def linearise(core: ClmCore, f: float = 0.185) -> Linearisation:

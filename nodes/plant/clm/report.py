@@ -1,5 +1,6 @@
 """``rig design --clm``: the CLM's linearisation at the configured design point against eq. 45,
-entry by entry, the steady-state gains, the full model's eigenvalues and the stored fit."""
+entry by entry, the steady-state gains, the full model's eigenvalues, the quasi-steady view
+(the volumes residualised: what pi_t does before the spools move) and the stored fit."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import json
 import numpy as np
 
 from nodes.plant.clm.design import FIT_FILE, ClmParams, DesignTargets
-from nodes.plant.clm.linearise import A45, B45, linearise, relative_errors
+from nodes.plant.clm.linearise import A45, B45, linearise, quasi_steady, relative_errors
 from nodes.plant.clm.model import ClmCore
 
 #: The acceptance bound on each entry's relative error.
@@ -29,6 +30,7 @@ def compute(engine_params) -> dict:
     fit = json.loads(FIT_FILE.read_text())
     ev = sorted(lin.eigenvalues, key=lambda e: -e.real)
     dc45 = -np.linalg.solve(A45, B45)
+    qs = quasi_steady(lin.J, lin.G, lin.C)
     return {
         "A": _m(lin.A), "B": _m(lin.B), "A_eq45": _m(A45), "B_eq45": _m(B45),
         "A_rel_err": _m(ea), "B_rel_err": _m(eb), "max_abs_rel_err": round(worst, 6),
@@ -39,6 +41,10 @@ def compute(engine_params) -> dict:
         "dc_gain_rel_err": _m((lin.dc_gain_full() - dc45) / np.abs(dc45)),
         "eigenvalues_full": [[round(e.real, 4), round(e.imag, 4)] for e in ev],
         "states_full": 9,
+        "quasi_steady": {"about": "the volumes residualised, the spools kept: dz' = A z + B u, y = C z + D u",
+                         "A": _m(qs.A), "B": _m(qs.B), "C": _m(qs.C), "D": _m(qs.D),
+                         "eigenvalues": _m(sorted(np.linalg.eigvals(qs.A).real, reverse=True)),
+                         "pi_t_jump_over_dc_gain": _m(qs.D[1] / dc45[1])},
         "design": {"wf_kg_s": round(core.design.wf, 5), "w2_kg_s": round(core.design.w2, 4),
                    "t4_k": round(core.design.t4, 2), "pr_fan": round(core.design.pr_fan, 4),
                    "pr_hpt": round(core.design.pr_hpt, 4), "pr_lpt": round(core.design.pr_lpt, 4)},
@@ -66,6 +72,10 @@ def text(d: dict) -> list[str]:
                      + " ".join(f"{v:>8.4f}" for v in d["dc_gain_eq45"][i]))
     ev = ", ".join(f"{re:.4g}" + (f"{im:+.3g}j" if abs(im) > 1e-9 else "") for re, im in d["eigenvalues_full"])
     lines.append(f"eigenvalues of the full model (9 states): {ev}")
+    q = d["quasi_steady"]
+    lines.append("pi_t at once (the volumes settled, the spools not yet moved), per unit of Wf, A8, A125: "
+                 + ", ".join(f"{v:.4g}" for v in q["D"][1]) + "; over eq. 45's steady-state gain: "
+                 + ", ".join(f"{v:.3g}" for v in q["pi_t_jump_over_dc_gain"]) + " (eq. 45: 0, 0, 0)")
     dz = d["design"]
     lines.append(f"design: Wf {dz['wf_kg_s']} kg/s, W2 {dz['w2_kg_s']} kg/s, T4 {dz['t4_k']} K, fan PR {dz['pr_fan']}, "
                  f"HPT PR {dz['pr_hpt']}, LPT PR {dz['pr_lpt']}; fit: {d['fit']['file']}")
