@@ -10,11 +10,11 @@ linearising again. A first-order lag ``tau_c`` between the fuel flow and the hea
 (fuel metering and combustion) is added as a tenth state.
 
     python -m nodes.plant.clm.study --bounds physical --entries all
-    python -m nodes.plant.clm.study --bounds wide --entries all
-    python -m nodes.plant.clm.study --bounds physical --entries nh
+    python -m nodes.plant.clm.study --bounds wide --entries all --tau-c0 0.02 --max-nfev 150
 
 ``physical``: the volumes and inertias within fit.py's bounds, ``tau_c`` up to 50 ms. ``wide``:
-up to 5 m3 of mixer and augmentor, inertias from 0.02 to 20 kg m2 and ``tau_c`` up to 0.2 s.
+up to 5 m3 of mixer and augmentor, J_h from 0.02 to 5 and J_l from 0.05 to 20 kg m2, the other
+volumes from 0.03 or 0.05 m3, and ``tau_c`` up to 0.2 s.
 The objective weighs each entry as :mod:`nodes.plant.clm.fit` does.
 """
 
@@ -37,8 +37,8 @@ from nodes.plant.clm.model import DYNAMIC, ClmCore
 ROWS = {"j_h": (0,), "j_l": (1,), "v13": (2,), "v21": (3,), "v3": (4, 5), "v45": (6,), "v6": (7, 8)}
 BOUNDS = {
     "physical": {**{n: FIT_BOUNDS[n][:2] for n in DYNAMIC}, "tau_c": (0.001, 0.05)},
-    "wide": {"j_h": (0.02, 20.0), "j_l": (0.02, 20.0), "v13": (0.05, 1.0), "v21": (0.05, 0.5), "v3": (0.03, 0.5),
-             "v45": (0.03, 0.5), "v6": (0.2, 5.0), "tau_c": (0.001, 0.2)},
+    "wide": {"j_h": (0.02, 5.0), "j_l": (0.05, 20.0), "v13": (0.05, 1.0), "v21": (0.05, 0.5), "v3": (0.03, 0.5),
+             "v45": (0.03, 0.5), "v6": (0.2, 5.0), "tau_c": (0.003, 0.2)},
 }
 NAMES = (*DYNAMIC, "tau_c")
 ENTRIES = {"all": tuple(range(10)), "nh": NH_ROW}
@@ -74,8 +74,8 @@ def evaluate(J0, G0, C, cp: ClmParams, values: dict[str, float]) -> dict:
             "eigenvalues": sorted(ev, key=lambda e: -e.real)}
 
 
-def study(bounds: str, entries: str, max_nfev: int) -> dict:
-    """Bounded least squares of ``NAMES`` (log-scaled) from the stored fit (``tau_c`` from 10 ms)."""
+def study(bounds: str, entries: str, max_nfev: int, tau_c0: float = 0.01) -> dict:
+    """Bounded least squares of ``NAMES`` (log-scaled) from the stored fit and ``tau_c0``."""
     cp = ClmParams.fitted()
     J0, G0, C = jacobian(ClmCore(cp, DesignTargets()), 0.185)
     b = BOUNDS[bounds]
@@ -90,7 +90,7 @@ def study(bounds: str, entries: str, max_nfev: int) -> dict:
         e = evaluate(J0, G0, C, cp, values(z))
         return (e["rel_err"] * weight)[rows] if e["stable"] else np.full(len(rows), 10.0)
 
-    z0 = np.clip(np.log([getattr(cp, n) for n in DYNAMIC] + [0.01]), lo, hi)
+    z0 = np.clip(np.log([getattr(cp, n) for n in DYNAMIC] + [tau_c0]), lo, hi)
     sol = least_squares(fun, z0, bounds=(lo, hi), diff_step=1e-3, max_nfev=max_nfev)
     v = values(sol.x)
     e = evaluate(J0, G0, C, cp, v)
@@ -109,8 +109,9 @@ def main(argv=None) -> int:
     ap.add_argument("--bounds", choices=tuple(BOUNDS), default="physical")
     ap.add_argument("--entries", choices=tuple(ENTRIES), default="all", help="all ten, or the n_h row")
     ap.add_argument("--max-nfev", type=int, default=200)
+    ap.add_argument("--tau-c0", type=float, default=0.01, help="the fuel lag to start from (s)")
     args = ap.parse_args(argv)
-    print(json.dumps(study(args.bounds, args.entries, args.max_nfev)))
+    print(json.dumps(study(args.bounds, args.entries, args.max_nfev, args.tau_c0)))
     return 0
 
 
