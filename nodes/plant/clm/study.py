@@ -11,6 +11,7 @@ linearising again. A first-order lag ``tau_c`` between the fuel flow and the hea
 
     python -m nodes.plant.clm.study --bounds physical --entries all
     python -m nodes.plant.clm.study --bounds wide --entries all --tau-c0 0.02 --max-nfev 150
+    python -m nodes.plant.clm.study --bounds physical --entries nh
 
 ``physical``: the volumes and inertias within fit.py's bounds, ``tau_c`` up to 50 ms. ``wide``:
 up to 5 m3 of mixer and augmentor, J_h from 0.02 to 5 and J_l from 0.05 to 20 kg m2, the other
