@@ -266,7 +266,7 @@ def _compile_decoder(node: tuple):
     return env["_decode"]
 
 
-@dataclass
+@dataclass(slots=True)
 class Decoded:
     """A decoded frame: message name, physical signal values and check status."""
 
@@ -428,7 +428,9 @@ class Codec:
         # per message: fast layout (None: cantools decodes)
         self._layouts: dict[str, tuple | None] = {m.name: _compile(m) if fast else None for m in self.db.messages}
         self._decoders = {n: _compile_decoder(lay) for n, lay in self._layouts.items() if lay is not None}
-        # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed
+        # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed,
+        # generated decoder (None: the layout interpreter or cantools), and whether that decoder's
+        # signals hold CRC and COUNTER (E2E check) and FRESHNESS and MAC (SecOC check)
         self._rx: dict[tuple[int, bool], tuple] = {}
         for key, m in self._by_id.items():
             names = {sig.name for sig in m.signals}
@@ -437,7 +439,9 @@ class Codec:
             if "MAC" in names:
                 mac = m.get_signal_by_name("MAC")
                 mb, ml = mac.start // 8, mac.length // 8
-            self._rx[key] = (m, m.name, m.frame_id, m.length, crc_b, mb, ml, _e2e_seed(m.frame_id))
+            self._rx[key] = (m, m.name, m.frame_id, m.length, crc_b, mb, ml, _e2e_seed(m.frame_id),
+                             self._decoders.get(m.name), "CRC" in names and "COUNTER" in names,
+                             "MAC" in names and "FRESHNESS" in names)
 
     def message(self, name: str) -> DbcMessage:
         try:
@@ -484,51 +488,58 @@ class Codec:
         info = self._rx.get((frame.arbitration_id, bool(frame.is_extended_id)))
         if info is None or frame.is_remote_frame or frame.is_error_frame:
             return Decoded("", {}, "unknown", frame.arbitration_id)
-        m, name, frame_id, length, crc_b, mb, ml, seed = info
+        m, name, frame_id, length, crc_b, mb, ml, seed, fn, e2e, auth = info
         data = bytes(frame.data)
         if len(data) != length:
             return Decoded(name, {}, "length", frame_id)
         signals = None
+        if fn is not None:  # the generated decoder: its signals are the message's
+            try:
+                signals = fn(int.from_bytes(data, "little"))
+            except Exception:  # anything unusual: cantools decides
+                signals = None
+        if signals is None:
+            signals = self._decode_slow(m, name, data)
+            if signals is None:
+                return Decoded(name, {}, "length", frame_id)
+            e2e = "CRC" in signals and "COUNTER" in signals
+            auth = "MAC" in signals and "FRESHNESS" in signals
+        if e2e and data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
+            return Decoded(name, signals, "crc", frame_id)
+        if auth:
+            if secoc is None or now_ms is None:
+                return Decoded(name, signals, "auth", frame_id)
+            tag = int.from_bytes(data[mb:mb + ml], "little")
+            body = bytearray(data)
+            body[mb:mb + ml] = bytes(ml)
+            return Decoded(name, signals, secoc.verify(frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms),
+                           frame_id)
+        return Decoded(name, signals, "ok", frame_id)
+
+    def _decode_slow(self, m: DbcMessage, name: str, data: bytes) -> dict | None:
+        """The signals of ``data`` through the layout interpreter or cantools; None when the frame
+        does not decode (an undefined multiplexer value, as cantools' DecodeError)."""
         layout = self._layouts[name]
-        if layout is not None:
-            fn = self._decoders.get(name)
+        if layout is not None and name not in self._decoders:
             fast: dict = {}
             try:
-                if fn is not None:
-                    fast = fn(int.from_bytes(data, "little"))
-                    ok = True
-                else:
-                    ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
+                ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
             except Exception:  # anything unusual: cantools decides
                 ok = None
-            if ok is False:  # an undefined multiplexer value, as cantools' DecodeError
-                return Decoded(name, {}, "length", frame_id)
+            if ok is False:
+                return None
             if ok:
-                signals = fast
-        if signals is None:
-            try:
-                signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
-            except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
-                return Decoded(name, {}, "length", frame_id)
-        status = "ok"
-        if "CRC" in signals and "COUNTER" in signals:
-            if data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
-                status = "crc"
-        if status == "ok" and "MAC" in signals and "FRESHNESS" in signals:
-            if secoc is None or now_ms is None:
-                status = "auth"
-            else:
-                tag = int.from_bytes(data[mb:mb + ml], "little")
-                body = bytearray(data)
-                body[mb:mb + ml] = bytes(ml)
-                status = secoc.verify(frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms)
-        return Decoded(name, signals, status, frame_id)
+                return fast
+        try:
+            return m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
+        except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
+            return None
 
 
 # --------------------------------------------------------------------------- receive side
 
 
-@dataclass
+@dataclass(slots=True)
 class MsgState:
     """Receive-side state of one message."""
 
@@ -598,23 +609,24 @@ class RxTracker:
                 d.status = "unknown"
             return d
         st.frames += 1
-        if d.status == "length":
-            st.length_errors += 1
-            return d
-        if d.status == "crc":
-            st.crc_errors += 1
-            return d
-        if d.status in ("auth", "replay", "stale"):
-            st.auth_errors += 1
-            return d
-        if st.counter_mod:
+        status = d.status
+        if status != "ok" and status != "counter":
+            if status == "length":
+                st.length_errors += 1
+                return d
+            if status == "crc":
+                st.crc_errors += 1
+                return d
+            if status in ("auth", "replay", "stale"):
+                st.auth_errors += 1
+                return d
+        mod = st.counter_mod
+        if mod:
             c = int(d.signals["COUNTER"])
-            resync = st.last_t is None or (
-                st.period_s is not None and t - st.last_t > self.timeout_periods * st.period_s
-            )
+            last_t = st.last_t
+            resync = last_t is None or (st.period_s is not None and t - last_t > self.timeout_periods * st.period_s)
             if st.last_counter is not None and not resync:
-                expected = (st.last_counter + 1) % st.counter_mod
-                if c != expected:
+                if c != (st.last_counter + 1) % mod:
                     st.counter_errors += 1
                     st.counter_fail = min(st.counter_fail + 1, self.max_bad_counter)
                 elif st.counter_fail > 0:

@@ -52,6 +52,7 @@ Recorder = Callable[[str, float, can.Message], None]
 
 # event kinds (also the priority at equal times: callbacks first, frame ends, shells, kicks last)
 _AT, _BUSEND, _SHELL, _KICK = 0, 1, 2, 3
+_INF = float("inf")
 
 
 class SimBus:
@@ -190,9 +191,11 @@ class Lockstep:
         self._seq += 1
         heapq.heappush(self._heap, (t, kind, self._seq, obj))
 
-    def _resched(self, sh: NodeShell) -> None:
-        t, precise = sh.next_event(self.t)
-        if t == float("inf"):
+    def _resched(self, sh: NodeShell, t: float | None = None) -> None:
+        """Plan the shell's next wake-up at ``t`` (None: ask it, :meth:`NodeShell.next_event`)."""
+        if t is None:
+            t = sh.next_event(self.t)[0]
+        if t == _INF:
             self._due[sh.name] = t
             return
         if self._due.get(sh.name) == t:
@@ -275,7 +278,7 @@ class Lockstep:
                 for o in sh.run(self.t):
                     sh.record_send(o, self.t)
                     self._queue(o.bus, o.msg, sh)
-                self._resched(sh)
+                self._resched(sh, sh.next_t)  # (what run found next: nothing came in since)
             elif kind == _BUSEND:
                 self._deliver(obj)
             elif kind == _KICK:

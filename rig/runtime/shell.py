@@ -153,6 +153,9 @@ class NodeShell:
         #: Set when a received frame moved the shell's next event (REF, a node fault): a driver
         #: that caches :meth:`next_event` asks again. Cleared by the driver.
         self.timing_changed = False
+        #: After :meth:`run`: the time of the shell's next action, as :meth:`next_event` gives it
+        #: until a frame comes in or a fault is inserted (None: ask :meth:`next_event`).
+        self.next_t: float | None = None
 
     def begin(self, now: float) -> None:
         """The driver starts serving the shell at ``now`` (after its buses are open): what counts
@@ -410,9 +413,11 @@ class NodeShell:
         at once, before the shell's bookkeeping); the returned list is then empty.
         """
         outs: list[Out] = Emitter(emit) if emit is not None else []
+        self.next_t = None
         for _ in range(10_000):
             t, kind = self._next_action(now)
             if t > now:
+                self.next_t = t
                 break
             if kind == _P_STEP:
                 self._do_step(now, outs)
