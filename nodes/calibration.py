@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -73,16 +74,16 @@ class Adc:
     hi: float
     bits: int = 16
 
-    @property
+    @cached_property
     def full(self) -> int:
         return (1 << self.bits) - 1
 
-    @property
+    @cached_property
     def rail(self) -> int:
         """Count of an open (floating, pulled-up) input."""
         return self.full
 
-    @property
+    @cached_property
     def lsb(self) -> float:
         return (self.hi - self.lo) / self.full
 
@@ -109,11 +110,11 @@ class DriveDac:
     full_scale_ma: float
     bits: int = 16
 
-    @property
+    @cached_property
     def full(self) -> int:
         return (1 << (self.bits - 1)) - 1
 
-    @property
+    @cached_property
     def lsb_ma(self) -> float:
         return self.full_scale_ma / self.full
 
@@ -147,7 +148,7 @@ class SpeedPickup:
     design_rpm: float
     adc: Adc
 
-    @property
+    @cached_property
     def hz_per_pct(self) -> float:
         return self.design_rpm / 60.0 * self.teeth / 100.0
 
@@ -372,11 +373,11 @@ class ActuatorScale:
     def mm(self, eng):
         return (eng - self.design) / self.per_mm
 
-    @property
+    @cached_property
     def eng_min(self) -> float:
         return self.eng(self.min_mm)
 
-    @property
+    @cached_property
     def eng_max(self) -> float:
         return self.eng(self.max_mm)
 

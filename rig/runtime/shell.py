@@ -149,6 +149,9 @@ class NodeShell:
         self.step_due = t0 + self.period
         self.last_step_t = -_INF
         self._phase_s: float | None = s.step_phase_s(self.name) if self.my_windows else None
+        #: the REF's name and the exclusive windows' messages (None / empty without a schedule)
+        self._ref_name = s.ref.name if self.tt_bus else None
+        self._window_of = s.window_of if self.tt_bus else {}
         self.inputs: list[Rx] = []
         #: Set when a received frame moved the shell's next event (REF, a node fault): a driver
         #: that caches :meth:`next_event` asks again. Cleared by the driver.
@@ -249,9 +252,9 @@ class NodeShell:
         st = self.bus.get(bus)
         if st is None or msg.is_error_frame:
             return
-        ts = msg.timestamp
         if st.echo and st.unechoed and self._own_echo(st, msg):
             return
+        ts = msg.timestamp
         name = st.accept.get((msg.arbitration_id, bool(msg.is_extended_id)))
         if name is None:
             if st.codec.by_id(msg.arbitration_id, bool(msg.is_extended_id)) is None:
@@ -266,18 +269,19 @@ class NodeShell:
             self._limit("decode", ts, "%s: cannot decode %s on %s: %s", self.name, name, bus, exc)
             return
         if bus == self.tt_bus:
-            if name == self.sched.ref.name:
+            if name == self._ref_name:
                 self.cycle.on_ref(ts, msg, d.signals, d.status)
-            elif self.potential_master and name in self.sched.window_of and d.status in ("ok", "counter"):
+            elif self.potential_master and name in self._window_of and d.status in ("ok", "counter"):
                 dur = frame_time_s(msg, st.bitrate, st.data_bitrate)
                 self.cycle.heard(name, ts - dur, dur)
         if name == "TEST_CMD" and st.decoder is not None:
             self._on_test_cmd(st, ts, d.signals, d.status)
         if name in st.node_subs:
-            if len(self.inputs) >= INPUT_QUEUE_MAX:
+            inputs = self.inputs
+            if len(inputs) >= INPUT_QUEUE_MAX:
                 self.metrics.count("input_overflow")
-                del self.inputs[0]
-            self.inputs.append(Rx(ts, bus, name, d.signals, d.status, msg))
+                del inputs[0]
+            inputs.append(Rx(ts, bus, name, d.signals, d.status, msg))
 
     def _own_echo(self, st: BusState, msg: can.Message) -> bool:
         data = bytes(msg.data)

@@ -12,7 +12,6 @@ node's exclusive windows and the arbitrating windows for its event messages.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
 from collections.abc import Callable, Mapping, Sequence
 
 import can
@@ -43,13 +42,11 @@ class FrameEncoder:
     def encode(self, st: BusState, name: str, signals: Mapping[str, float], now: float) -> can.Message | None:
         try:
             enc = st.encoder(name)
-            kw: dict[str, Any] = {"timestamp": now}
-            if enc.has_counter:
-                kw["counter"] = st.counters.get(name, 0)
+            counter = st.counters.get(name, 0) if enc.has_counter else None
             if enc.has_mac:
-                kw["secoc"] = self.secoc
-                kw["freshness"] = int(self.freshness(now))
-            return enc.encode(signals, **kw)
+                return enc.encode(signals, counter=counter, secoc=self.secoc, freshness=int(self.freshness(now)),
+                                  timestamp=now)
+            return enc.encode(signals, counter=counter, timestamp=now)
         except (DbcError, TypeError, ValueError, KeyError) as exc:
             self.metrics.count("tx_errors")
             self.limit("encode:" + name, now, "%s: cannot encode %s: %s", self.name, name, exc)
