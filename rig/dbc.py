@@ -394,11 +394,12 @@ class Encoder:
             payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
         if self.has_crc:
             payload[self.crc_byte] = _e2e_crc_seeded(self._seed, payload, self.crc_byte)
+        # (the payload is this call's own bytearray: the message takes it as its data, uncopied)
         return can.Message(
             arbitration_id=self._frame_id,
             is_extended_id=self._extended,
             is_fd=self._fd,
-            data=bytes(payload),
+            data=payload,
             timestamp=timestamp,
         )
 

@@ -393,18 +393,30 @@ class NodeShell:
         return precise, True
 
     def _next_action(self, now: float) -> tuple[float, int]:
+        """The next action and its priority: the first of the earliest in the order REF, Tx
+        trigger, watch, arbitrating window, babble, step (:meth:`next_event`'s time)."""
         best_t, best_p = _INF, 9
-        ref = self.cycle.next_ref_action() if self.cycle is not None else None
-        if ref is not None:
-            best_t, best_p = ref, _P_REF
-        tr = self.tx.next_trigger
+        cy = self.cycle
+        if cy is not None:
+            ref = cy.next_ref_action()
+            if ref is not None:
+                best_t, best_p = ref, _P_REF
+        tx = self.tx
+        tr = tx.next_trigger
         if tr is not None and tr.t < best_t:
             best_t, best_p = tr.t, _P_TRIG
         precise = best_t
-        other_t, other_p = self._other_next()
-        if other_t < best_t:
-            best_t, best_p = other_t, other_p
-        st = self._step_time(now, precise)
+        if cy is not None:
+            watch = cy.watch_due
+            if watch is not None and watch < best_t:
+                best_t, best_p = watch, _P_WATCH
+        arb = tx.next_arbitrating
+        if arb is not None and arb.open < best_t:
+            best_t, best_p = arb.open, _P_ARB
+        babble = self.faults.babble_due
+        if babble is not None and babble < best_t:
+            best_t, best_p = babble, _P_BABBLE
+        st = self._step_time(now, precise) if self.realtime else self.step_due
         if st < best_t:
             best_t, best_p = st, _P_STEP
         return best_t, best_p
