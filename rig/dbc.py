@@ -236,6 +236,59 @@ def _compile_packer(node: tuple):
     return env["_pack"]
 
 
+def _compile_encoder(node: tuple, lims: Mapping[str, tuple], specials: Mapping[str, str]):
+    """A generated function ``(signals, counter) -> (raw payload int, clamped) or None``: what
+    :meth:`Encoder._prepare` and the packer give, in one pass, for a call that gives every signal
+    but the ``specials`` (``COUNTER``: the alive counter ``counter``, ``CRC``: 0) and nothing else.
+
+    None (nothing changed) for any other call, a value that is not a plain int or float, or a raw
+    value outside its bits: the encoder then takes its general path. None instead of a function
+    for a node with multiplexers or a limit that is not a number.
+    """
+    sigs, muxes = node
+    if muxes:
+        return None
+    env: dict = {"_int": int, "_float": float, "_round": round, "_isfinite": math.isfinite}
+    regular = [sig for sig in sigs if sig[0] not in specials]
+    lines = ["def _encode(d, counter):", f"    if len(d) != {len(regular)}:", "        return None",
+             "    v = 0", "    n = 0"]
+    for i, (name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv) in enumerate(sigs):
+        special = specials.get(name)
+        if special == "counter":
+            lines.append("    x = counter")
+        elif special == "zero":
+            lines.append("    x = 0")
+        else:
+            c_lo, c_hi, is_int = lims[name]
+            if any(b is not None and type(b) not in (int, float) for b in (c_lo, c_hi)):
+                return None
+            env[f"l{i}"], env[f"h{i}"] = c_lo, c_hi
+            lines += [f"    x = d[{name!r}]", "    t = type(x)", "    if t is _float:",
+                      "        if not _isfinite(x):", "            x = 0.0", "            n += 1",
+                      "    elif t is not _int:", "        return None"]
+            branch = "if"
+            if c_lo is not None:
+                lines += [f"    if x < l{i}:", f"        x = l{i}", "        n += 1"]
+                branch = "elif"
+            if c_hi is not None:
+                lines += [f"    {branch} x > h{i}:", f"        x = h{i}", "        n += 1"]
+            if is_int:
+                lines.append("    x = _int(_round(x))")
+        if kind == _IDENT:
+            lines.append("    r = _round(x)")
+        elif kind == _LINEAR:
+            env[f"s{i}"], env[f"o{i}"] = scale, offset
+            lines.append(f"    r = _round((x - o{i}) / s{i})")
+        else:
+            env[f"c{i}"] = conv.numeric_scaled_to_raw
+            lines.append(f"    r = c{i}(x)")
+        lines += [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
+                  f"    v |= (r & {mask}) << {start}"]
+    lines.append("    return v, n")
+    exec(compile("\n".join(lines) + "\n", "<rig.dbc encoder>", "exec"), env)
+    return env["_encode"]
+
+
 def _compile_decoder(node: tuple):
     """A generated function ``raw payload int -> signal dict`` for a node without multiplexers.
 
@@ -324,7 +377,10 @@ class Encoder:
         self._lims = {s.name: (s.minimum, s.maximum, s.name in self._ints) for s in self.msg.signals}
         self._seed = _e2e_seed(self.msg.frame_id)
         self._frame_id, self._extended, self._fd = self.msg.frame_id, self.msg.is_extended_frame, self.msg.is_fd
-
+        # one pass for the common call (every signal given but COUNTER and CRC; no SecOC)
+        specials = {n: k for n, k, on in (("COUNTER", "counter", self.has_counter), ("CRC", "zero", self.has_crc)) if on}
+        self._fused = (_compile_encoder(self._layout, self._lims, specials)
+                       if self._layout is not None and not self.has_mac and not self._muxed else None)
 
     @property
     def compiled(self) -> bool:
@@ -375,6 +431,19 @@ class Encoder:
 
         Values outside a signal's DBC range are clamped to it and counted in :attr:`clamped`.
         """
+        fused = self._fused
+        if fused is not None:
+            try:
+                c = int(counter if counter is not None else self.counter) % self.counter_mod if self.has_counter else None
+                got = fused(signals, c)
+            except Exception:  # anything unusual: the general path decides
+                got = None
+            if got is not None:
+                v, clamped = got
+                self.clamped += clamped
+                if self.has_counter and counter is None:
+                    self.counter = (self.counter + 1) % self.counter_mod
+                return self._message(bytearray(v.to_bytes(self._length, "little")), timestamp)
         data = self._prepare(signals)
         if self.has_counter:
             if counter is None and "COUNTER" not in signals:
@@ -392,9 +461,13 @@ class Encoder:
         if self.has_mac:
             tag = secoc.mac(self.msg.frame_id, bytes(payload), freshness)
             payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
+        return self._message(payload, timestamp)
+
+    def _message(self, payload: bytearray, timestamp: float) -> can.Message:
+        """The frame of ``payload`` (CRC byte 0, MAC filled): the CRC goes in, and the payload, this
+        call's own bytearray, becomes the message's data uncopied."""
         if self.has_crc:
             payload[self.crc_byte] = _e2e_crc_seeded(self._seed, payload, self.crc_byte)
-        # (the payload is this call's own bytearray: the message takes it as its data, uncopied)
         return can.Message(
             arbitration_id=self._frame_id,
             is_extended_id=self._extended,

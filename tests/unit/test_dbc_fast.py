@@ -266,3 +266,23 @@ def test_generated_packers_equal_the_layout_interpreter(bus, data):
             enc._packer(values)
         return
     assert enc._packer(values) == want
+
+
+@pytest.mark.parametrize("bus", list(PATHS))
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_fused_encoders_equal_the_general_path(bus, data):
+    """The one-pass encoder of the common call (every signal but COUNTER and CRC) gives the bytes,
+    ``clamped`` and alive counter of prepare + packer, and is taken for the rig's messages."""
+    c = Codec(PATHS[bus])
+    names = sorted(m.name for m in c.db.messages if not m.is_multiplexed()
+                   and not {"MAC", "FRESHNESS"} <= {s.name for s in m.signals})
+    name = data.draw(st.sampled_from(names))
+    fused, general = Encoder(c, name), Encoder(c, name)
+    assert fused._fused is not None
+    general._fused = None
+    for _ in range(3):
+        values = {s.name: _value(data.draw, s) for s in c.message(name).signals if s.name not in ("COUNTER", "CRC")}
+        counter = data.draw(st.none() | st.integers(-20, 40))
+        assert _encode(fused, values, counter, 0) == _encode(general, values, counter, 0), values
+        assert (fused.clamped, fused.counter) == (general.clamped, general.counter)
