@@ -63,6 +63,8 @@ SENSOR_TARGETS = {"nh": "nh", "tc": "tc", "p_hi": "p_hi", "p_lo": "p_lo",
                   "lvdt_wf": "wf", "lvdt_a8": "a8", "lvdt_a125": "a125"}
 #: Order of the base noise draws of one sample (fixed, so a run is reproducible per seed).
 NOISE_ORDER = ("nh", "tc", "p_hi", "p_lo", "wf", "a8", "a125")
+#: (channel, fault target) of each sensor channel, in NOISE_ORDER
+_SAMPLE_TARGETS = tuple((n, n if n in ("nh", "tc", "p_hi", "p_lo") else f"lvdt_{n}") for n in NOISE_ORDER)
 _PISTON_PRECEDENCE = ("lock", "stuck", "hardover")
 
 
@@ -378,10 +380,10 @@ class PlantNode(Node):
         normals = self.rng.standard_normal(self._n_normals).tolist() if self.noise else [0.0] * self._n_normals
         raw: dict[str, Any] = {}
         i = 0
-        for name in NOISE_ORDER:
+        faulty = bool(self.faults.faults)
+        for name, target in _SAMPLE_TARGETS:
             ch = self.channels[name]
-            target = name if name in ("nh", "tc", "p_hi", "p_lo") else f"lvdt_{name}"
-            raw[name] = ch.sample(self._effects(target, t), normals[i:i + ch.n_noise])
+            raw[name] = ch.sample(self._effects(target, t) if faulty else None, normals[i:i + ch.n_noise])
             i += ch.n_noise
         frames = {
             LVDT_MESSAGES[a]: {"VA_RAW": raw[a][0], "VB_RAW": raw[a][1]} for a in ACTUATORS

@@ -68,15 +68,10 @@ def pick(heads: Sequence[Pending], free_s: float) -> tuple[int, float]:
     """
     if len(heads) == 1:  # the common case (a bus mostly has one frame waiting): no contest
         return 0, max(free_s, heads[0].t_s)
-    t0 = max(free_s, min(h.t_s for h in heads))
-    best = -1
-    rank: tuple[int, float, int] | None = None
-    for i, h in enumerate(heads):
-        if h.t_s <= t0:
-            r = (h.key, h.t_s, h.seq)
-            if rank is None or r < rank:
-                best, rank = i, r
-    return best, t0
+    t0 = max(free_s, min([h.t_s for h in heads]))
+    # the smallest (key, ready time, seq) of those ready by t0; the index last, so that of equal
+    # ranks the first wins
+    return min([(h.key, h.t_s, h.seq, i) for i, h in enumerate(heads) if h.t_s <= t0])[3], t0
 
 
 class Arbiter:
