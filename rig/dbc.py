@@ -236,6 +236,59 @@ def _compile_packer(node: tuple):
     return env["_pack"]
 
 
+def _compile_encoder(node: tuple, lims: Mapping[str, tuple], specials: Mapping[str, str]):
+    """A generated function ``(signals, counter) -> (raw payload int, clamped) or None``: what
+    :meth:`Encoder._prepare` and the packer give, in one pass, for a call that gives every signal
+    but the ``specials`` (``COUNTER``: the alive counter ``counter``, ``CRC``: 0) and nothing else.
+
+    None (nothing changed) for any other call, a value that is not a plain int or float, or a raw
+    value outside its bits: the encoder then takes its general path. None instead of a function
+    for a node with multiplexers or a limit that is not a number.
+    """
+    sigs, muxes = node
+    if muxes:
+        return None
+    env: dict = {"_int": int, "_float": float, "_round": round, "_isfinite": math.isfinite}
+    regular = [sig for sig in sigs if sig[0] not in specials]
+    lines = ["def _encode(d, counter):", f"    if len(d) != {len(regular)}:", "        return None",
+             "    v = 0", "    n = 0"]
+    for i, (name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv) in enumerate(sigs):
+        special = specials.get(name)
+        if special == "counter":
+            lines.append("    x = counter")
+        elif special == "zero":
+            lines.append("    x = 0")
+        else:
+            c_lo, c_hi, is_int = lims[name]
+            if any(b is not None and type(b) not in (int, float) for b in (c_lo, c_hi)):
+                return None
+            env[f"l{i}"], env[f"h{i}"] = c_lo, c_hi
+            lines += [f"    x = d[{name!r}]", "    t = type(x)", "    if t is _float:",
+                      "        if not _isfinite(x):", "            x = 0.0", "            n += 1",
+                      "    elif t is not _int:", "        return None"]
+            branch = "if"
+            if c_lo is not None:
+                lines += [f"    if x < l{i}:", f"        x = l{i}", "        n += 1"]
+                branch = "elif"
+            if c_hi is not None:
+                lines += [f"    {branch} x > h{i}:", f"        x = h{i}", "        n += 1"]
+            if is_int:
+                lines.append("    x = _int(_round(x))")
+        if kind == _IDENT:
+            lines.append("    r = _round(x)")
+        elif kind == _LINEAR:
+            env[f"s{i}"], env[f"o{i}"] = scale, offset
+            lines.append(f"    r = _round((x - o{i}) / s{i})")
+        else:
+            env[f"c{i}"] = conv.numeric_scaled_to_raw
+            lines.append(f"    r = c{i}(x)")
+        lines += [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
+                  f"    v |= (r & {mask}) << {start}"]
+    lines.append("    return v, n")
+    exec(compile("\n".join(lines) + "\n", "<rig.dbc encoder>", "exec"), env)
+    return env["_encode"]
+
+
 def _compile_decoder(node: tuple):
     """A generated function ``raw payload int -> signal dict`` for a node without multiplexers.
 
@@ -266,7 +319,7 @@ def _compile_decoder(node: tuple):
     return env["_decode"]
 
 
-@dataclass
+@dataclass(slots=True)
 class Decoded:
     """A decoded frame: message name, physical signal values and check status."""
 
@@ -324,7 +377,10 @@ class Encoder:
         self._lims = {s.name: (s.minimum, s.maximum, s.name in self._ints) for s in self.msg.signals}
         self._seed = _e2e_seed(self.msg.frame_id)
         self._frame_id, self._extended, self._fd = self.msg.frame_id, self.msg.is_extended_frame, self.msg.is_fd
-
+        # one pass for the common call (every signal given but COUNTER and CRC; no SecOC)
+        specials = {n: k for n, k, on in (("COUNTER", "counter", self.has_counter), ("CRC", "zero", self.has_crc)) if on}
+        self._fused = (_compile_encoder(self._layout, self._lims, specials)
+                       if self._layout is not None and not self.has_mac and not self._muxed else None)
 
     @property
     def compiled(self) -> bool:
@@ -375,6 +431,19 @@ class Encoder:
 
         Values outside a signal's DBC range are clamped to it and counted in :attr:`clamped`.
         """
+        fused = self._fused
+        if fused is not None:
+            try:
+                c = int(counter if counter is not None else self.counter) % self.counter_mod if self.has_counter else None
+                got = fused(signals, c)
+            except Exception:  # anything unusual: the general path decides
+                got = None
+            if got is not None:
+                v, clamped = got
+                self.clamped += clamped
+                if self.has_counter and counter is None:
+                    self.counter = (self.counter + 1) % self.counter_mod
+                return self._message(bytearray(v.to_bytes(self._length, "little")), timestamp)
         data = self._prepare(signals)
         if self.has_counter:
             if counter is None and "COUNTER" not in signals:
@@ -392,13 +461,18 @@ class Encoder:
         if self.has_mac:
             tag = secoc.mac(self.msg.frame_id, bytes(payload), freshness)
             payload[self.mac_byte:self.mac_byte + self.mac_len] = tag.to_bytes(self.mac_len, "little")
+        return self._message(payload, timestamp)
+
+    def _message(self, payload: bytearray, timestamp: float) -> can.Message:
+        """The frame of ``payload`` (CRC byte 0, MAC filled): the CRC goes in, and the payload, this
+        call's own bytearray, becomes the message's data uncopied."""
         if self.has_crc:
             payload[self.crc_byte] = _e2e_crc_seeded(self._seed, payload, self.crc_byte)
         return can.Message(
             arbitration_id=self._frame_id,
             is_extended_id=self._extended,
             is_fd=self._fd,
-            data=bytes(payload),
+            data=payload,
             timestamp=timestamp,
         )
 
@@ -428,7 +502,9 @@ class Codec:
         # per message: fast layout (None: cantools decodes)
         self._layouts: dict[str, tuple | None] = {m.name: _compile(m) if fast else None for m in self.db.messages}
         self._decoders = {n: _compile_decoder(lay) for n, lay in self._layouts.items() if lay is not None}
-        # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed
+        # per (id, extended): message, name, id, length, CRC byte, MAC byte, MAC length, CRC seed,
+        # generated decoder (None: the layout interpreter or cantools), and whether that decoder's
+        # signals hold CRC and COUNTER (E2E check) and FRESHNESS and MAC (SecOC check)
         self._rx: dict[tuple[int, bool], tuple] = {}
         for key, m in self._by_id.items():
             names = {sig.name for sig in m.signals}
@@ -437,7 +513,9 @@ class Codec:
             if "MAC" in names:
                 mac = m.get_signal_by_name("MAC")
                 mb, ml = mac.start // 8, mac.length // 8
-            self._rx[key] = (m, m.name, m.frame_id, m.length, crc_b, mb, ml, _e2e_seed(m.frame_id))
+            self._rx[key] = (m, m.name, m.frame_id, m.length, crc_b, mb, ml, _e2e_seed(m.frame_id),
+                             self._decoders.get(m.name), "CRC" in names and "COUNTER" in names,
+                             "MAC" in names and "FRESHNESS" in names)
 
     def message(self, name: str) -> DbcMessage:
         try:
@@ -484,51 +562,58 @@ class Codec:
         info = self._rx.get((frame.arbitration_id, bool(frame.is_extended_id)))
         if info is None or frame.is_remote_frame or frame.is_error_frame:
             return Decoded("", {}, "unknown", frame.arbitration_id)
-        m, name, frame_id, length, crc_b, mb, ml, seed = info
+        m, name, frame_id, length, crc_b, mb, ml, seed, fn, e2e, auth = info
         data = bytes(frame.data)
         if len(data) != length:
             return Decoded(name, {}, "length", frame_id)
         signals = None
+        if fn is not None:  # the generated decoder: its signals are the message's
+            try:
+                signals = fn(int.from_bytes(data, "little"))
+            except Exception:  # anything unusual: cantools decides
+                signals = None
+        if signals is None:
+            signals = self._decode_slow(m, name, data)
+            if signals is None:
+                return Decoded(name, {}, "length", frame_id)
+            e2e = "CRC" in signals and "COUNTER" in signals
+            auth = "MAC" in signals and "FRESHNESS" in signals
+        if e2e and data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
+            return Decoded(name, signals, "crc", frame_id)
+        if auth:
+            if secoc is None or now_ms is None:
+                return Decoded(name, signals, "auth", frame_id)
+            tag = int.from_bytes(data[mb:mb + ml], "little")
+            body = bytearray(data)
+            body[mb:mb + ml] = bytes(ml)
+            return Decoded(name, signals, secoc.verify(frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms),
+                           frame_id)
+        return Decoded(name, signals, "ok", frame_id)
+
+    def _decode_slow(self, m: DbcMessage, name: str, data: bytes) -> dict | None:
+        """The signals of ``data`` through the layout interpreter or cantools; None when the frame
+        does not decode (an undefined multiplexer value, as cantools' DecodeError)."""
         layout = self._layouts[name]
-        if layout is not None:
-            fn = self._decoders.get(name)
+        if layout is not None and name not in self._decoders:
             fast: dict = {}
             try:
-                if fn is not None:
-                    fast = fn(int.from_bytes(data, "little"))
-                    ok = True
-                else:
-                    ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
+                ok = _fast_unpack(layout, int.from_bytes(data, "little"), fast)
             except Exception:  # anything unusual: cantools decides
                 ok = None
-            if ok is False:  # an undefined multiplexer value, as cantools' DecodeError
-                return Decoded(name, {}, "length", frame_id)
+            if ok is False:
+                return None
             if ok:
-                signals = fast
-        if signals is None:
-            try:
-                signals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
-            except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
-                return Decoded(name, {}, "length", frame_id)
-        status = "ok"
-        if "CRC" in signals and "COUNTER" in signals:
-            if data[crc_b] != _e2e_crc_seeded(seed, data, crc_b):
-                status = "crc"
-        if status == "ok" and "MAC" in signals and "FRESHNESS" in signals:
-            if secoc is None or now_ms is None:
-                status = "auth"
-            else:
-                tag = int.from_bytes(data[mb:mb + ml], "little")
-                body = bytearray(data)
-                body[mb:mb + ml] = bytes(ml)
-                status = secoc.verify(frame_id, bytes(body), int(signals["FRESHNESS"]), tag, now_ms)
-        return Decoded(name, signals, status, frame_id)
+                return fast
+        try:
+            return m.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
+        except Exception:  # cantools raises DecodeError / KeyError on bad multiplexer ids
+            return None
 
 
 # --------------------------------------------------------------------------- receive side
 
 
-@dataclass
+@dataclass(slots=True)
 class MsgState:
     """Receive-side state of one message."""
 
@@ -598,23 +683,24 @@ class RxTracker:
                 d.status = "unknown"
             return d
         st.frames += 1
-        if d.status == "length":
-            st.length_errors += 1
-            return d
-        if d.status == "crc":
-            st.crc_errors += 1
-            return d
-        if d.status in ("auth", "replay", "stale"):
-            st.auth_errors += 1
-            return d
-        if st.counter_mod:
+        status = d.status
+        if status != "ok" and status != "counter":
+            if status == "length":
+                st.length_errors += 1
+                return d
+            if status == "crc":
+                st.crc_errors += 1
+                return d
+            if status in ("auth", "replay", "stale"):
+                st.auth_errors += 1
+                return d
+        mod = st.counter_mod
+        if mod:
             c = int(d.signals["COUNTER"])
-            resync = st.last_t is None or (
-                st.period_s is not None and t - st.last_t > self.timeout_periods * st.period_s
-            )
+            last_t = st.last_t
+            resync = last_t is None or (st.period_s is not None and t - last_t > self.timeout_periods * st.period_s)
             if st.last_counter is not None and not resync:
-                expected = (st.last_counter + 1) % st.counter_mod
-                if c != expected:
+                if c != (st.last_counter + 1) % mod:
                     st.counter_errors += 1
                     st.counter_fail = min(st.counter_fail + 1, self.max_bad_counter)
                 elif st.counter_fail > 0:

@@ -149,10 +149,16 @@ class NodeShell:
         self.step_due = t0 + self.period
         self.last_step_t = -_INF
         self._phase_s: float | None = s.step_phase_s(self.name) if self.my_windows else None
+        #: the REF's name and the exclusive windows' messages (None / empty without a schedule)
+        self._ref_name = s.ref.name if self.tt_bus else None
+        self._window_of = s.window_of if self.tt_bus else {}
         self.inputs: list[Rx] = []
         #: Set when a received frame moved the shell's next event (REF, a node fault): a driver
         #: that caches :meth:`next_event` asks again. Cleared by the driver.
         self.timing_changed = False
+        #: After :meth:`run`: the time of the shell's next action, as :meth:`next_event` gives it
+        #: until a frame comes in or a fault is inserted (None: ask :meth:`next_event`).
+        self.next_t: float | None = None
 
     def begin(self, now: float) -> None:
         """The driver starts serving the shell at ``now`` (after its buses are open): what counts
@@ -246,9 +252,9 @@ class NodeShell:
         st = self.bus.get(bus)
         if st is None or msg.is_error_frame:
             return
-        ts = msg.timestamp
         if st.echo and st.unechoed and self._own_echo(st, msg):
             return
+        ts = msg.timestamp
         name = st.accept.get((msg.arbitration_id, bool(msg.is_extended_id)))
         if name is None:
             if st.codec.by_id(msg.arbitration_id, bool(msg.is_extended_id)) is None:
@@ -263,18 +269,19 @@ class NodeShell:
             self._limit("decode", ts, "%s: cannot decode %s on %s: %s", self.name, name, bus, exc)
             return
         if bus == self.tt_bus:
-            if name == self.sched.ref.name:
+            if name == self._ref_name:
                 self.cycle.on_ref(ts, msg, d.signals, d.status)
-            elif self.potential_master and name in self.sched.window_of and d.status in ("ok", "counter"):
+            elif self.potential_master and name in self._window_of and d.status in ("ok", "counter"):
                 dur = frame_time_s(msg, st.bitrate, st.data_bitrate)
                 self.cycle.heard(name, ts - dur, dur)
         if name == "TEST_CMD" and st.decoder is not None:
             self._on_test_cmd(st, ts, d.signals, d.status)
         if name in st.node_subs:
-            if len(self.inputs) >= INPUT_QUEUE_MAX:
+            inputs = self.inputs
+            if len(inputs) >= INPUT_QUEUE_MAX:
                 self.metrics.count("input_overflow")
-                del self.inputs[0]
-            self.inputs.append(Rx(ts, bus, name, d.signals, d.status, msg))
+                del inputs[0]
+            inputs.append(Rx(ts, bus, name, d.signals, d.status, msg))
 
     def _own_echo(self, st: BusState, msg: can.Message) -> bool:
         data = bytes(msg.data)
@@ -386,18 +393,30 @@ class NodeShell:
         return precise, True
 
     def _next_action(self, now: float) -> tuple[float, int]:
+        """The next action and its priority: the first of the earliest in the order REF, Tx
+        trigger, watch, arbitrating window, babble, step (:meth:`next_event`'s time)."""
         best_t, best_p = _INF, 9
-        ref = self.cycle.next_ref_action() if self.cycle is not None else None
-        if ref is not None:
-            best_t, best_p = ref, _P_REF
-        tr = self.tx.next_trigger
+        cy = self.cycle
+        if cy is not None:
+            ref = cy.next_ref_action()
+            if ref is not None:
+                best_t, best_p = ref, _P_REF
+        tx = self.tx
+        tr = tx.next_trigger
         if tr is not None and tr.t < best_t:
             best_t, best_p = tr.t, _P_TRIG
         precise = best_t
-        other_t, other_p = self._other_next()
-        if other_t < best_t:
-            best_t, best_p = other_t, other_p
-        st = self._step_time(now, precise)
+        if cy is not None:
+            watch = cy.watch_due
+            if watch is not None and watch < best_t:
+                best_t, best_p = watch, _P_WATCH
+        arb = tx.next_arbitrating
+        if arb is not None and arb.open < best_t:
+            best_t, best_p = arb.open, _P_ARB
+        babble = self.faults.babble_due
+        if babble is not None and babble < best_t:
+            best_t, best_p = babble, _P_BABBLE
+        st = self._step_time(now, precise) if self.realtime else self.step_due
         if st < best_t:
             best_t, best_p = st, _P_STEP
         return best_t, best_p
@@ -410,9 +429,11 @@ class NodeShell:
         at once, before the shell's bookkeeping); the returned list is then empty.
         """
         outs: list[Out] = Emitter(emit) if emit is not None else []
+        self.next_t = None
         for _ in range(10_000):
             t, kind = self._next_action(now)
             if t > now:
+                self.next_t = t
                 break
             if kind == _P_STEP:
                 self._do_step(now, outs)
