@@ -12,6 +12,7 @@ that run root in their environment, which catches daemonised brokers too.
 from __future__ import annotations
 
 import os
+import signal
 import time
 import uuid
 from pathlib import Path
@@ -35,6 +36,18 @@ TIMING_DEPENDENT = (
     # whole-line writes need a look before this runs in CI again.
     "tests/integration/test_no_lost_data.py::test_sigkill_under_load_leaves_a_readable_prefix[.log]",
 )
+
+
+def pytest_configure(config):
+    """Ctrl-C and SIGQUIT at their defaults in the programs the tests start. A shell that runs
+    the suite as a background job (``bash .ci/run &``, a runner's script) starts it with both
+    ignored, and an ignored signal stays ignored through exec: every test that stops a command
+    with SIGINT (the recorder, ``rig run``, a held fault, python-can's logger) then failed,
+    its command never seeing the signal. A handler, unlike SIG_IGN, is reset at exec."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if signal.getsignal(signal.SIGQUIT) is signal.SIG_IGN:
+        signal.signal(signal.SIGQUIT, signal.SIG_DFL)
 
 
 def pytest_collection_modifyitems(config, items):
