@@ -18,6 +18,11 @@ from rig.proctable import Proc, popen_logged
 from rig.rtprio import RT_PRIORITY_ENV, START_NICE, priority_from_env, realtime_env
 from rig.runtime.osrt import deferred_realtime
 
+#: what these tests start inherits this process's scheduling: they need it normal (not under
+#: ``chrt --idle`` or ``chrt --fifo``)
+needs_normal = pytest.mark.skipif(os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) != os.SCHED_OTHER,
+                                reason="the test process itself is not under normal scheduling")
+
 _PROBE = ("import json, os; print(json.dumps([os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0), "
           f"os.sched_getparam(0).sched_priority, os.environ.get({RT_PRIORITY_ENV!r}), os.nice(0)]))")
 
@@ -37,6 +42,7 @@ def test_the_passed_priority_is_read_once_and_checked(monkeypatch, raw, want):
     assert priority_from_env() == 0
 
 
+@needs_normal
 def test_deferred_realtime_prefers_the_passed_priority(monkeypatch):
     monkeypatch.setenv(RT_PRIORITY_ENV, "33")
     assert deferred_realtime() == 33
@@ -50,6 +56,7 @@ def _started(tmp_path, spec):
     return json.loads(p.log_path.read_text().splitlines()[-1])
 
 
+@needs_normal
 def test_a_node_starts_at_normal_scheduling_with_its_priority_passed(tmp_path):
     policy, prio, passed, nice = _started(tmp_path, NodeProcess("act_a8", rt_priority=40, nice=3))
     assert (policy, prio, passed) == (os.SCHED_OTHER, 0, "40")
@@ -59,6 +66,7 @@ def test_a_node_starts_at_normal_scheduling_with_its_priority_passed(tmp_path):
     assert (policy, passed, nice) == (os.SCHED_OTHER, None, os.nice(0) + 3)  # not real-time: as configured
 
 
+@needs_normal
 def test_a_broker_still_starts_at_its_priority(tmp_path):
     policy, prio, passed, _ = _started(tmp_path, BrokerProcess("bus-dcs", bus="dcs", rt_priority=45))
     if policy == os.SCHED_OTHER:
