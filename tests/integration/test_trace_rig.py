@@ -173,6 +173,14 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
             stopped.append(f)
     assert len(burnt) >= 5, (len(iv["burn"]), ex["summary"])
     assert len(stopped) >= 3, (len(iv["stop"]), ex["summary"])
+    # a window in which the machine itself took the CPU away (a probe at SCHED_FIFO 99 on it woke
+    # late: no guest task, the hog included, could have held it up) is the host's, with that
+    # evidence in its blame; one in four at most, and every other one is the hog's
+    hosted = [f for f in burnt if f["cause"] == "host"]
+    for f in hosted:
+        assert f["culprit"] == "host" and f["blame_us"].get("host:host", 0) > 0, f
+    assert len(hosted) <= len(burnt) // 4, [(f["t"], f["blame_us"]) for f in hosted]
+    burnt = [f for f in burnt if f["cause"] != "host"]
     for f in burnt:
         assert (f["cause"], f["culprit"]) == ("other", "hog-burn"), f
         hold = [o for o in f["occupants"] if o["cpu"] == HOG_CPU and o["name"] == "hog-burn"]
