@@ -208,6 +208,23 @@ def _fast_unpack(node: tuple, x: int, out: dict) -> bool:
     return True
 
 
+def _raw_and_pack(i: int, sig: tuple, env: dict) -> list[str]:
+    """Generated lines for signal ``i`` of a packer or an encoder: its physical value ``x`` to its
+    raw value ``r`` (the constants put in ``env``); None returned when ``r`` is no int inside its
+    bits, else ``r`` packed into ``v``."""
+    _name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv = sig
+    if kind == _IDENT:
+        lines = ["    r = _round(x)"]
+    elif kind == _LINEAR:
+        env[f"s{i}"], env[f"o{i}"] = scale, offset
+        lines = [f"    r = _round((x - o{i}) / s{i})"]
+    else:
+        env[f"c{i}"] = conv.numeric_scaled_to_raw
+        lines = [f"    r = c{i}(x)"]
+    return lines + [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
+                    f"    v |= (r & {mask}) << {start}"]
+
+
 def _compile_packer(node: tuple):
     """A generated function ``prepared values -> raw payload int or None``, node without multiplexers.
 
@@ -218,19 +235,11 @@ def _compile_packer(node: tuple):
         return None
     env: dict = {"_int": int, "_float": float, "_round": round}
     lines = ["def _pack(d):", "    v = 0"]
-    for i, (name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv) in enumerate(sigs):
+    for i, sig in enumerate(sigs):
+        name = sig[0]
         lines += [f"    x = d[{name!r}]", "    t = type(x)", "    if t is not _int and t is not _float:",
                   "        return None"]
-        if kind == _IDENT:
-            lines.append("    r = _round(x)")
-        elif kind == _LINEAR:
-            env[f"s{i}"], env[f"o{i}"] = scale, offset
-            lines.append(f"    r = _round((x - o{i}) / s{i})")
-        else:
-            env[f"c{i}"] = conv.numeric_scaled_to_raw
-            lines.append(f"    r = c{i}(x)")
-        lines += [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
-                  f"    v |= (r & {mask}) << {start}"]
+        lines += _raw_and_pack(i, sig, env)
     lines.append("    return v")
     exec(compile("\n".join(lines) + "\n", "<rig.dbc packer>", "exec"), env)
     return env["_pack"]
@@ -252,7 +261,8 @@ def _compile_encoder(node: tuple, lims: Mapping[str, tuple], specials: Mapping[s
     regular = [sig for sig in sigs if sig[0] not in specials]
     lines = ["def _encode(d, counter):", f"    if len(d) != {len(regular)}:", "        return None",
              "    v = 0", "    n = 0"]
-    for i, (name, start, mask, lo, hi, _sb, _full, kind, scale, offset, conv) in enumerate(sigs):
+    for i, sig in enumerate(sigs):
+        name = sig[0]
         special = specials.get(name)
         if special == "counter":
             lines.append("    x = counter")
@@ -274,16 +284,7 @@ def _compile_encoder(node: tuple, lims: Mapping[str, tuple], specials: Mapping[s
                 lines += [f"    {branch} x > h{i}:", f"        x = h{i}", "        n += 1"]
             if is_int:
                 lines.append("    x = _int(_round(x))")
-        if kind == _IDENT:
-            lines.append("    r = _round(x)")
-        elif kind == _LINEAR:
-            env[f"s{i}"], env[f"o{i}"] = scale, offset
-            lines.append(f"    r = _round((x - o{i}) / s{i})")
-        else:
-            env[f"c{i}"] = conv.numeric_scaled_to_raw
-            lines.append(f"    r = c{i}(x)")
-        lines += [f"    if type(r) is not _int or r < {lo} or r > {hi}:", "        return None",
-                  f"    v |= (r & {mask}) << {start}"]
+        lines += _raw_and_pack(i, sig, env)
     lines.append("    return v, n")
     exec(compile("\n".join(lines) + "\n", "<rig.dbc encoder>", "exec"), env)
     return env["_encode"]
