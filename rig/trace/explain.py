@@ -7,11 +7,12 @@ microsecond of the window is given to one reason, from the node's own state at t
 ``sched_wakeup``) and what its CPUs did (the CPUs it may run on, its affinity):
 
 - the node was **running** (its own work: a step, a spin, a send that overran) or **sleeping**
-  (it had not asked for a CPU: it slept past its trigger, was stopped, blocked on its own lock,
-  e.g. the GIL held by another of its threads, or waited for a frame that had not come yet):
-  ``self``; but ``host`` when a host probe on
-  the node's CPU was stalled at that moment (the guest's trace shows the node on the CPU, or
-  its timer firing late, while the machine had taken the CPU away);
+  (it had not asked for a CPU: it slept past its trigger, blocked on its own lock, e.g. the GIL
+  held by another of its threads, or waited for a frame that had not come yet): ``self``; but
+  ``host`` when a host probe on the node's CPU was stalled at that moment (the guest's trace
+  shows the node on the CPU, or its timer firing late, while the machine had taken the CPU away);
+- the node was **stopped** (SIGSTOP, a debugger): ``self``, always; it would not have run
+  whatever the machine did with the CPU, so a host stall then explains nothing;
 - the node was **waiting** for a CPU (runnable, not running; also when the trace has no event
   of the node): if one of its CPUs was idle, ``self`` (it was not short of a CPU: a CPU sat idle
   for it); else each of its CPUs shares the moment: a CPU whose probe was stalled gives it to
@@ -43,7 +44,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from rig.trace.timeline import RUNNING, SLEEPING, Timeline, overlap
+from rig.trace.timeline import RUNNING, SLEEPING, STOPPED, Timeline, overlap
 
 #: The causes, in the order the summaries list them.
 CAUSES = ("rig", "other", "host", "self", "unknown")
@@ -205,6 +206,9 @@ def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -
         sp = tl.state_at(tid, m) if tid is not None else None
         state = sp.state if sp is not None else "unknown"
         states[state] += d
+        if state == STOPPED:
+            reasons["self:" + node] += d
+            continue
         if sp is not None and state in (RUNNING, SLEEPING):
             reasons["host:host" if tl.stall_at(sp.cpu, m) is not None else "self:" + node] += d
             continue

@@ -55,6 +55,12 @@ class Switch:
         """The previous task left the CPU still runnable (``R``, ``R+``): it waits for a CPU."""
         return self.prev_state.startswith("R")
 
+    @property
+    def stopped(self) -> bool:
+        """The previous task left the CPU stopped (``T``: by a signal, SIGSTOP say; ``t``: by a
+        tracer): it runs again only when it is continued, whatever the CPUs do."""
+        return self.prev_state[:1] in ("T", "t")
+
 
 @dataclass(frozen=True, slots=True)
 class Wakeup:

@@ -5,9 +5,10 @@ the nodes and the CPUs they may run on); :class:`Timeline` derives from it:
 
 - ``slices[cpu]``: who held the CPU from when to when (:class:`Slice`), from ``sched_switch``
   (the task before the CPU's first switch held it from the start of the recording);
-- ``states[tid]``: a node thread's state (``running``, ``waiting`` for a CPU, ``sleeping``) over
-  time (:class:`StateSpan`), from ``sched_switch`` (``prev_state`` R: preempted, still waiting)
-  and ``sched_wakeup``;
+- ``states[tid]``: a node thread's state (``running``, ``waiting`` for a CPU, ``sleeping``,
+  ``stopped``) over time (:class:`StateSpan`), from ``sched_switch`` (``prev_state`` R: preempted,
+  still waiting; T or t: stopped, by a signal or a tracer) and ``sched_wakeup`` (SIGCONT wakes a
+  stopped thread too);
 - ``nodes[name]``: a node's own events (:class:`NodeTrack`), their times moved from the node's
   clock (``time.time()``) to the trace's (CLOCK_MONOTONIC) by the node's offset: the median of
   ``ts - now`` over its marks (the kernel stamps a mark ``ts`` as the node writes it at ``now``);
@@ -34,7 +35,7 @@ PROBE_PRIO = 0
 PROBE_WAKE_LATE_S = 50e-6
 #: A wake-up of the probe this long before its deadline still belongs to it (clock rounding).
 PROBE_WAKE_SLACK_S = 20e-6
-RUNNING, WAITING, SLEEPING = "running", "waiting", "sleeping"
+RUNNING, WAITING, SLEEPING, STOPPED = "running", "waiting", "sleeping", "stopped"
 
 
 @dataclass(frozen=True)
@@ -207,7 +208,8 @@ def task_states(switches: list[Switch], wakeups: list[Wakeup], tids: Iterable[in
             evs.append((w.ts, 0, i, w.pid, "woken", w.target_cpu))
     for i, s in enumerate(switches):
         if s.prev_pid in want:
-            evs.append((s.ts, 1, 2 * i, s.prev_pid, WAITING if s.preempted else SLEEPING, s.cpu))
+            state = WAITING if s.preempted else STOPPED if s.stopped else SLEEPING
+            evs.append((s.ts, 1, 2 * i, s.prev_pid, state, s.cpu))
         if s.next_pid in want:
             evs.append((s.ts, 1, 2 * i + 1, s.next_pid, RUNNING, s.cpu))
     evs.sort()
@@ -219,7 +221,7 @@ def task_states(switches: list[Switch], wakeups: list[Wakeup], tids: Iterable[in
             cur[tid] = (t0, before, cpu)
         start, state, last_cpu = cur[tid]
         if new == "woken":
-            if state != SLEEPING:
+            if state not in (SLEEPING, STOPPED):
                 continue
             new = WAITING
         if ts > start and ts >= t0:

@@ -187,7 +187,7 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
         assert hold and hold[0]["us"] >= 0.5 * f["enable_us"], f
     for f in stopped:
         assert (f["cause"], f["culprit"]) == ("self", "daq1"), f
-        assert f["node_state_us"].get("sleeping", 0) >= 0.9 * f["enable_us"], f
+        assert f["node_state_us"].get("stopped", 0) >= 0.9 * f["enable_us"], f
 
     # no tracefs instance and no tracing file left behind (a probe left running fails no_leaks)
     inst = Path("/sys/kernel/tracing/instances")

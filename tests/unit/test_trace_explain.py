@@ -139,6 +139,32 @@ def test_a_node_that_slept_through_its_window_while_the_cpus_were_idle_is_self()
     assert {o.name for o in f.occupants} == {"idle"}
 
 
+#: The host probe on the idle cpu0 wakes 450 us late at 100.001450, inside daq1's window.
+IDLE_PROBE = """\
+          <idle>-0     [000] dNh4.   100.001440: sched_wakeup: comm=python3 pid=950 prio=0 target_cpu=000
+          <idle>-0     [000] d..2.   100.001450: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=python3 next_pid=950 next_prio=0
+         python3-950   [000] ...1.   100.001455: tracing_mark_write: rig probe cpu=0 planned=100.001000 late_us=450
+         python3-950   [000] d..2.   100.001460: sched_switch: prev_comm=python3 prev_pid=950 prev_prio=0 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120
+"""
+SLEPT_THROUGH_STALL = SLEPT.replace("          <idle>-0     [000] dNh4.   100.002400", IDLE_PROBE + "          <idle>-0     [000] dNh4.   100.002400")
+
+
+def test_a_node_asleep_through_a_host_stall_is_the_host_s():
+    # its timer may have been due in the stall: the machine did not serve it
+    f = one_lost(SLEPT_THROUGH_STALL)
+    assert (f.cause, f.culprit) == ("host", "host")
+    assert f.state_us == pytest.approx({"sleeping": 520.0})
+
+
+def test_a_stopped_node_is_self_even_through_a_host_stall():
+    # SIGSTOP: it would not have run whatever the machine did; SIGCONT's wake-up ends the stop
+    text = SLEPT_THROUGH_STALL.replace("prev_pid=1001 prev_prio=79 prev_state=S", "prev_pid=1001 prev_prio=79 prev_state=T")
+    f = one_lost(text)
+    assert (f.cause, f.culprit) == ("self", "daq1")
+    assert f.state_us == pytest.approx({"stopped": 520.0})
+    assert f.blame_us == pytest.approx({"self:daq1": 520.0})
+
+
 def test_a_node_busy_on_its_cpu_is_self_even_with_another_rig_process_on_the_other_cpu():
     step = ("         python3-1001  [000] ...1.   100.002550: tracing_mark_write: rig node=daq1 ev=step "
             "now=1100.002550 start=1100.000200 end=1100.002500 due=1100.000200\n")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from rig.trace.parse import Mark, ProbeMark, Switch, TracerMark, Wakeup, parse_line, parse_text
-from rig.trace.timeline import (RUNNING, SLEEPING, WAITING, NodeInfo, Recording, Task, Timeline, cpu_slices,
+from rig.trace.timeline import (RUNNING, SLEEPING, STOPPED, WAITING, NodeInfo, Recording, Task, Timeline, cpu_slices,
                                 node_tracks, task_states)
 
 REAL = """\
@@ -103,6 +103,20 @@ def test_task_states_follow_switches_and_wakeups():
     assert [(s.state, s.start, s.end, s.cpu) for s in st] == [
         (RUNNING, 10.0, 10.0002, 0), (WAITING, 10.0002, 10.0007, 0), (RUNNING, 10.0007, 10.0008, 0),
         (SLEEPING, 10.0008, 10.0009, 0), (WAITING, 10.0009, 10.00095, 1), (RUNNING, 10.00095, 10.001, 1)]
+
+
+def test_a_thread_stopped_by_a_signal_is_stopped_until_sigcont_wakes_it():
+    p = parse_text("""\
+  python3-1001 [000] d..2. 10.000200: sched_switch: prev_comm=python3 prev_pid=1001 prev_prio=79 prev_state=T ==> next_comm=swapper/0 next_pid=0 next_prio=120
+   <idle>-0    [000] dNh4. 10.000600: sched_wakeup: comm=python3 pid=1001 prio=79 target_cpu=000
+   <idle>-0    [000] d..2. 10.000650: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=python3 next_pid=1001 next_prio=79
+  python3-1001 [000] d..2. 10.000700: sched_switch: prev_comm=python3 prev_pid=1001 prev_prio=79 prev_state=t ==> next_comm=swapper/0 next_pid=0 next_prio=120
+""")
+    st = task_states(p.switches, p.wakeups, [1001], 10.0, 10.001)[1001]
+    assert [(s.state, s.start, s.end) for s in st] == [
+        (RUNNING, 10.0, 10.0002), (STOPPED, 10.0002, 10.0006), (WAITING, 10.0006, 10.00065),
+        (RUNNING, 10.00065, 10.0007), (STOPPED, 10.0007, 10.001)]
+    assert SLEEPING not in {s.state for s in st}
 
 
 def test_node_times_move_to_the_trace_clock_by_the_median_offset():
