@@ -761,7 +761,13 @@ def main(argv: list[str] | None = None) -> int:
     p = BusPaths(a.rig or d.name, a.bus, d)
     b = Broker(p, bitrate=a.bitrate, data_bitrate=a.data_bitrate, bit_timing=a.bit_timing == "on",
                idle_s=a.idle_s, stall_s=a.stall_s, locked=a.locked)
-    return b.run()
+    from rig import cpuprofile
+
+    sampler = cpuprofile.from_env()
+    try:
+        return b.run()
+    finally:
+        cpuprofile.finish(sampler, f"bus-{a.bus}")
 
 
 if __name__ == "__main__":

@@ -131,6 +131,17 @@ def _await_takeover(node: str, rt_prio: int) -> float:
     return took_over
 
 
+def _run_profiled(runner: RealTimeRunner, duration: float | None, node: str) -> None:
+    """Run the loop, sampled by :mod:`rig.cpuprofile` when ``$RIG_CPU_PROFILE`` is set."""
+    from rig import cpuprofile
+
+    sampler = cpuprofile.from_env()
+    try:
+        runner.run(duration)
+    finally:
+        cpuprofile.finish(sampler, node)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m rig.runtime --config PATH --name RIG --node NODE``: exit 0 on SIGINT/SIGTERM,
     2 with one ``error: ...`` line for a configuration, DBC or schedule error."""
@@ -187,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else ""
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt, since)
-        runner.run(args.duration)
+        _run_profiled(runner, args.duration, args.node)
         dump = os.environ.get("RIG_RUNTIME_DUMP")
         if dump:
             runner.dump_samples(Path(dump) / f"{args.node}.samples.json")

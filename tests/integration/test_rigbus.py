@@ -542,3 +542,22 @@ def test_send_after_shutdown_is_a_clear_error():
         b.send(can.Message(arbitration_id=0x1, is_extended_id=False))
     b.shutdown()  # a second shutdown is harmless
     wait_broker_gone()
+
+
+def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(tmp_path, monkeypatch):
+    out = tmp_path / "prof"
+    monkeypatch.setenv("RIG_CPU_PROFILE", str(out))
+    with can.Bus(interface="rigbus", channel=chan(), receive_own_messages=True) as bus:
+        end = time.process_time() + 1.0
+        n = 0
+        while time.process_time() < end:  # the broker handles each one: it uses CPU too
+            bus.send(can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False))
+            n += 1
+            while bus.recv(0.0) is not None:
+                pass
+    wait_broker_gone()
+    from rig import cpuprofile
+
+    stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
+    assert sum(stacks.values()) >= 5, (n, stacks)
+    assert all(any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks), stacks
