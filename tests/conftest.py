@@ -81,6 +81,14 @@ def no_leaks(tmp_path_factory, monkeypatch, request):
     socks = [str(p) for p in root.rglob("*.sock")]
     if socks:
         pytest.fail(f"test leaked socket file(s): {', '.join(socks)}")
+    # a rig whose supervisor a test killed leaves the kernel's RT throttling off (rig.rtthrottle):
+    # with no live rig holding it off, put back what the first rig found, as `rig down` does
+    from rig.rtthrottle import RtThrottling
+
+    try:
+        RtThrottling().tidy()
+    except (OSError, ValueError):
+        pass
 
 
 def _leaked(root: Path) -> list[int]:

@@ -78,7 +78,11 @@ def main(argv: list[str] | None = None) -> int:
         if cfg.supervisor.realtime and cfg.supervisor.supervisor_rt_priority:
             own_priority(cfg.supervisor.supervisor_rt_priority)
         sup = Supervisor(cfg, args.name, only=only, bus_override=args.bus, owner=args.owner)
-        code = sup.run(on_ready=tell)
+        from rig.rtthrottle import throttling_off
+
+        with throttling_off(cfg.supervisor.realtime and cfg.supervisor.rt_throttling == "off") as how:
+            log.info("kernel RT throttling: %s", how)
+            code = sup.run(on_ready=tell)
     except RigError as exc:
         log.error("%s", exc)
         tell({"ok": False, "error": str(exc), "already_up": isinstance(exc, AlreadyUp)})

@@ -250,7 +250,21 @@ def test_stop_continue_is_not_a_death_but_a_hang_is(up):
     assert bad.returncode == 2 and 'did you mean "quiet"?' in bad.stderr
 
 
+KNOB = Path("/proc/sys/kernel/sched_rt_runtime_us")
+#: the supervisor can turn the kernel's RT throttling off here (root, writable /proc)
+CAN_UNTHROTTLE = os.geteuid() == 0 and os.access(KNOB, os.W_OK)
+
+
+def rt_runtime() -> int | None:
+    return int(KNOB.read_text()) if CAN_UNTHROTTLE else None
+
+
 def test_a_killed_supervisor_takes_its_processes_along(up):
+    from rig.rtthrottle import state_dir
+
+    # the value the rig found, which it saved before it turned RT throttling off (none: it was off)
+    saved = state_dir() / "saved"
+    found = int(saved.read_text()) if CAN_UNTHROTTLE and saved.exists() else None
     st = status()
     pids = [n["pid"] for n in st["nodes"].values()] + [b["pid"] for b in st["brokers"].values()]
     os.kill(st["supervisor_pid"], signal.SIGKILL)
@@ -265,12 +279,16 @@ def test_a_killed_supervisor_takes_its_processes_along(up):
     d = rig("down")
     assert d.returncode == 0 and "no supervisor" in d.stdout, d.stdout + d.stderr
     assert no_rig_files(Path(st["run_dir"])) == []
+    # it could not put the kernel's RT throttling back either: `rig down` did (no rig holds it off)
+    if found is not None:
+        assert rt_runtime() == found and "RT throttling restored" in d.stdout, d.stdout
     again = rig("up", "--config", str(Path(st["config"])))
     assert again.returncode == 0, again.stderr
 
 
 def test_two_rigs_side_by_side_and_up_twice_is_refused(tmp_path, toy_config):
     # the second rig's config asks for SocketCAN, which this machine lacks: --bus rigbus overrides it
+    found = rt_runtime()
     sc = tmp_path / "socketcan.toml"
     sc.write_text(toy_config.read_text().replace('backend = "rigbus"', 'backend = "socketcan"'))
     a, b = "rig-a-" + os.environ["RIG_NAME"], "rig-b-" + os.environ["RIG_NAME"]
@@ -292,8 +310,14 @@ def test_two_rigs_side_by_side_and_up_twice_is_refused(tmp_path, toy_config):
         wait_for(lambda s: s["nodes"]["core"]["restarts"] == 1 and s["nodes"]["core"]["state"] == "running",
                  60, "core of rig a restarted", "--name", a)
         assert status("--name", b)["nodes"]["core"]["restarts"] == 0
+        if found is not None:  # RT throttling is off while either rig runs, as found after both
+            assert rt_runtime() == -1
         assert rig("down", "--name", a).returncode == 0
         assert status("--name", b)["phase"] == "up"
+        if found is not None:
+            assert rt_runtime() == -1
+        assert rig("down", "--name", b).returncode == 0
+        assert rt_runtime() == found
     finally:
         force_down(a)
         force_down(b)
