@@ -15,7 +15,8 @@ lost slots, late steps, REFs), and the bus's Tx enable windows. ``--png FILE.png
 basic cycle of the worst lost slot. ``--explain`` prints one line per lost slot: what held each
 CPU in its Tx enable window, and the cause: ``rig`` (another process of the rig, named),
 ``other`` (a process outside the rig, named), ``host`` (a probe saw the machine take the CPU),
-``self`` (the node was busy, or not waiting for a CPU); the late steps per node and cause; a
+``kernel`` (``rt-throttling``: the node was left runnable on an idle CPU), ``self`` (the node was
+busy, or not waiting for a CPU); the late steps per node and cause; a
 summary (the rule: :mod:`rig.trace.explain`). ``--json`` prints that as one JSON object:
 ``{"seconds", "lost_slots": [{"node", "window", "cycle", "t", "late_us", "cause", "occupants":
 [{"cpu", "name", "pid", "us"}]}], "late_steps", "summary": {"lost", "by_cause"}}``.

@@ -14,7 +14,13 @@ microsecond of the window is given to one reason, from the node's own state at t
 - the node was **stopped** (SIGSTOP, a debugger): ``self``, always; it would not have run
   whatever the machine did with the CPU, so a host stall then explains nothing;
 - the node was **waiting** for a CPU (runnable, not running; also when the trace has no event
-  of the node): if one of its CPUs was idle, ``self`` (it was not short of a CPU: a CPU sat idle
+  of the node): left on the idle CPU it was woken to for more than 1 ms while the kernel's RT
+  throttling was on (``sched_rt_runtime_us`` >= 0, read at the start and end of the recording),
+  ``kernel: rt-throttling``: the kernel holds a CPU's real-time tasks back, the CPU idle, for the
+  rest of a period in which they used 95 % of it (the supervisor turns throttling off unless
+  ``[supervisor].rt_throttling = "keep"``; a shorter stretch on an idle CPU, or one with
+  throttling off, may be a halted vCPU that the host was slow to run, which no probe proved, and
+  stays under the next rule); else if one of its CPUs was idle, ``self`` (it was not short of a CPU: a CPU sat idle
   for it); else each of its CPUs shares the moment: a CPU whose probe was stalled gives it to
   ``host``, else to its occupant: the node's own other thread or child ``self``, another process
   of the rig ``rig`` (named), ``rig trace``'s probes or a process outside the rig ``other``
@@ -47,7 +53,11 @@ from typing import Any
 from rig.trace.timeline import RUNNING, SLEEPING, STOPPED, Timeline, overlap
 
 #: The causes, in the order the summaries list them.
-CAUSES = ("rig", "other", "host", "self", "unknown")
+CAUSES = ("rig", "other", "host", "kernel", "self", "unknown")
+#: A runnable node left this long on the idle CPU it was woken to, with RT throttling on, is held
+#: back by the kernel (a vCPU's wake-up by the host takes ~0.1-0.5 ms here; a throttled CPU idles
+#: up to 50 ms).
+THROTTLED_AFTER_S = 1e-3
 #: How far before a window ``before_us`` looks.
 LEAD_S = 0.001
 
@@ -162,7 +172,7 @@ def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: f
             pts.add(tl.covered[c])
     if tid is not None:
         for sp in tl.states_in(tid, a, b):
-            pts.update((sp.start, sp.end))
+            pts.update((sp.start, sp.end, sp.start + THROTTLED_AFTER_S))
     return sorted(p for p in pts if a <= p <= b)
 
 
@@ -192,6 +202,7 @@ def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -
         info = tl.rec.nodes.get(node)
         tid = info.pid if info is not None else None
     cpus = tl.rec.node_cpus(node, tid)
+    throttling = bool(tl.rec.rt_throttling)
     reasons: Counter[str] = Counter()
     states: Counter[str] = Counter()
     pts = _points(tl, tid, cpus, a, b)
@@ -212,6 +223,11 @@ def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -
         if sp is not None and state in (RUNNING, SLEEPING):
             reasons["host:host" if tl.stall_at(sp.cpu, m) is not None else "self:" + node] += d
             continue
+        if throttling and sp is not None and m - sp.start > THROTTLED_AFTER_S:
+            o = tl.occupant_at(sp.cpu, m)
+            if o is not None and o.pid == 0:
+                reasons["kernel:rt-throttling"] += d
+                continue
         got = _waiting_reason(tl, node, tid, cpus, m)
         for r in got:
             reasons[r] += d / len(got)

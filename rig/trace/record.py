@@ -280,6 +280,16 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
         return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after)
 
 
+def _rt_throttling() -> bool | None:
+    """Whether the kernel's RT throttling is on now (``sched_rt_runtime_us`` >= 0), None unknown."""
+    from rig.rtthrottle import SYSCTL
+
+    try:
+        return int(SYSCTL.read_text()) >= 0
+    except (OSError, ValueError):
+        return None
+
+
 def _lower_priority() -> None:
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, 19)
@@ -335,14 +345,22 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     for n, pid in nodes.items():
         watch.add(n, pid)
     infos = {n: NodeInfo(n, pid, watch.affinity.get(pid, ())) for n, pid in nodes.items()}
+    throttled = [_rt_throttling()]
     cap = _capture(rd, root, watch, cpus, seconds, probes, probe_hz, tick, say)
+    throttled.append(_rt_throttling())
     if say is not None:
         say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
     parsed = parse_text(cap.text)
     dropped = {s.cpu: s.dropped + s.overrun for s in cap.stats if s.dropped or s.overrun}
+    notes = _notes(cap, parsed, seconds)
+    if any(t for t in throttled if t):
+        notes.append("the kernel's RT throttling was on (sched_rt_runtime_us >= 0; the rig's supervisor turns it off "
+                     "unless [supervisor].rt_throttling = \"keep\"): a CPU whose real-time tasks used 95 % of a "
+                     "second idles with them runnable for the rest of it")
     return Recording(rd.rig, round(cap.waited, 3), cpus, parsed, tasks, infos, dropped=dropped,
-                     notes=_notes(cap, parsed, seconds), processes=rig_processes(procs, sup),
-                     affinity=dict(watch.affinity))
+                     notes=notes, processes=rig_processes(procs, sup),
+                     affinity=dict(watch.affinity),
+                     rt_throttling=None if None in throttled else any(throttled))
 
 
 __all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",

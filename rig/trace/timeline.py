@@ -76,6 +76,9 @@ class Recording:
     processes: Mapping[str, int] = field(default_factory=dict)
     #: pid -> the CPUs it may run on, for every node process seen while recording
     affinity: Mapping[int, tuple[int, ...]] = field(default_factory=dict)
+    #: the kernel's RT throttling was on during the recording (``sched_rt_runtime_us`` >= 0 at its
+    #: start or end; None: not known)
+    rt_throttling: bool | None = None
 
     def node_cpus(self, node: str, pid: int | None) -> tuple[int, ...]:
         """The CPUs node process ``pid`` may run on (all the recording's CPUs when unknown)."""

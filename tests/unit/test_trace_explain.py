@@ -80,8 +80,9 @@ PROBE_BEHIND_MIGRATION = """\
 """
 
 
-def timeline(text: str, cpus=(0, 1), pid: int = 1001) -> Timeline:
-    rec = Recording("t", 0.004, (0, 1), parse_text(text), TASKS, {"daq1": NodeInfo("daq1", pid, tuple(cpus))})
+def timeline(text: str, cpus=(0, 1), pid: int = 1001, rt_throttling: bool | None = None) -> Timeline:
+    rec = Recording("t", 0.004, (0, 1), parse_text(text), TASKS, {"daq1": NodeInfo("daq1", pid, tuple(cpus))},
+                    rt_throttling=rt_throttling)
     return Timeline(rec)
 
 
@@ -163,6 +164,33 @@ def test_a_stopped_node_is_self_even_through_a_host_stall():
     assert (f.cause, f.culprit) == ("self", "daq1")
     assert f.state_us == pytest.approx({"stopped": 520.0})
     assert f.blame_us == pytest.approx({"self:daq1": 520.0})
+
+
+#: daq1 sleeps, is woken to cpu0 at 100.000200 and left there, runnable, while cpu0 sits idle
+#: until 100.002000 (the kernel's RT throttling holds the CPU's real-time tasks back); cpu1 has
+#: the plant throughout.
+THROTTLED = START + """\
+          <idle>-0     [000] d..2.   100.000010: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=python3 next_pid=1001 next_prio=79
+          <idle>-0     [001] d..2.   100.000020: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=python3 next_pid=1002 next_prio=74
+         python3-1001  [000] d..2.   100.000050: sched_switch: prev_comm=python3 prev_pid=1001 prev_prio=79 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120
+          <idle>-0     [000] dNh4.   100.000200: sched_wakeup: comm=python3 pid=1001 prio=79 target_cpu=000
+          <idle>-0     [000] d..2.   100.002000: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=python3 next_pid=1001 next_prio=79
+""" + LOST + """\
+         python3-1001  [000] d..2.   100.002900: sched_switch: prev_comm=python3 prev_pid=1001 prev_prio=79 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120
+""" + STOP
+
+
+def test_a_node_left_runnable_on_an_idle_cpu_with_rt_throttling_on_is_held_back_by_the_kernel():
+    f = one_lost(THROTTLED, rt_throttling=True)
+    assert (f.cause, f.culprit) == ("kernel", "rt-throttling")
+    assert f.state_us == pytest.approx({"waiting": 520.0})
+    # until 1 ms after its wake-up (100.001200) it may be a halted vCPU the host was slow to run:
+    # no probe proved that, so the idle CPU makes it the node's own
+    assert f.blame_us == pytest.approx({"kernel:rt-throttling": 320.0, "self:daq1": 200.0})
+    assert "kernel 1 (rt-throttling 1)" in render(explain(timeline(THROTTLED, rt_throttling=True)))
+    # with throttling off (the supervisor's default) the kernel is not blamed
+    f = one_lost(THROTTLED, rt_throttling=False)
+    assert (f.cause, f.culprit) == ("self", "daq1") and "kernel:rt-throttling" not in f.blame_us
 
 
 def test_a_node_busy_on_its_cpu_is_self_even_with_another_rig_process_on_the_other_cpu():
