@@ -122,6 +122,8 @@ class Broker:
         self.bp_since = None
         self.blocked = False
         self.last_log = {}
+        self._writer = None
+        self._stats_writes = 0
         self.idle_since = time.monotonic()
 
     # ------------------------------------------------------------------ logging
@@ -369,6 +371,9 @@ class Broker:
                 if lk is not None:
                     fcntl.flock(lk, fcntl.LOCK_UN)
                     lk.close()
+        w, self._writer = self._writer, None
+        if w is not None:
+            w.close()  # what it holds is written before the last statistics are
         self._write_stats(time.time(), running=False)
         self.log(f"stopped after {self.bus.frames} frames")
 
@@ -703,14 +708,43 @@ class Broker:
         return [c.info(now) for c in self.conns.values() if c.role == "data"]
 
     def _write_stats(self, now: float, running: bool = True) -> None:
+        """The statistics file. While serving, a helper process writes it (:class:`WriterProcess`):
+        a file write can block on the disk for milliseconds (a trace showed the dcs broker 4.3 ms
+        in uninterruptible sleep in this write, once a second, and every frame waited, the time
+        master's REF too, so a backup master took over and slots were lost on every node)."""
         st = self.stats(now)
         st["running"] = running
+        w = self._writer
+        if w is None and running and self._stats_writes:
+            # (the first file is written at once; the helper starts with the second, a second in)
+            w = self._writer = _stats_writer()
+        self._stats_writes += 1
+        if w is not None:
+            if not w.write_file(self.paths.stats, json.dumps(st, indent=1)):
+                self.log(f"statistics for {self.paths.stats} dropped (its writer is behind)", key="stats-dropped")
+            return
         tmp = self.paths.stats.with_name(self.paths.stats.name + f".{os.getpid()}.tmp")
         try:
             tmp.write_text(json.dumps(st, indent=1))
             os.replace(tmp, self.paths.stats)
         except OSError as exc:
             self.log(f"cannot write {self.paths.stats}: {exc}", key="stats")
+
+
+def _stats_writer():
+    """The helper process that writes the statistics file (None: the broker writes it itself). It
+    runs at SCHED_FIFO 1 when the broker runs real-time (above every normal process, below all of
+    the rig's real-time work), else at normal priority; it ends with the broker."""
+    from rig.metrics import WriterProcess
+
+    try:
+        rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except (OSError, AttributeError):
+        rt = False
+    try:
+        return WriterProcess(rt_priority=1 if rt else 0)
+    except OSError:
+        return None
 
 
 def _low_timer_slack() -> None:

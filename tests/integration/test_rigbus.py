@@ -561,3 +561,39 @@ def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(
     stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
     assert sum(stacks.values()) >= 5, (n, stacks)
     assert all(any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks), stacks
+
+
+def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
+    # a file write that blocks on the disk must not hold up every frame (a trace showed the dcs
+    # broker 4.3 ms in uninterruptible sleep in it, once a second)
+    p = control.bus_paths(rig(), "dcs", create=False)
+    with can.Bus(interface="rigbus", channel=chan()) as bus:
+        stamps = []
+        deadline = time.monotonic() + 10
+        while len(set(stamps)) < 3 and time.monotonic() < deadline:
+            bus.send(can.Message(arbitration_id=0x10, data=b"\1", is_extended_id=False))
+            try:
+                stamps.append(json.loads(p.stats.read_text())["t"])
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.1)
+        assert len(set(stamps)) >= 3, stamps  # it goes on being written, once a second
+        kids = Path(f"/proc/{bus.broker_pid}/task/{bus.broker_pid}/children").read_text().split()
+        helpers = [k for k in kids if b"-S" in Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")]
+        assert len(helpers) == 1, kids
+        helper = (helpers[0], Path(f"/proc/{helpers[0]}/stat").read_bytes().rpartition(b")")[2].split()[19])
+    wait_broker_gone()
+
+    def same_helper_alive() -> bool:
+        try:
+            f = Path(f"/proc/{helper[0]}/stat").read_bytes().rpartition(b")")[2].split()
+        except OSError:
+            return False
+        return f[19] == helper[1] and f[0] != b"Z"
+
+    deadline = time.monotonic() + 5
+    while same_helper_alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not same_helper_alive()
+    st = json.loads(p.stats.read_text())
+    assert st["running"] is False and st["frames"] >= 3
