@@ -178,12 +178,20 @@ class Proc:
         return self.popen is not None and self.popen.poll() is None
 
     def heartbeat_mtime(self) -> float | None:
+        """The node's last sign of life: its metrics file's mtime, or its loop's last pulse
+        (:mod:`rig.runtime.pulse`), whichever is later; None: neither yet."""
         if self.metrics_path is None:
             return None
+        from rig.runtime.pulse import read_pulse
+
         try:
-            return self.metrics_path.stat().st_mtime
+            t = self.metrics_path.stat().st_mtime
         except OSError:
-            return None
+            t = None
+        p = read_pulse(self.metrics_path.with_suffix(".pulse"))
+        if p is not None and (t is None or p[0] > t):
+            t = p[0]
+        return t
 
     def send_signal(self, sig: int) -> bool:
         """Signal the process (or the adopted broker); False when there is none to signal."""

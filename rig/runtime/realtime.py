@@ -32,6 +32,7 @@ import can
 
 from rig.cpuplan import BOOST_AHEAD_S, slot_priority
 from rig.errors import RigError
+from rig.runtime.pulse import PERIOD_S as PULSE_PERIOD_S, Pulse
 from rig.metrics import WriterProcess, dumps, write_json_atomic, write_text_atomic
 from rig.runtime.frames import Out
 from rig.runtime.metrics import Limiter
@@ -126,6 +127,8 @@ class RealTimeRunner:
         self._queues: dict[str, deque] = {}
         self._down: dict[str, float] = {}
         self._last_metrics = -_INF
+        #: the loop's own heartbeat for the supervisor (:mod:`rig.runtime.pulse`), once running
+        self._pulse: Pulse | None = None
         self._metrics_cost = 2e-3
         self._running = False
         #: the last wait watched the scheduled bus's socket and it stayed silent: nothing to read
@@ -388,6 +391,11 @@ class RealTimeRunner:
         """Run until :meth:`request_stop` (or for ``duration_s`` seconds)."""
         clock = self.clock
         end = clock() + duration_s if duration_s is not None else _INF
+        if self.metrics_path is not None and self._pulse is None:
+            try:
+                self._pulse = Pulse(self.metrics_path.with_suffix(".pulse"))
+            except OSError as exc:
+                log.warning("%s: no pulse file (%s): the watchdog goes by the metrics file alone", self.shell.name, exc)
         self.shell.begin(clock())
         self.write_metrics(clock())
         self._running = True
@@ -404,6 +412,9 @@ class RealTimeRunner:
         now = t_top = clock()
         if now >= end:
             return False
+        pulse = self._pulse
+        if pulse is not None and now - pulse.last >= PULSE_PERIOD_S:
+            pulse.beat(now)
         self._serve(now)
         now = clock()
         t_next, precise = shell.next_event(now)
@@ -585,6 +596,9 @@ class RealTimeRunner:
         write_json_atomic(path, self.shell.metrics.samples())
 
     def close(self) -> None:
+        if self._pulse is not None:
+            self._pulse.close()
+            self._pulse = None
         for b in list(self._readers):
             self._detach(b)
         for fd in (self._wake_r, self._wake_w):

@@ -215,6 +215,28 @@ def test_a_standby_without_the_supervisor_socket_is_one_error_line(toy_config):
     assert len(err) == 1 and "--standby needs the supervisor's socket" in err[0], p.stderr
 
 
+def test_a_node_whose_metrics_writer_is_held_off_is_not_taken_for_a_hung_one(up):
+    # the node's heartbeat file is written by its helper at SCHED_FIFO 1, which a busy machine can
+    # hold off for seconds; the node's loop pulses on its own (rig.runtime.pulse)
+    st = wait_for(lambda s: s["nodes"]["daq1"]["state"] == "running", 30, "daq1 running")
+    node = st["nodes"]["daq1"]["pid"]
+    kids = [int(k) for k in Path(f"/proc/{node}/task/{node}/children").read_text().split()]
+    writers = [k for k in kids if b"-S" in Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")]
+    assert len(writers) == 1, kids
+    metrics = Path(st["run_dir"]) / "metrics" / "daq1.json"
+    os.kill(writers[0], signal.SIGSTOP)
+    try:
+        t_end = time.monotonic() + 5.0  # longer than watchdog_s = 3
+        while time.monotonic() < t_end:
+            time.sleep(0.5)
+        assert time.time() - metrics.stat().st_mtime > 4.0  # its metrics file did go stale
+        st = status()
+        assert st["nodes"]["daq1"]["restarts"] == 0 and st["nodes"]["daq1"]["pid"] == node, st["nodes"]["daq1"]
+        assert st["nodes"]["daq1"]["state"] == "running"
+    finally:
+        os.kill(writers[0], signal.SIGCONT)
+
+
 def test_stop_continue_is_not_a_death_but_a_hang_is(up):
     r = rig("kill", "daq1", "-s", "STOP")
     assert r.returncode == 0, r.stderr

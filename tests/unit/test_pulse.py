@@ -1,0 +1,33 @@
+"""rig.runtime.pulse: what the loop stores is what the supervisor reads, with no write call."""
+
+from __future__ import annotations
+
+from rig.runtime.pulse import Pulse, read_pulse
+
+
+def test_a_beat_is_read_back_through_the_file(tmp_path):
+    p = tmp_path / "n.pulse"
+    pulse = Pulse(p)
+    try:
+        assert read_pulse(p) is None  # created empty: no beat yet
+        pulse.beat(1234.5)
+        pulse.beat(1234.625)
+        assert read_pulse(p) == (1234.625, 2)
+    finally:
+        pulse.close()
+    assert read_pulse(p) == (1234.625, 2)  # it outlives the node, as the metrics file does
+
+
+def test_a_new_pulse_starts_over_and_a_missing_or_short_file_is_none(tmp_path):
+    p = tmp_path / "n.pulse"
+    a = Pulse(p)
+    a.beat(10.0)
+    a.close()
+    b = Pulse(p)  # a restarted node: its predecessor's beats do not count
+    try:
+        assert read_pulse(p) is None
+    finally:
+        b.close()
+    assert read_pulse(tmp_path / "none.pulse") is None
+    (tmp_path / "short.pulse").write_bytes(b"\1\2")
+    assert read_pulse(tmp_path / "short.pulse") is None
