@@ -389,10 +389,10 @@ class SupervisorConfig:
     #: (``/dev/cpu_dma_latency``, as cyclictest does) while it runs; 0: idle CPUs poll instead of
     #: halting; -1: no request.
     cpu_latency_us: int = num(0, check=lambda v: -1 <= v <= 10_000_000, expect="an integer -1..10000000")
-    #: "off": while the rig runs with ``realtime``, the kernel's real-time throttling is off
-    #: (``/proc/sys/kernel/sched_rt_runtime_us`` = -1; :mod:`rig.rtthrottle`), and as it was again
-    #: once the last rig on the machine stops; "keep": leave the kernel's setting alone.
-    rt_throttling: Literal["off", "keep"] = "off"
+    #: "keep": leave the kernel's real-time throttling alone; "off": while the rig runs with
+    #: ``realtime``, turn it off (``/proc/sys/kernel/sched_rt_runtime_us`` = -1;
+    #: :mod:`rig.rtthrottle`), as it was again once the last rig on the machine stops.
+    rt_throttling: Literal["off", "keep"] = "keep"
 
 
 #: The bench's own sections: name -> "module:Class" (trailing * = table of named tables). The

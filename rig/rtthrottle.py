@@ -8,7 +8,10 @@ machine that the rig keeps busy, that is a stall of every node on that CPU at on
 milliseconds long, with the CPU idle (``rig trace`` shows the nodes runnable on an idle CPU):
 whole cycles of slots are lost and the core goes to degraded_hold. A real-time target has no such
 limit; real-time Linux set-ups turn it off (``sched_rt_runtime_us = -1``), and so does the rig's
-supervisor while it runs (``[supervisor].rt_throttling = "off"``, with ``realtime``).
+supervisor while it runs when ``[supervisor].rt_throttling = "off"`` (with ``realtime``). It is
+not the default: on a machine that the rig saturates, throttling off leaves the normal processes
+(a restarted node's start-up, the tools) less CPU, and a cold restart of the core took twice as
+long; the lost slots of ``rig demo`` were not fewer.
 
 The setting is the machine's, so it is shared: each supervisor that turns throttling off is a
 *holder* (a file named by its pid in :data:`STATE_DIR`); the first one keeps the value it found,

@@ -91,7 +91,10 @@ def no_rig_files(run_dir: Path) -> list[str]:
 
 @pytest.fixture
 def toy_config(tmp_path) -> Path:
-    return write_toy_config(tmp_path / "toy.toml")
+    """The toy rig, with the kernel's RT throttling off while it runs (rig.rtthrottle is tested here)."""
+    p = write_toy_config(tmp_path / "toy.toml")
+    p.write_text(p.read_text().replace("[supervisor]\n", '[supervisor]\nrt_throttling = "off"\n', 1))
+    return p
 
 
 @pytest.fixture
