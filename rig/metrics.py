@@ -306,6 +306,20 @@ class WriterProcess:
             self.proc.wait(1.0)
 
 
+def helper_writer() -> WriterProcess | None:
+    """A :class:`WriterProcess` for this process (None: none could be started): at SCHED_FIFO 1
+    when this process runs real-time (above every normal process, below all of the rig's
+    real-time work), else at normal priority; it ends with this process."""
+    try:
+        rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except (OSError, AttributeError):
+        rt = False
+    try:
+        return WriterProcess(rt_priority=1 if rt else 0)
+    except OSError:
+        return None
+
+
 def _writer_setup(rt_priority: int = 0) -> None:
     """The writer's scheduling, and death with its parent. ``rt_priority`` > 0 (the writer of a
     real-time node): SCHED_FIFO at that priority, below all of the rig's real-time work but above

@@ -65,6 +65,7 @@ from rig.bus.busload import MAX_WINDOW_S
 from rig.bus.clients import Conn, match_clients, parse_filters
 from rig.bus.emulation import TXQ_FRAMES, EmulatedBus
 from rig.bus.control import BusPaths, unix_address
+from rig.metrics import helper_writer
 
 RECORD = wire.RECORD
 FRAME, CTRL = wire.FRAME, wire.CTRL
@@ -717,7 +718,7 @@ class Broker:
         w = self._writer
         if w is None and running and self._stats_writes:
             # (the first file is written at once; the helper starts with the second, a second in)
-            w = self._writer = _stats_writer()
+            w = self._writer = helper_writer()
         self._stats_writes += 1
         if w is not None:
             if not w.write_file(self.paths.stats, json.dumps(st, indent=1)):
@@ -729,22 +730,6 @@ class Broker:
             os.replace(tmp, self.paths.stats)
         except OSError as exc:
             self.log(f"cannot write {self.paths.stats}: {exc}", key="stats")
-
-
-def _stats_writer():
-    """The helper process that writes the statistics file (None: the broker writes it itself). It
-    runs at SCHED_FIFO 1 when the broker runs real-time (above every normal process, below all of
-    the rig's real-time work), else at normal priority; it ends with the broker."""
-    from rig.metrics import WriterProcess
-
-    try:
-        rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
-    except (OSError, AttributeError):
-        rt = False
-    try:
-        return WriterProcess(rt_priority=1 if rt else 0)
-    except OSError:
-        return None
 
 
 def _low_timer_slack() -> None:

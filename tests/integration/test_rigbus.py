@@ -555,9 +555,14 @@ def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(
             n += 1
             while bus.recv(0.0) is not None:
                 pass
+        pid = bus.broker_pid
     wait_broker_gone()
     from rig import cpuprofile
 
+    deadline = time.monotonic() + 10  # the profile is written as the process exits, after its socket is gone
+    while Path(f"/proc/{pid}").exists() and b") Z " not in Path(f"/proc/{pid}/stat").read_bytes() \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
     stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
     assert sum(stacks.values()) >= 5, (n, stacks)
     assert all(any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks), stacks
