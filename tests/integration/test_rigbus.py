@@ -587,7 +587,12 @@ def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
         helpers = [k for k in kids if b"-S" in Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")]
         assert len(helpers) == 1, kids
         helper = (helpers[0], Path(f"/proc/{helpers[0]}/stat").read_bytes().rpartition(b")")[2].split()[19])
+        broker = bus.broker_pid
     wait_broker_gone()
+    deadline = time.monotonic() + 10  # its last statistics are written as it exits, after its socket is gone
+    while Path(f"/proc/{broker}").exists() and b") Z " not in Path(f"/proc/{broker}/stat").read_bytes() \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
 
     def same_helper_alive() -> bool:
         try:
@@ -596,9 +601,6 @@ def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
             return False
         return f[19] == helper[1] and f[0] != b"Z"
 
-    deadline = time.monotonic() + 5
-    while same_helper_alive() and time.monotonic() < deadline:
-        time.sleep(0.05)
     assert not same_helper_alive()
     st = json.loads(p.stats.read_text())
     assert st["running"] is False and st["frames"] >= 3
