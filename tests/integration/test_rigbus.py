@@ -544,6 +544,14 @@ def test_send_after_shutdown_is_a_clear_error():
     wait_broker_gone()
 
 
+def wait_process_gone(pid: int, timeout: float = 10.0) -> None:
+    from rig.rundir import pid_alive
+
+    deadline = time.monotonic() + timeout
+    while pid_alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(tmp_path, monkeypatch):
     out = tmp_path / "prof"
     monkeypatch.setenv("RIG_CPU_PROFILE", str(out))
@@ -559,10 +567,7 @@ def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(
     wait_broker_gone()
     from rig import cpuprofile
 
-    deadline = time.monotonic() + 10  # the profile is written as the process exits, after its socket is gone
-    while Path(f"/proc/{pid}").exists() and b") Z " not in Path(f"/proc/{pid}/stat").read_bytes() \
-            and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_process_gone(pid)  # the profile is written as the process exits, after its socket is gone
     stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
     assert sum(stacks.values()) >= 5, (n, stacks)
     assert all(any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks), stacks
@@ -589,10 +594,7 @@ def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
         helper = (helpers[0], Path(f"/proc/{helpers[0]}/stat").read_bytes().rpartition(b")")[2].split()[19])
         broker = bus.broker_pid
     wait_broker_gone()
-    deadline = time.monotonic() + 10  # its last statistics are written as it exits, after its socket is gone
-    while Path(f"/proc/{broker}").exists() and b") Z " not in Path(f"/proc/{broker}/stat").read_bytes() \
-            and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_process_gone(broker)  # its last statistics are written as it exits, after its socket is gone
 
     def same_helper_alive() -> bool:
         try:
