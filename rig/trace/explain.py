@@ -10,7 +10,9 @@ microsecond of the window is given to one reason, from the node's own state at t
   (it had not asked for a CPU: it slept past its trigger, blocked on its own lock, e.g. the GIL
   held by another of its threads, or waited for a frame that had not come yet): ``self``; but
   ``host`` when a host probe on the node's CPU was stalled at that moment (the guest's trace
-  shows the node on the CPU, or its timer firing late, while the machine had taken the CPU away);
+  shows the node on the CPU, or its timer firing late, while the machine had taken the CPU away)
+  or a probe had held that CPU for more than 200 us (its work takes a few: the machine took the
+  CPU from the probe);
 - the node was **stopped** (SIGSTOP, a debugger): ``self``, always; it would not have run
   whatever the machine did with the CPU, so a host stall then explains nothing;
 - the node was **waiting** for a CPU (runnable, not running; also when the trace has no event
@@ -21,8 +23,8 @@ microsecond of the window is given to one reason, from the node's own state at t
   ``[supervisor].rt_throttling = "keep"``; a shorter stretch on an idle CPU, or one with
   throttling off, may be a halted vCPU that the host was slow to run, which no probe proved, and
   stays under the next rule); else if one of its CPUs was idle, ``self`` (it was not short of a CPU: a CPU sat idle
-  for it); else each of its CPUs shares the moment: a CPU whose probe was stalled gives it to
-  ``host``, else to its occupant: the node's own other thread or child ``self``, another process
+  for it); else each of its CPUs shares the moment: a CPU whose probe was stalled, or held
+  it for more than 200 us, gives it to ``host``, else to its occupant: the node's own other thread or child ``self``, another process
   of the rig ``rig`` (named), ``rig trace``'s probes or a process outside the rig ``other``
   (named);
 - a moment after a CPU's record ended (its buffer was full and dropped the rest) is ``unknown``.
@@ -168,6 +170,8 @@ def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: f
             pts.update((s.start, s.end))
         for st in tl.stalls_in(c, a, b):
             pts.update((st.start, st.end))
+        for x, _ in tl.probe_held(c, a, b):
+            pts.add(x)
         if tl.covered.get(c, b) < b:
             pts.add(tl.covered[c])
     if tid is not None:
@@ -183,7 +187,7 @@ def _waiting_reason(tl: Timeline, node: str, tid: int | None, cpus: tuple[int, .
         return ["self:" + node]
     out = []
     for c, o in occ:
-        if tl.stall_at(c, m) is not None:
+        if tl.host_at(c, m):
             out.append("host:host")
         elif o is None:
             out.append("unknown:?")
@@ -221,7 +225,7 @@ def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -
             reasons["self:" + node] += d
             continue
         if sp is not None and state in (RUNNING, SLEEPING):
-            reasons["host:host" if tl.stall_at(sp.cpu, m) is not None else "self:" + node] += d
+            reasons["host:host" if tl.host_at(sp.cpu, m) else "self:" + node] += d
             continue
         if throttling and sp is not None and m - sp.start > THROTTLED_AFTER_S:
             o = tl.occupant_at(sp.cpu, m)

@@ -17,7 +17,11 @@ the nodes and the CPUs they may run on); :class:`Timeline` derives from it:
   ``sched_wakeup``; without one, to ``planned + late``), unless a guest task at the probe's
   priority or above held it for most of that time. A probe woken on time that ran late waited
   for a guest task to give the CPU up (on a kernel without preemption, ``preempt=none``, a task
-  inside a system call keeps the CPU until it yields): that delay is the task's, not the host's.
+  inside a system call keeps the CPU until it yields): that delay is the task's, not the host's;
+- a probe that *held* its CPU longer than :data:`PROBE_HOLD_S` after it came on (its work per
+  wake-up is a few microseconds of Python: read the clock, maybe write a mark) did not run its
+  work in that time: the machine took the CPU while the guest's trace shows the probe on it
+  (:meth:`Timeline.host_at`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,9 @@ PROBE_PRIO = 0
 PROBE_WAKE_LATE_S = 50e-6
 #: A wake-up of the probe this long before its deadline still belongs to it (clock rounding).
 PROBE_WAKE_SLACK_S = 20e-6
+#: A probe on its CPU longer than this after it came on was held up by the machine (a probe's
+#: wake-up takes ~5-30 us of its CPU; at SCHED_FIFO 99 no guest task can take the CPU from it).
+PROBE_HOLD_S = 200e-6
 RUNNING, WAITING, SLEEPING, STOPPED = "running", "waiting", "sleeping", "stopped"
 
 
@@ -311,6 +318,9 @@ class Timeline:
         self._state_starts = {t: [s.start for s in lst] for t, lst in self.states.items()}
         self.nodes = node_tracks(p.marks)
         self.stalls = self._stalls()
+        #: the probes' pids (named ``rig-trace probe cpuN`` in the recording's tasks)
+        self.probe_pids = {pid for pid, t in rec.tasks.items() if t.kind == "tracer" and " probe cpu" in t.name}
+        self.probe_pids |= {pm.pid for pm in p.probes}
         #: CPU -> where its record ends (earlier than t1 when the buffer dropped events)
         self.covered = {c: (p.last_ts.get(c, self.t0) if rec.dropped.get(c) or p.lost_events.get(c) else self.t1)
                         for c in rec.cpus}
@@ -356,6 +366,25 @@ class Timeline:
             if s.start <= t < s.end and s.host:
                 return s
         return None
+
+    def probe_held(self, cpu: int, a: float, b: float) -> list[tuple[float, float]]:
+        """The stretches of [a, b] in which a probe held ``cpu`` more than :data:`PROBE_HOLD_S`
+        after it came on (the machine's time, see the module docstring)."""
+        out = []
+        for s in self.slices_in(cpu, a, b):
+            if s.pid in self.probe_pids and s.end - s.start > PROBE_HOLD_S:
+                x, y = max(a, s.start + PROBE_HOLD_S), min(b, s.end)
+                if y > x:
+                    out.append((x, y))
+        return out
+
+    def host_at(self, cpu: int, t: float) -> bool:
+        """Whether the machine, not the guest, had ``cpu`` at ``t``: a probe's stall, or a probe
+        on it for more than :data:`PROBE_HOLD_S`."""
+        if self.stall_at(cpu, t) is not None:
+            return True
+        o = self.occupant_at(cpu, t)
+        return o is not None and o.pid in self.probe_pids and t - o.start > PROBE_HOLD_S
 
     def ref_starts(self) -> list[float]:
         """The REF starts (the cycles' starts) as the node that marked the most of them saw them."""

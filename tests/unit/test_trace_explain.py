@@ -244,6 +244,19 @@ def test_a_probe_woken_on_time_that_ran_late_is_the_guest_s_not_the_host_s():
                                         "self:daq1": 60.0})
 
 
+def test_a_probe_that_held_its_cpu_far_longer_than_a_wake_up_takes_was_held_up_by_the_host():
+    # the probe (SCHED_FIFO 99) came on cpu0 at 100.000505 on time and stayed 2 ms: its work takes
+    # microseconds, so from 200 us after it came on the CPU was the machine's, not the probe's
+    tl = timeline(PREEMPTED.format(comm="python3", pid=950, prio=0))
+    assert tl.stalls[0] == [] and not tl.host_at(0, 100.000600) and tl.host_at(0, 100.000800)
+    f = explain(tl).lost[0]
+    assert (f.cause, f.culprit) == ("host", "host")
+    assert f.blame_us == pytest.approx({"host:host": 260.0, "rig:bus-harness": 200.0, "rig:core": 60.0})
+    # the same stretch held by a process outside the rig is that process's
+    f = one_lost(PREEMPTED.format(comm="burn", pid=2000, prio=0))
+    assert (f.cause, f.culprit) == ("other", "burn")
+
+
 def test_a_late_probe_behind_a_guest_fifo_99_thread_is_not_the_host():
     tl = timeline(BUSY.format(probe=PROBE_BEHIND_MIGRATION), cpus=(0,))
     assert [s.host for s in tl.stalls[0]] == [False]
