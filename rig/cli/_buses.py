@@ -172,7 +172,8 @@ class Pump:
     """One thread per bus moving received frames into a callback ``fn(name, msg)``.
 
     Receive errors (a broker restart) are counted per bus and retried, never raised; the count is
-    in :attr:`errors`.
+    in :attr:`errors`. Each bus has one reader, its thread, from start to :meth:`stop`'s drain, so
+    that ``fn`` sees every bus's frames in the order the bus delivered them.
     """
 
     def __init__(self, buses: list[tuple[str, can.BusABC]], fn: Callable[[str, can.Message], None]):
@@ -180,6 +181,9 @@ class Pump:
         self.fn = fn
         self.stop_event = threading.Event()
         self.errors: dict[str, int] = {n: 0 for n, _ in buses}
+        #: frames each bus's thread handed on in :meth:`stop`'s drain
+        self.drained: dict[str, int] = {n: 0 for n, _ in buses}
+        self._drain_until: float | None = None
         self.threads = [threading.Thread(target=self._run, args=(n, b), daemon=True, name=f"rx-{n}") for n, b in buses]
 
     def start(self) -> Pump:
@@ -194,32 +198,37 @@ class Pump:
             except Exception:  # the bus reconnects on its own; wait and retry
                 self.errors[name] += 1
                 if self.stop_event.wait(0.05):
-                    return
+                    break
                 continue
             if msg is not None:
                 self.fn(name, msg)
+        until = self._drain_until
+        while until is not None and time.monotonic() < until:
+            try:
+                msg = bus.recv(0.0)
+            except Exception:  # disconnected: nothing more to drain from it
+                break
+            if msg is None:
+                break
+            self.fn(name, msg)
+            self.drained[name] += 1
 
     def stop(self, drain_s: float = 0.0) -> int:
-        """Stop the threads; with ``drain_s``, then hand on what the buses had already received
-        (a recorder stopped at full load has thousands of frames in its socket), for at most
-        that long. Returns the number of frames drained."""
-        self.stop_event.set()
-        for t in self.threads:
-            t.join(timeout=1.0)
-        n = 0
+        """Stop the threads; with ``drain_s``, each first hands on what its bus had already
+        received (a recorder stopped at full load has thousands of frames in its socket), for at
+        most that long. Returns the number of frames drained.
+
+        The draining is the bus's own thread's, never a second reader's: two readers of one bus
+        would hand its frames on out of order (one of them held up inside ``fn``, say by an .mf4
+        writer's batch, while the other goes on).
+        """
         if drain_s > 0:
-            deadline = time.monotonic() + drain_s
-            for name, bus in self.buses:
-                while time.monotonic() < deadline:
-                    try:
-                        msg = bus.recv(0.0)
-                    except Exception:  # disconnected: nothing more to drain from it
-                        break
-                    if msg is None:
-                        break
-                    self.fn(name, msg)
-                    n += 1
-        return n
+            self._drain_until = time.monotonic() + drain_s
+        self.stop_event.set()
+        deadline = time.monotonic() + max(drain_s, 0.0) + 1.0
+        for t in self.threads:
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        return sum(self.drained.values())
 
 
 def reconnect_count(bus: can.BusABC) -> int | None:
