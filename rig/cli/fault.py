@@ -41,6 +41,7 @@ from typing import Any
 
 from rig import profile
 from rig.errors import RigError, UsageError
+from rig.faults.report import CONFIRM_TIMEOUT_S
 from rig.faults.args import (  # noqa: F401 - parse_* re-exported: their home was here
     build_request,
     catalogue_json,
@@ -76,8 +77,8 @@ def add_subparser(sub) -> None:
     ip.add_argument("--at", dest="at_s", metavar="S", help="inject S seconds from now")
     ip.add_argument("--for", dest="for_s", metavar="S", help="the fault lasts S seconds (2, 2s, 500ms)")
     ip.add_argument("--intermittent", metavar="ON/OFF", help="on ON ms, off OFF ms, repeating (e.g. 100/400)")
-    ip.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                    help="wait this long for the target's confirmation (0: do not wait; default 1 s)")
+    ip.add_argument("--timeout", type=float, default=CONFIRM_TIMEOUT_S, metavar="S",
+                    help=f"wait at most this long for the target's confirmation (0: no wait; default {CONFIRM_TIMEOUT_S:g} s)")
     rig_args(ip)
     ip.set_defaults(func=run_inject)
 
@@ -85,8 +86,8 @@ def add_subparser(sub) -> None:
     cp.add_argument("fault", metavar="FAULT", nargs="?")
     cp.add_argument("target", metavar="TARGET", nargs="?")
     cp.add_argument("--all", action="store_true", help="clear every fault of the rig")
-    cp.add_argument("--timeout", type=float, default=1.0, metavar="S",
-                    help="wait this long for the target's confirmation (0: do not wait; default 1 s)")
+    cp.add_argument("--timeout", type=float, default=CONFIRM_TIMEOUT_S, metavar="S",
+                    help=f"wait at most this long for the target's confirmation (0: no wait; default {CONFIRM_TIMEOUT_S:g} s)")
     rig_args(cp)
     cp.set_defaults(func=run_clear)
 

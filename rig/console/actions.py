@@ -92,7 +92,7 @@ class Actions:
             raise UsageError(prefixed("rig fault inject", exc)) from None
         ok = None
         if at_s == 0:
-            conf = self.injector.confirm_inject(req, 1.0)
+            conf = self.injector.confirm_inject(req)
             lines.append(_confirm_line(conf))
             ok = conf.ok
         return {"ok": ok, "lines": lines}
@@ -105,14 +105,14 @@ class Actions:
         try:
             if body.get("all"):
                 lines = [self.injector.clear_all()]
-                conf = self.injector.confirm_clear_all(1.0)
+                conf = self.injector.confirm_clear_all()
             else:
                 spec, target = resolve(self.catalogue, _text(body, "fault") or "", _text(body, "target") or "")
                 if spec.name == "kill":
                     raise UsageError(f"kill on {target.name}: a one-shot fault, nothing to clear")
                 self.injector.check(FaultRequest(spec, target))
                 lines = [self.injector.clear(spec, target)]
-                conf = self.injector.confirm_clear(spec, target, 1.0)
+                conf = self.injector.confirm_clear(spec, target)
         except RigError as exc:
             raise UsageError(prefixed("rig fault clear", exc)) from None
         lines.append(_confirm_line(conf))

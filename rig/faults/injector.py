@@ -68,7 +68,7 @@ from rig.faults.actions import TICK_S, FaultAction, Once, action_for, needs_hold
 from rig.faults.catalogue import FaultCatalogue, FaultRejected, FaultRequest, FaultSpec, Target, catalogue_for_config
 from rig.faults.held import Held, HeldFaults, HeldState
 from rig.faults.registry import Registry, fault_key
-from rig.faults.report import ActiveFaults, Before, Confirmation, Confirmer, SendLog
+from rig.faults.report import CONFIRM_TIMEOUT_S, ActiveFaults, Before, Confirmation, Confirmer, SendLog
 from rig.faults.route import Route, Router
 from rig.faults.sender import TestCmdSender
 from rig.faults.state import RigState
@@ -497,15 +497,15 @@ class LiveInjector:
         """The newest plant fault-status frame on the plant's bus (waiting up to ``timeout_s``), decoded."""
         return self.faults_in_force.plant_status(timeout_s)
 
-    def confirm_inject(self, req: FaultRequest, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_inject(self, req: FaultRequest, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back what the target made of the injection of ``req`` (just done)."""
         return self.confirmer.confirm_inject(req, timeout_s)
 
-    def confirm_clear(self, spec: FaultSpec, target: Target, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_clear(self, spec: FaultSpec, target: Target, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back that a cleared fault is gone."""
         return self.confirmer.confirm_clear(spec, target, timeout_s)
 
-    def confirm_clear_all(self, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_clear_all(self, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back that the plant and the nodes list no faults any more."""
         return self.confirmer.confirm_clear_all(timeout_s)
 

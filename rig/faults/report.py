@@ -23,6 +23,12 @@ from rig.faults.state import proc_state
 FAULT_STATUS_WAIT_S = 0.25
 #: Metrics older than this are stale (a node writes them at 4 Hz).
 METRICS_STALE_S = 2.0
+#: How long a command waits for its target's confirmation by default. A node writes its metrics
+#: about 3 times a second, in gaps of its loop clear of its next Tx trigger; on a machine the
+#: rig keeps busy the first metrics after a command came more than 1 s later (a fresh-clone slow
+#: suite: "act_a125's metrics do not list it within 1 s"). Confirmations that come are not
+#: slowed: the wait ends with the first metrics that show the fault.
+CONFIRM_TIMEOUT_S = 3.0
 
 
 def _fmt(x: float | None) -> str:
@@ -331,7 +337,7 @@ class Confirmer:
         return Before(time.time(), test_cmd, refused, mask)
 
     # ----------------------------------------------------------------- inject
-    def confirm_inject(self, req: FaultRequest, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_inject(self, req: FaultRequest, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back what the target made of the injection of ``req`` (just done)."""
         key = fault_key(req.fault, req.target)
         route = req.fault.route
@@ -376,7 +382,7 @@ class Confirmer:
             time.sleep(0.02)
 
     # ----------------------------------------------------------------- clear
-    def confirm_clear(self, spec: FaultSpec, target: Target, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_clear(self, spec: FaultSpec, target: Target, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back that a cleared fault is gone."""
         key = fault_key(spec, target)
         route = spec.route
@@ -404,7 +410,7 @@ class Confirmer:
             return Confirmation(False, f"the broker still reports it: {still[0].get('detail')}")
         return Confirmation(True, "the broker no longer reports it", time.monotonic() - t0)
 
-    def confirm_clear_all(self, timeout_s: float = 1.0) -> Confirmation:
+    def confirm_clear_all(self, timeout_s: float = CONFIRM_TIMEOUT_S) -> Confirmation:
         """Read back that the plant and the nodes list no faults any more."""
         t_sent = self.log.sent_at("*")
         if t_sent is None:
@@ -545,4 +551,4 @@ class Confirmer:
         return ""
 
 
-__all__ = ["ActiveFaults", "Before", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]
+__all__ = ["ActiveFaults", "Before", "CONFIRM_TIMEOUT_S", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]
