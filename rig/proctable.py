@@ -26,7 +26,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 from rig.errors import UsageError
 from rig.processes import BrokerProcess, ManagedProcess
-from rig.rundir import LOG_MARK, last_log_line, pid_alive
+from rig.rundir import LOG_MARK, heartbeat_time, last_log_line, pid_alive
 from rig.rtprio import START_NICE, realtime_env
 
 #: Exit code of a process that failed on its configuration (rig.cli.main convention).
@@ -178,20 +178,10 @@ class Proc:
         return self.popen is not None and self.popen.poll() is None
 
     def heartbeat_mtime(self) -> float | None:
-        """The node's last sign of life: its metrics file's mtime, or its loop's last pulse
-        (:mod:`rig.runtime.pulse`), whichever is later; None: neither yet."""
+        """The node's last sign of life (:func:`rig.rundir.heartbeat_time`); None: none yet."""
         if self.metrics_path is None:
             return None
-        from rig.runtime.pulse import read_pulse
-
-        try:
-            t = self.metrics_path.stat().st_mtime
-        except OSError:
-            t = None
-        p = read_pulse(self.metrics_path.with_suffix(".pulse"))
-        if p is not None and (t is None or p[0] > t):
-            t = p[0]
-        return t
+        return heartbeat_time(self.metrics_path)
 
     def send_signal(self, sig: int) -> bool:
         """Signal the process (or the adopted broker); False when there is none to signal."""

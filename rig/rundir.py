@@ -23,6 +23,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,6 +93,38 @@ def last_log_line(path: Path, max_bytes: int = 8192) -> str:
         if line and not line.startswith(LOG_MARK):
             return line[:300]
     return ""
+
+
+#: A node's pulse file (:mod:`rig.runtime.pulse`, ``metrics/NODE.pulse``): the wall time of the
+#: last beat and the number of beats.
+PULSE_FORMAT = struct.Struct("<dQ")
+
+
+def read_pulse(path: Path) -> tuple[float, int] | None:
+    """(time of the last beat, beats so far) of the pulse at ``path``; None when there is none."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(PULSE_FORMAT.size)
+    except OSError:
+        return None
+    if len(data) < PULSE_FORMAT.size:
+        return None
+    t, n = PULSE_FORMAT.unpack(data)
+    return (t, n) if n > 0 else None
+
+
+def heartbeat_time(metrics_path: Path) -> float | None:
+    """A node's last sign of life: the mtime of its metrics file ``metrics_path`` or the last beat
+    of its pulse beside it, whichever is later; None: neither yet. The supervisor's watchdog and
+    ``rig status`` (``heartbeat_age_s``) both go by it."""
+    try:
+        t: float | None = metrics_path.stat().st_mtime
+    except OSError:
+        t = None
+    p = read_pulse(metrics_path.with_suffix(".pulse"))
+    if p is not None and (t is None or p[0] > t):
+        t = p[0]
+    return t
 
 
 def pid_alive(pid: int) -> bool:
@@ -224,7 +257,7 @@ class Snapshot:
     sup_pid: int | None
     state: Mapping[str, Any]  #: supervisor.json (empty when there is no live supervisor)
     metrics: Mapping[str, Mapping[str, Any]]  #: node -> metrics, for the nodes in the state file
-    heartbeat_age_s: Mapping[str, float | None]  #: node -> age of its metrics file's mtime
+    heartbeat_age_s: Mapping[str, float | None]  #: node -> age of its heartbeat (metrics file or pulse)
     wall: float
 
     @property
@@ -338,11 +371,9 @@ class RunDir:
         return read_json(self.metrics_path(node))
 
     def heartbeat_mtime(self, node: str) -> float | None:
-        """The mtime of ``metrics/NODE.json`` (the node's heartbeat), or None."""
-        try:
-            return self.metrics_path(node).stat().st_mtime
-        except OSError:
-            return None
+        """The node's heartbeat: the later of its metrics file's mtime and its loop's pulse
+        (:func:`heartbeat_time`), or None."""
+        return heartbeat_time(self.metrics_path(node))
 
     def bus_stats(self, bus: str) -> dict[str, Any] | None:
         """``bus-BUS.stats.json`` of the bus's broker, or None."""

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import mmap
 import os
-import struct
 from pathlib import Path
+
+# the reading side lives with the run directory (``rig status`` reads pulses without the runtime)
+from rig.rundir import PULSE_FORMAT as _FMT, heartbeat_time, read_pulse  # noqa: F401 - re-exported
 
 #: Seconds between beats.
 PERIOD_S = 0.1
-_FMT = struct.Struct("<dQ")
 
 
 class Pulse:
@@ -47,16 +48,3 @@ class Pulse:
             self._mm.close()
         except (BufferError, ValueError):
             pass
-
-
-def read_pulse(path: Path) -> tuple[float, int] | None:
-    """(time of the last beat, beats so far) of the pulse at ``path``; None when there is none."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read(_FMT.size)
-    except OSError:
-        return None
-    if len(data) < _FMT.size:
-        return None
-    t, n = _FMT.unpack(data)
-    return (t, n) if n > 0 else None

@@ -31,3 +31,26 @@ def test_a_new_pulse_starts_over_and_a_missing_or_short_file_is_none(tmp_path):
     assert read_pulse(tmp_path / "none.pulse") is None
     (tmp_path / "short.pulse").write_bytes(b"\1\2")
     assert read_pulse(tmp_path / "short.pulse") is None
+
+
+def test_the_heartbeat_is_the_later_of_the_metrics_file_and_the_pulse(tmp_path):
+    import os
+
+    from rig.rundir import RunDir, heartbeat_time
+
+    (tmp_path / "metrics").mkdir()
+    m = tmp_path / "metrics" / "daq1.json"
+    assert heartbeat_time(m) is None
+    m.write_text("{}")
+    os.utime(m, (1000.0, 1000.0))
+    assert heartbeat_time(m) == 1000.0  # no pulse yet
+    pulse = Pulse(m.with_suffix(".pulse"))
+    try:
+        pulse.beat(1003.5)  # the loop beats on while its metrics writer is held off
+        assert heartbeat_time(m) == 1003.5
+        os.utime(m, (1004.0, 1004.0))
+        assert heartbeat_time(m) == 1004.0
+        # rig status reads the same heartbeat (heartbeat_age_s) as the supervisor's watchdog
+        assert RunDir("t", tmp_path).heartbeat_mtime("daq1") == 1004.0
+    finally:
+        pulse.close()
