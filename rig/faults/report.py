@@ -523,7 +523,12 @@ class Confirmer:
     def _confirm_runtime(self, req: FaultRequest, t_sent: float, before: Before, deadline: float,
                          t0: float, *, inject: bool) -> Confirmation:
         node = req.target.name
+        on_bus = _BabbleOnBus.start(self.state, req) if inject and req.fault.name == "babble" else None
         while True:
+            if on_bus is not None:
+                text = on_bus.check()
+                if text is not None:
+                    return Confirmation(True, text, time.monotonic() - t0)
             m = self.state.metrics(node)
             if m and float(m.get("t") or 0.0) > t_sent + 0.002:
                 c = self._runtime_confirm(m, req, t_sent, before, inject)
@@ -549,6 +554,74 @@ class Confirmer:
         if not p.get("pid"):
             return f"; {node} is not running (state {p.get('state')})"
         return ""
+
+
+class _BabbleOnBus:
+    """A babble seen where it happens: the broker's count of the babble's identifier on the node's
+    bus, rising faster than that identifier's own traffic allows.
+
+    A babbling node floods its bus, and its own loop with it: it writes its metrics in the loop's
+    gaps, and a flood leaves none, so on a busy machine its metrics may not show the fault for
+    seconds (a fresh-clone slow suite: not confirmed within 3 s). The embedded bus's broker counts
+    every frame it transmits by identifier; 20 frames of the babble's identifier beyond what its
+    DBC cycle time allows (an event or unknown identifier: none) are the babble on the bus.
+    """
+
+    #: Frames of the babble's identifier beyond its own traffic that confirm it.
+    EXCESS = 20
+
+    def __init__(self, state: Any, bus: str, cid: int, normal_hz: float, node: str):
+        self.state, self.bus, self.cid, self.normal_hz, self.node = state, bus, cid, normal_hz, node
+        self.key = "0x%03X" % cid
+        self.c0: int | None = None
+        self.t0 = 0.0
+
+    @classmethod
+    def start(cls, state: Any, req: FaultRequest) -> _BabbleOnBus | None:
+        """The watch of ``req``'s babble, or None where no broker counts the bus (SocketCAN)."""
+        cfg, node = state.cfg, req.target.name
+        nc = cfg.nodes.get(node)
+        if nc is None or not nc.buses:
+            return None
+        sched_bus = cfg.schedule.bus if getattr(cfg, "schedule", None) is not None else None
+        bus = sched_bus if sched_bus in nc.buses else nc.buses[0]  # where the runtime babbles
+        if bus not in state.rigbus_buses():
+            return None
+        cid = int(req.value2 or 0) & 0x7FF
+        normal = 0.0
+        try:
+            from rig.dbc import Codec
+
+            m = Codec(cfg.bus[bus].dbc_path, bus).by_id(cid, False)
+            ct = getattr(m, "cycle_time", None) if m is not None else None
+            normal = 1000.0 / ct if ct else 0.0
+        except Exception:  # a DBC that does not load here: count every frame of the identifier
+            normal = 0.0
+        w = cls(state, bus, cid, normal, node)
+        w._count()
+        return w
+
+    def _count(self) -> int | None:
+        try:
+            st = self.state.rigbus(self.bus, {"op": "stats", "window_s": 1.0}).get("stats") or {}
+        except (RigError, OSError, ValueError):
+            return None
+        c = int((st.get("per_id") or {}).get(self.key, 0))
+        if self.c0 is None:
+            self.c0, self.t0 = c, time.monotonic()
+        return c
+
+    def check(self) -> str | None:
+        """The confirmation's text once the bus carries the babble, else None."""
+        c = self._count()
+        if c is None or self.c0 is None:
+            return None
+        dt = time.monotonic() - self.t0
+        extra = (c - self.c0) - self.normal_hz * dt
+        if extra < self.EXCESS:
+            return None
+        return (f"the bus {self.bus} carries {self.node}'s babble (identifier {self.key}: {c - self.c0} frames "
+                f"in {dt:.2f} s)")
 
 
 __all__ = ["ActiveFaults", "Before", "CONFIRM_TIMEOUT_S", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]

@@ -341,3 +341,36 @@ def test_node_fault_announcements_name_the_node_in_a_recorder_with_the_rigs_cata
            for e in read_recording(path).events if e.kind.startswith("fault")]
     assert evs == [("fault-inject", "stop", "daq1", "ok"), ("fault-clear", "stop", "daq1", "ok"),
                    ("fault-inject", "kill", "daq1", "ok")], evs
+
+
+def test_a_babble_is_confirmed_on_the_bus_by_the_broker_s_count_of_its_identifier(up):
+    """A babbling node's loop has no gaps to write its metrics in: the broker's count of the
+    babble's identifier on the node's bus confirms it (rig.faults.report._BabbleOnBus)."""
+    import can
+
+    from rig.bus import open_bus
+    from rig.config import load_config
+    from rig.faults import catalogue_for_config
+    from rig.faults.report import _BabbleOnBus
+    from rig.faults.state import RigState
+
+    cfg = load_config(ROOT / "config" / "rig.toml")
+    name = os.environ["RIG_NAME"]
+    state = RigState(cfg, name, run_dir())
+    cid = 0x7F0  # no message of dcs.dbc: all its traffic is the babble's
+    req = catalogue_for_config(cfg).request("babble", "daq1", value=2000.0, value2=float(cid))
+    watch = _BabbleOnBus.start(state, req)
+    assert watch is not None and watch.bus == "dcs" and watch.normal_hz == 0.0
+    assert watch.check() is None  # nothing of it on the bus yet
+    tx = open_bus("dcs", cfg, rig=name)
+    try:
+        for k in range(_BabbleOnBus.EXCESS + 5):
+            tx.send(can.Message(arbitration_id=cid, is_extended_id=False, data=k.to_bytes(8, "little")))
+        text = wait_for(watch.check, 10, "the broker counting the frames")
+    finally:
+        tx.shutdown()
+    assert re.fullmatch(r"the bus dcs carries daq1's babble \(identifier 0x7F0: \d+ frames in \d+\.\d\d s\)", text), text
+
+    # the command confirms a real babble (by the bus or the node's metrics, whichever first)
+    lines = ok(rig("fault", "inject", "babble", "daq1", "500", "--value2", str(cid), "--for", "1"))
+    assert lines[1].startswith("confirmed: "), lines
