@@ -523,7 +523,7 @@ class Confirmer:
     def _confirm_runtime(self, req: FaultRequest, t_sent: float, before: Before, deadline: float,
                          t0: float, *, inject: bool) -> Confirmation:
         node = req.target.name
-        on_bus = _BabbleOnBus.start(self.state, req) if inject and req.fault.name == "babble" else None
+        on_bus = BabbleOnBus.start(self.state, req) if inject and req.fault.name == "babble" else None
         while True:
             if on_bus is not None:
                 text = on_bus.check()
@@ -556,7 +556,7 @@ class Confirmer:
         return ""
 
 
-class _BabbleOnBus:
+class BabbleOnBus:
     """A babble seen where it happens: the broker's count of the babble's identifier on the node's
     bus, rising faster than that identifier's own traffic allows.
 
@@ -577,7 +577,7 @@ class _BabbleOnBus:
         self.t0 = 0.0
 
     @classmethod
-    def start(cls, state: Any, req: FaultRequest) -> _BabbleOnBus | None:
+    def start(cls, state: Any, req: FaultRequest) -> BabbleOnBus | None:
         """The watch of ``req``'s babble, or None where no broker counts the bus (SocketCAN)."""
         cfg, node = state.cfg, req.target.name
         nc = cfg.nodes.get(node)
@@ -598,10 +598,12 @@ class _BabbleOnBus:
         except Exception:  # a DBC that does not load here: count every frame of the identifier
             normal = 0.0
         w = cls(state, bus, cid, normal, node)
-        w._count()
+        w.count()  # the baseline
         return w
 
-    def _count(self) -> int | None:
+    def count(self) -> int | None:
+        """The broker's count of the identifier now (the first call sets the baseline); None when
+        the broker does not answer."""
         try:
             st = self.state.rigbus(self.bus, {"op": "stats", "window_s": 1.0}).get("stats") or {}
         except (RigError, OSError, ValueError):
@@ -613,7 +615,7 @@ class _BabbleOnBus:
 
     def check(self) -> str | None:
         """The confirmation's text once the bus carries the babble, else None."""
-        c = self._count()
+        c = self.count()
         if c is None or self.c0 is None:
             return None
         dt = time.monotonic() - self.t0
@@ -624,4 +626,4 @@ class _BabbleOnBus:
                 f"in {dt:.2f} s)")
 
 
-__all__ = ["ActiveFaults", "Before", "CONFIRM_TIMEOUT_S", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]
+__all__ = ["ActiveFaults", "BabbleOnBus", "Before", "CONFIRM_TIMEOUT_S", "Confirmation", "Confirmer", "METRICS_STALE_S", "FAULT_STATUS_WAIT_S", "SendLog"]

@@ -345,13 +345,13 @@ def test_node_fault_announcements_name_the_node_in_a_recorder_with_the_rigs_cata
 
 def test_a_babble_is_confirmed_on_the_bus_by_the_broker_s_count_of_its_identifier(up):
     """A babbling node's loop has no gaps to write its metrics in: the broker's count of the
-    babble's identifier on the node's bus confirms it (rig.faults.report._BabbleOnBus)."""
+    babble's identifier on the node's bus confirms it (rig.faults.report.BabbleOnBus)."""
     import can
 
     from rig.bus import open_bus
     from rig.config import load_config
     from rig.faults import catalogue_for_config
-    from rig.faults.report import _BabbleOnBus
+    from rig.faults.report import BabbleOnBus
     from rig.faults.state import RigState
 
     cfg = load_config(ROOT / "config" / "rig.toml")
@@ -359,12 +359,12 @@ def test_a_babble_is_confirmed_on_the_bus_by_the_broker_s_count_of_its_identifie
     state = RigState(cfg, name, run_dir())
     cid = 0x7F0  # no message of dcs.dbc: all its traffic is the babble's
     req = catalogue_for_config(cfg).request("babble", "daq1", value=2000.0, value2=float(cid))
-    watch = _BabbleOnBus.start(state, req)
+    watch = BabbleOnBus.start(state, req)
     assert watch is not None and watch.bus == "dcs" and watch.normal_hz == 0.0
     assert watch.check() is None  # nothing of it on the bus yet
     tx = open_bus("dcs", cfg, rig=name)
     try:
-        for k in range(_BabbleOnBus.EXCESS + 5):
+        for k in range(BabbleOnBus.EXCESS + 5):
             tx.send(can.Message(arbitration_id=cid, is_extended_id=False, data=k.to_bytes(8, "little")))
         text = wait_for(watch.check, 10, "the broker counting the frames")
     finally:
