@@ -572,7 +572,7 @@ class BabbleOnBus:
 
     def __init__(self, state: Any, bus: str, cid: int, normal_hz: float, node: str):
         self.state, self.bus, self.cid, self.normal_hz, self.node = state, bus, cid, normal_hz, node
-        self.key = "0x%03X" % cid
+        self.key = f"0x{cid:03X}"
         self.c0: int | None = None
         self.t0 = 0.0
 
