@@ -24,10 +24,10 @@ FAULT_STATUS_WAIT_S = 0.25
 #: Metrics older than this are stale (a node writes them at 4 Hz).
 METRICS_STALE_S = 2.0
 #: How long a command waits for its target's confirmation by default. A node writes its metrics
-#: about 3 times a second, in gaps of its loop clear of its next Tx trigger; on a machine the
-#: rig keeps busy the first metrics after a command came more than 1 s later (a fresh-clone slow
-#: suite: "act_a125's metrics do not list it within 1 s"). Confirmations that come are not
-#: slowed: the wait ends with the first metrics that show the fault.
+#: about 3 times a second, in gaps of its loop clear of its next Tx trigger, so on a busy machine
+#: the first metrics after a command can be late; confirmations that come are not slowed (the
+#: wait ends with the first metrics that show the fault). A babble is confirmed on the bus
+#: instead (:class:`BabbleOnBus`): a babbler's flood leaves its loop no gaps to write metrics in.
 CONFIRM_TIMEOUT_S = 3.0
 
 
@@ -523,7 +523,8 @@ class Confirmer:
     def _confirm_runtime(self, req: FaultRequest, t_sent: float, before: Before, deadline: float,
                          t0: float, *, inject: bool) -> Confirmation:
         node = req.target.name
-        on_bus = BabbleOnBus.start(self.state, req) if inject and req.fault.name == "babble" else None
+        on_bus = (BabbleOnBus.start(self.state, req, self.router.node_controller_bus(node))
+                  if inject and req.fault.name == "babble" else None)
         while True:
             if on_bus is not None:
                 text = on_bus.check()
@@ -577,27 +578,23 @@ class BabbleOnBus:
         self.t0 = 0.0
 
     @classmethod
-    def start(cls, state: Any, req: FaultRequest) -> BabbleOnBus | None:
-        """The watch of ``req``'s babble, or None where no broker counts the bus (SocketCAN)."""
-        cfg, node = state.cfg, req.target.name
-        nc = cfg.nodes.get(node)
-        if nc is None or not nc.buses:
-            return None
-        sched_bus = cfg.schedule.bus if getattr(cfg, "schedule", None) is not None else None
-        bus = sched_bus if sched_bus in nc.buses else nc.buses[0]  # where the runtime babbles
-        if bus not in state.rigbus_buses():
+    def start(cls, state: Any, req: FaultRequest, bus: str | None) -> BabbleOnBus | None:
+        """The watch of ``req``'s babble on ``bus`` (where the node's runtime babbles: its
+        controller bus, :meth:`rig.faults.route.Router.node_controller_bus`), or None where no
+        broker counts that bus (SocketCAN)."""
+        if bus is None or bus not in state.rigbus_buses():
             return None
         cid = int(req.value2 or 0) & 0x7FF
         normal = 0.0
         try:
             from rig.dbc import Codec
 
-            m = Codec(cfg.bus[bus].dbc_path, bus).by_id(cid, False)
+            m = Codec(state.cfg.bus[bus].dbc_path, bus).by_id(cid, False)
             ct = getattr(m, "cycle_time", None) if m is not None else None
             normal = 1000.0 / ct if ct else 0.0
         except Exception:  # a DBC that does not load here: count every frame of the identifier
-            normal = 0.0
-        w = cls(state, bus, cid, normal, node)
+            pass
+        w = cls(state, bus, cid, normal, req.target.name)
         w.count()  # the baseline
         return w
 

@@ -359,7 +359,7 @@ def test_a_babble_is_confirmed_on_the_bus_by_the_broker_s_count_of_its_identifie
     state = RigState(cfg, name, run_dir())
     cid = 0x7F0  # no message of dcs.dbc: all its traffic is the babble's
     req = catalogue_for_config(cfg).request("babble", "daq1", value=2000.0, value2=float(cid))
-    watch = BabbleOnBus.start(state, req)
+    watch = BabbleOnBus.start(state, req, "dcs")  # daq1's controller bus
     assert watch is not None and watch.bus == "dcs" and watch.normal_hz == 0.0
     assert watch.check() is None  # nothing of it on the bus yet
     tx = open_bus("dcs", cfg, rig=name)
