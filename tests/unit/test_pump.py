@@ -14,14 +14,31 @@ import time
 import uuid
 
 import can
+import pytest
 
 from rig.cli._buses import Pump
 
 
-def test_a_pump_stopped_while_its_callback_is_held_up_hands_on_every_frame_in_order():
+@pytest.fixture
+def pair():
+    """A sender and a receiver on one python-can virtual channel of this test's own."""
     channel = f"pump-{uuid.uuid4().hex}"
     tx = can.Bus(interface="virtual", channel=channel)
     rx = can.Bus(interface="virtual", channel=channel)
+    try:
+        yield tx, rx
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def send_ids(tx: can.BusABC, n: int) -> None:
+    for i in range(n):
+        tx.send(can.Message(arbitration_id=i, data=b"", is_extended_id=False))
+
+
+def test_a_pump_stopped_while_its_callback_is_held_up_hands_on_every_frame_in_order(pair):
+    tx, rx = pair
     got: list[int] = []
     inside = threading.Event()
 
@@ -31,24 +48,17 @@ def test_a_pump_stopped_while_its_callback_is_held_up_hands_on_every_frame_in_or
             time.sleep(1.5)  # held up inside the callback when stop() comes
         got.append(msg.arbitration_id)
 
-    try:
-        pump = Pump([("dcs", rx)], take).start()
-        for i in range(500):
-            tx.send(can.Message(arbitration_id=i, data=b"", is_extended_id=False))
-        assert inside.wait(5.0)
-        n = pump.stop(drain_s=5.0)
-        assert not any(t.is_alive() for t in pump.threads)
-        assert got == list(range(500))
-        assert n == pump.drained["dcs"] and 0 < n < 500
-    finally:
-        tx.shutdown()
-        rx.shutdown()
+    pump = Pump([("dcs", rx)], take).start()
+    send_ids(tx, 500)
+    assert inside.wait(5.0)
+    n = pump.stop(drain_s=5.0)
+    assert not any(t.is_alive() for t in pump.threads)
+    assert got == list(range(500))
+    assert n == pump.drained["dcs"] and 0 < n < 500
 
 
-def test_a_pump_stopped_without_a_drain_leaves_the_rest_in_the_bus():
-    channel = f"pump-{uuid.uuid4().hex}"
-    tx = can.Bus(interface="virtual", channel=channel)
-    rx = can.Bus(interface="virtual", channel=channel)
+def test_a_pump_stopped_without_a_drain_leaves_the_rest_in_the_bus(pair):
+    tx, rx = pair
     got: list[int] = []
     inside = threading.Event()
 
@@ -57,14 +67,9 @@ def test_a_pump_stopped_without_a_drain_leaves_the_rest_in_the_bus():
         time.sleep(0.3)
         got.append(msg.arbitration_id)
 
-    try:
-        pump = Pump([("dcs", rx)], take).start()
-        for i in range(50):
-            tx.send(can.Message(arbitration_id=i, data=b"", is_extended_id=False))
-        assert inside.wait(5.0)
-        assert pump.stop() == 0
-        assert got == list(range(len(got))) and 1 <= len(got) < 50
-        assert rx.recv(1.0).arbitration_id == len(got)
-    finally:
-        tx.shutdown()
-        rx.shutdown()
+    pump = Pump([("dcs", rx)], take).start()
+    send_ids(tx, 50)
+    assert inside.wait(5.0)
+    assert pump.stop() == 0
+    assert got == list(range(len(got))) and 1 <= len(got) < 50
+    assert rx.recv(1.0).arbitration_id == len(got)
