@@ -603,6 +603,9 @@ def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
             return False
         return f[19] == helper[1] and f[0] != b"Z"
 
+    deadline = time.monotonic() + 5  # it ends with the broker: when it sees its pipe close
+    while same_helper_alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not same_helper_alive()
     st = json.loads(p.stats.read_text())
     assert st["running"] is False and st["frames"] >= 3
