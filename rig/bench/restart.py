@@ -4,7 +4,8 @@ over by its warm standby (:mod:`rig.standby`), measured in the same run.
 The rig is brought up twice from the configuration: once with every restartable node's
 ``standby`` off (each restart is a fresh process) and once with it on. In each, ``--kills``
 SIGKILLs go to the nodes in turn; each is timed from the kill to the node's first frame on the
-bus again: a scheduled node's first frame in its own window of the scheduled bus (its slot),
+bus again (not counting the frames the dead process had handed to the bus before the kill:
+:func:`dead_frames_s`): a scheduled node's first frame in its own window of the scheduled bus (its slot),
 any other node's first frame of a message the DBC files name it the sender of. The frames are
 read by a listener on every bus (bus timestamps, the clock the kill is stamped with). A kill of
 the time master also times the REF gap: the longest pause between two REFs on the bus around
@@ -35,6 +36,24 @@ from rig.errors import UsageError
 
 
 # --------------------------------------------------------------------------- what to listen for
+def dead_frames_s(cfg: Any) -> dict[str, float]:
+    """node -> how long after a SIGKILL a frame the node handed to its bus before it died can
+    still appear on the bus: a scheduled node's frames go out within their window (the widest of
+    its windows), any other node's within one of its step periods (a frame waiting behind the
+    others of its batch). A frame stamped within that of the kill is not the new process's: it
+    would time a restart at 0 ms."""
+    from rig.schedule import build_schedule
+
+    sched = build_schedule(cfg)
+    out = {n: 1.0 / nc.rate_hz for n, nc in cfg.nodes.items()}
+    if sched is not None:
+        for n in out:
+            widths = [w.width_s for w in sched.windows_of_node(n)]
+            if widths:
+                out[n] = max(widths)
+    return out
+
+
 def node_frames(cfg: Any) -> dict[str, set[tuple[str, int]]]:
     """node -> {(bus, frame id)} whose arrival says the node is back: a scheduled node's slot
     messages on the scheduled bus, any other node's messages by the DBC's senders."""
@@ -149,6 +168,7 @@ def _ready(sess: RigSession, node: str, standby: bool) -> bool:
 
 def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[str], prog: Progress) -> Mode:
     ids = node_frames(cfg)
+    hold = dead_frames_s(cfg)
     from rig.schedule import build_schedule
 
     sched = build_schedule(cfg)
@@ -177,7 +197,7 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
             back = None
             while back is None and time.monotonic() < end:
                 time.sleep(0.02)
-                back = listener.first_after(t_kill, ids[node])
+                back = listener.first_after(t_kill + hold[node], ids[node])
             if back is None:
                 mode.missed.append(f"{node}: no frame in its slot within 30 s of the kill")
             else:

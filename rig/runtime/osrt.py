@@ -7,6 +7,7 @@ import ctypes
 import logging
 import os
 import sys
+import threading
 
 from rig.rtprio import priority_from_env
 
@@ -14,15 +15,39 @@ log = logging.getLogger("rig.runtime")
 
 
 def set_realtime(priority: int) -> bool:
-    """Run this process with SCHED_FIFO at ``priority`` (1..99); False when not permitted."""
+    """Run this process with SCHED_FIFO at ``priority`` (1..99); False when not permitted.
+
+    Every thread of the process takes it, not only the calling one (Linux schedules threads, and
+    a thread keeps the policy it was created with). The node's other threads (the buses' monitor
+    threads) block for as long as their broker lives, so this costs nothing while the node runs.
+    It matters when the node dies: a SIGKILLed process's memory is freed by whichever of its
+    threads exits last, and at normal priority that thread waits behind every real-time process
+    of the rig (measured on a 2-CPU machine with the rig up: 10-40 ms from the SIGKILL to the
+    exit the supervisor waits for; the supervisor cannot start the warm standby before it)."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return False
+    param = os.sched_param(int(priority))
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return True
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
     except (OSError, ValueError) as exc:
         log.info("SCHED_FIFO priority %d refused (%s): normal scheduling", priority, exc)
         return False
+    me = threading.get_native_id()
+    for tid in _threads():
+        if tid != me:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except OSError:  # (a thread that ended just now)
+                pass
+    return True
+
+
+def _threads() -> list[int]:
+    """The ids of this process's threads (Linux: ``/proc/self/task``)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except (OSError, ValueError):
+        return []
 
 
 def set_timer_slack(ns: int = 1) -> bool:

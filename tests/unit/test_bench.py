@@ -301,3 +301,17 @@ def test_rig_bench_bus_is_still_a_sub_benchmark():
     assert args.func is cli_bench._bus_run and args.quick
     args = build_parser().parse_args(["bench", "--quick", "--soak", "600"])
     assert args.func is cli_bench._rig_run and args.soak == 600.0
+
+
+def test_the_restart_bench_does_not_count_a_dead_nodes_last_frames_as_its_restart():
+    """A frame the node handed to the bus just before its SIGKILL still goes out in its window:
+    the restart bench skips that long after the kill (it timed act_a125's restart at 0.0 ms)."""
+    from rig.bench.restart import dead_frames_s
+
+    cfg = load_config("config/rig.toml")
+    sched = build_schedule(cfg)
+    hold = dead_frames_s(cfg)
+    for node in ("core", "daq1", "daq2", "act_wf", "act_a8", "act_a125"):
+        assert hold[node] == max(w.width_s for w in sched.windows_of_node(node)) > 0, node
+    assert hold["core"] == pytest.approx(1.7e-3) and hold["act_a125"] == pytest.approx(1e-3)
+    assert hold["plant"] == pytest.approx(1.0 / cfg.nodes["plant"].rate_hz)
