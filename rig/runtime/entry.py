@@ -8,9 +8,10 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 
@@ -98,6 +99,37 @@ def _load(args: argparse.Namespace):
     return cfg, rig
 
 
+def _open_all(names: Sequence[str], opener: Callable[[str], can.BusABC]) -> dict[str, can.BusABC]:
+    """Open the node's buses at once, each in a thread of its own: an open mostly waits for its
+    broker's welcome (2-12 ms each on a busy machine), and a restarted node's first frame waits
+    for all of them. Raises the first error, once every open has ended (the ones that succeeded
+    are shut down)."""
+    if len(names) < 2:
+        return {b: opener(b) for b in names}
+    done: dict[str, can.BusABC] = {}
+    errors: list[BaseException] = []
+
+    def one(b: str) -> None:
+        try:
+            done[b] = opener(b)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(b,), name=f"open-{b}") for b in names]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        for bus in done.values():
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - best effort before the error is raised
+                pass
+        raise errors[0]
+    return {b: done[b] for b in names}
+
+
 def _handle_signals(runner: RealTimeRunner, shell: NodeShell, rd: Path) -> None:
     """SIGTERM and SIGINT end the loop; SIGUSR2 is `rig trace` asking for the node's own events
     in the kernel's trace (:mod:`rig.runtime.tracemark`)."""
@@ -173,21 +205,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         node = build_node(cfg, args.node)
         set_timer_slack(1)
         writer = WriterProcess(rt_priority=1 if rt_prio else 0)
+        tt = sched.bus if sched is not None and sched.bus in nc.buses else None
+        # (built before a standby waits, 8-10 ms less after its takeover: the shell reads no
+        # clock, NodeShell.begin sets its time base when the loop starts)
+        shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd),
+                          t0=time.time(), echo={tt: True} if tt else {}, realtime=True)
+        import rig.bus as rigbus_layer
+        from rig.bus.rigbus import RigBus  # noqa: F401 - imported now (after a takeover: ~20 ms of CPU)
+
         took_over = _await_takeover(args.node, rt_prio) if args.standby else None
         if took_over is _RELEASED:
             return 0
-        t0 = time.time()
-        tt = sched.bus if sched is not None and sched.bus in nc.buses else None
-        shell = NodeShell(node, cfg, schedule=sched, key=key, freshness=lambda now: next_freshness(rd), t0=t0,
-                          echo={tt: True} if tt else {}, realtime=True)
-        import rig.bus as rigbus_layer
 
         def opener(b: str) -> can.BusABC:
             return rigbus_layer.open_bus(b, cfg.bus[b], rig=rig, receive_own_messages=(b == tt),
                                          can_filters=shell.filters(b))
 
-        for b in nc.buses:
-            buses[b] = opener(b)
+        buses.update(_open_all(nc.buses, opener))
         root = logging.getLogger()
         root.handlers[:] = [_PipeLogHandler(writer)]
         runner = RealTimeRunner(shell, buses, metrics_path=rd / "metrics" / f"{args.node}.json", opener=opener,
