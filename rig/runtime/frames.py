@@ -11,6 +11,7 @@ from collections.abc import Callable, Mapping
 import can
 
 from rig.dbc import Codec, Encoder, RxTracker
+from rig.errors import DbcError
 from rig.faults import TestCmdDecoder
 from rig.schedule import Window
 
@@ -132,6 +133,21 @@ class BusState:
         if enc is None:
             enc = self.encoders[name] = Encoder(self.codec, name)
         return enc
+
+    def warm(self, sender: str) -> int:
+        """Build now the encoders of the messages the DBC names ``sender`` a sender of (each is
+        compiled on its first use otherwise: ~1 ms inside the step or Tx trigger that sends it
+        first, the first slot of a restarted node). Returns how many were built; a message
+        the encoder cannot take is left to fail where it is used."""
+        n = 0
+        for m in self.codec.db.messages:
+            if sender in (m.senders or ()) and m.name not in self.encoders:
+                try:
+                    self.encoder(m.name)
+                except DbcError:
+                    continue
+                n += 1
+        return n
 
     def commit(self, name: str) -> None:
         """A frame of ``name`` went out: advance its alive counter."""

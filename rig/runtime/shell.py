@@ -78,6 +78,7 @@ def _bus_states(node: Node, name: str, cfg: Any, buses: Sequence[str], sched: Sc
         dec = TestCmdDecoder(catalogue) if "TEST_CMD" in names else None
         st = BusState(b, codec, tracker, float(bc.bitrate), float(bc.data_bitrate), node_subs, accept, dec)
         st.echo = bool(echo.get(b, False))
+        st.warm(name)
         out[b] = st
     return out
 

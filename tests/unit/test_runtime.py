@@ -459,3 +459,21 @@ def test_an_intermittent_node_fault_follows_the_catalogues_duty_cycle(cfg):
     assert [req.in_effect(t + dt, t) for dt, _ in pattern] == [on for _, on in pattern]
     (f,) = sh.snapshot(t + 0.15)["faults"]
     assert f["name"] == "silence" and f["on_ms"] == 100 and f["off_ms"] == 300 and f["active"] is False
+
+
+def test_a_shell_has_its_encoders_ready_before_its_first_frame_goes_out(cfg, monkeypatch):
+    """The encoders of the messages a node sends are compiled when its shell is built, not inside
+    the first step or Tx trigger that sends one (about 1 ms each: a restarted node's first slot)."""
+    import rig.dbc as dbc
+
+    compiled: list[object] = []
+    real = dbc._compile_packer
+    monkeypatch.setattr(dbc, "_compile_packer", lambda layout: compiled.append(layout) or real(layout))
+    sh = shell(cfg, "m1")
+    built = len(compiled)
+    assert built >= 2  # m1 sends T1_DATA and, as time master, REF
+    sent = []
+    for k in range(1, 400):  # 0.2 s of the toy schedule: REFs of its own (it takes the master role) and its slots
+        sent += sh.run(0.0005 * k)
+    names = {o.msg.arbitration_id for o in sent}
+    assert len(names) >= 2 and len(compiled) == built, (names, len(compiled), built)
