@@ -74,12 +74,16 @@ def test_an_impossible_design_point_is_a_config_error():
 
 
 def test_the_stored_fit_is_what_the_model_gives(lin):
-    """fit.json's residuals are recomputed from the model, entry by entry (the record is true)."""
+    """fit.json's residuals are recomputed from the model, entry by entry (the record is true).
+
+    To 1e-5 of each entry: the linearisation's finite differences move in the 6th digit from one
+    NumPy/SciPy release to the next (numpy 2.4.6 with scipy 1.17.1 gave A21 -487.97453 where the
+    record, written with an earlier pair, says -487.97427)."""
     stored = json.loads(FIT_FILE.read_text())
     ea, eb = relative_errors(lin)
-    np.testing.assert_allclose(ea, stored["residuals"]["A"], atol=1e-6)
-    np.testing.assert_allclose(eb, stored["residuals"]["B"], atol=1e-6)
-    assert stored["max_abs_residual"] == pytest.approx(max(np.abs(ea).max(), np.abs(eb).max()), abs=1e-6)
+    np.testing.assert_allclose(ea, stored["residuals"]["A"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(eb, stored["residuals"]["B"], rtol=1e-5, atol=1e-6)
+    assert stored["max_abs_residual"] == pytest.approx(max(np.abs(ea).max(), np.abs(eb).max()), rel=1e-5, abs=1e-6)
 
 
 def test_the_steady_state_gains_are_eq45s(lin):
@@ -213,7 +217,7 @@ def test_rig_design_clm_json(capsys):
     assert np.array(d["A"]).shape == (2, 2) and np.array(d["B"]).shape == (2, 3)
     assert d["A_eq45"] == A45.tolist() and d["B_eq45"] == B45.tolist()
     stored = json.loads(FIT_FILE.read_text())
-    assert d["max_abs_rel_err"] == pytest.approx(stored["max_abs_residual"], abs=1e-5)
+    assert d["max_abs_rel_err"] == pytest.approx(stored["max_abs_residual"], rel=1e-5)  # (see the stored-fit test)
     assert d["within_tolerance"] == (d["max_abs_rel_err"] <= 0.05)
     np.testing.assert_allclose(d["dc_gain"], d["dc_gain_eq45"], rtol=0.01)
     assert main(["design", "--clm"]) == 0
