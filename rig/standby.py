@@ -7,8 +7,9 @@ sends its first frame. A standby (``python -m rig.runtime ... --standby``, start
 supervisor for every node with ``[nodes.NAME].standby = true``) does all of that once, at
 normal priority, says ``R`` on its control socket (its standard input, one end of a socket
 pair) and blocks reading it, using no CPU. When the node dies, the supervisor writes ``G``: the
-standby builds the node's shell with a fresh time base, connects to the buses, takes the node's
-real-time priority and runs, from the node's configured initial state. The supervisor then
+standby (its node and shell built, their encoders compiled, the bus backend imported) takes the
+node's real-time priority, connects to the buses (all at once) and runs from the node's
+configured initial state, its time base set as its loop starts. The supervisor then
 starts the next standby in the background. A standby whose socket closes (the supervisor
 stopped or died) exits.
 

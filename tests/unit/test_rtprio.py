@@ -72,3 +72,31 @@ def test_a_broker_still_starts_at_its_priority(tmp_path):
     if policy == os.SCHED_OTHER:
         pytest.skip("SCHED_FIFO not permitted here")
     assert (policy, prio, passed) == (os.SCHED_FIFO, 45, None)
+
+
+_ALL_THREADS = """
+import json, os, sys, threading
+from rig.runtime.osrt import set_realtime
+hold = threading.Event()
+t = threading.Thread(target=hold.wait, daemon=True)
+t.start()
+ok = set_realtime(3)
+tids = [int(x) for x in os.listdir("/proc/self/task")]
+print(json.dumps({"ok": ok, "threads": {str(i): [os.sched_getscheduler(i), os.sched_getparam(i).sched_priority] for i in tids}}))
+hold.set()
+"""
+
+
+def test_set_realtime_gives_every_thread_of_the_process_the_priority():
+    """Not only the calling thread: a SIGKILLed node's memory is freed by whichever of its threads
+    exits last, and at normal priority the buses' monitor threads made that wait behind the rig."""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _ALL_THREADS], capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path)))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    if not out["ok"]:
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert len(out["threads"]) >= 2
+    assert all(v == [os.SCHED_FIFO, 3] for v in out["threads"].values()), out
