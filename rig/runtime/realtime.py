@@ -531,19 +531,30 @@ class RealTimeRunner:
         shell.metrics.wake_error.add(t_spin, t_spin - (t_next - self.spin_s))
         if shell.marks.on:
             shell.marks.mark("wake", planned=t_next - self.spin_s, trigger=t_next)
-        if tt is not None and shell.awaiting_own_ref and tt in self.buses:
+        wait_s = shell.echo_wait_s(t_next) if tt is not None and tt in self.buses else 0.0
+        if wait_s > 0 and shell.awaiting_own_ref:
             # the time master's REF is not back yet: its start on the bus moves this trigger
             # (TTCAN's master follows its own reference message too), so look for the echo while
-            # spinning, and plan again when it has come (until a little past the trigger: the REF
-            # may still be waiting for the bus, and then the cycle has not begun)
+            # spinning, and plan again when it has come. Until the trigger's Tx enable has passed:
+            # the REF may still be waiting for the bus, and then the cycle has not begun. Without
+            # it by then the slot is lost, not sent: sent, it could follow the late REF onto the
+            # bus before its window.
             moved = False
-            limit = t_next + shell.echo_wait_s(t_next)
+            limit = t_next + wait_s
+            threaded = tt in self._queues  # (read by a thread of its own: give it the GIL)
             while clock() < limit:
+                if threaded:
+                    time.sleep(0)
                 self._drain(tt)
                 if not shell.awaiting_own_ref:
                     moved = shell.next_event(clock())[0] != t_next
                     break
             if moved:
+                return
+            if shell.awaiting_own_ref:
+                shell.drop_trigger(clock(), f"its own REF not on the bus {wait_s * 1e6:.0f} us after the Tx trigger")
+                if self._boosted:
+                    self._boost(False)
                 return
         while clock() < t_next:
             pass

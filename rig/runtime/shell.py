@@ -214,8 +214,14 @@ class NodeShell:
 
     def echo_wait_s(self, t: float) -> float:
         """How long past the Tx trigger at ``t`` the master may wait for its own REF to come back
-        (half the window's Tx enable; 0 when ``t`` is not a Tx trigger)."""
+        (the window's Tx enable; 0 when ``t`` is not a Tx trigger)."""
         return self.tx.echo_wait_s(t)
+
+    def drop_trigger(self, now: float, why: str) -> None:
+        """Give up the next Tx trigger: its slot is lost, nothing is sent (a time master whose own
+        REF has not shown on the bus cannot place its slot: sent anyway, the frame may go out
+        right behind a late REF, before its window)."""
+        self.tx.drop(now, self.cycle_count, why)
 
     def expected_ref_s(self) -> float | None:
         """When the next REF is due on the bus (None: not synchronised, it may come any time)."""

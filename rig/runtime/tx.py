@@ -112,10 +112,19 @@ class TxPlan:
         return self.arbitrating[0] if self.arbitrating else None
 
     def echo_wait_s(self, t: float) -> float:
-        """Half the Tx enable of the trigger at ``t`` (0 when ``t`` is not the next trigger)."""
+        """The Tx enable of the trigger at ``t`` (0 when ``t`` is not the next trigger): how long
+        a time master may wait for its own REF to show on the bus before it serves the trigger."""
         if self.triggers and self.triggers[0].t == t:
-            return 0.5 * self.triggers[0].window.tx_enable_s
+            return self.triggers[0].window.tx_enable_s
         return 0.0
+
+    def drop(self, now: float, cc: int, why: str) -> None:
+        """Give up the next Tx trigger at ``now``: its slot is lost (``why`` goes to the log)."""
+        tr = self.triggers.pop(0)
+        w = tr.window
+        self.metrics.lost(tr.t, w.name, now - tr.t, cc=cc, enable_s=w.tx_enable_s)
+        self.limit("lost", now, "%s: slot %s lost (%s)", self.name, w.name, why)
+        self._prepared = None
 
     def slot_fresh(self, w: Window, cc: int) -> bool:
         fresh = self.fresh

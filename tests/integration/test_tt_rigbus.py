@@ -40,6 +40,11 @@ pytestmark = pytest.mark.integration
 NODES = ("m1", "m2", "n3", "n4")
 #: SCHED_FIFO priorities as the supervisor gives them ([nodes.*].rt_priority, [supervisor].broker_rt_priority)
 RT_NODE, RT_BROKER = 20, 30
+#: the scheduled bus's broker above the slots, as the CPU plan requires of every rig
+#: (rig.cpuplan: [supervisor].slot_rt_priority 50 + 5, the shipped [bus.dcs].broker_rt_priority):
+#: below them, a time master spinning at the slot priority for its REF's echo starves the
+#: broker that would deliver it (at 30 it lost T1_DATA or sent it outside its window)
+RT_TT_BROKER = 55
 
 
 def realtime(pid: int, prio: int) -> None:
@@ -153,7 +158,7 @@ class Rig:
         for bus in ("tt", "io"):
             pid = broker_pid(self.rig, bus)
             if pid:
-                realtime(pid, RT_BROKER)
+                realtime(pid, RT_TT_BROKER if bus == "tt" else RT_BROKER)
 
     def spy(self) -> None:
         from rig.bus import open_bus
