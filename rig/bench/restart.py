@@ -9,7 +9,9 @@ bus again (not counting the frames the dead process had handed to the bus before
 any other node's first frame of a message the DBC files name it the sender of. The frames are
 read by a listener on every bus (bus timestamps, the clock the kill is stamped with). A kill of
 the time master also times the REF gap: the longest pause between two REFs on the bus around
-it, in basic cycles (the backup master's takeover).
+it, in basic cycles (the backup master's takeover). Each kill also times the dying process's own
+exit (SIGKILL until its pidfd is readable: its threads gone, its memory freed), which comes
+before anything can take its place.
 
 Before each kill the benchmark waits until the node sends again and, with standbys, until its
 standby is ready, so every kill finds the rig whole.
@@ -18,6 +20,7 @@ standby is ready, so every kill finds the rig whole.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import tempfile
 import threading
@@ -134,6 +137,8 @@ class Mode:
 
     name: str
     restart_ms: list[float] = field(default_factory=list)
+    #: SIGKILL to the process's exit (its teardown: nothing can take its place before it)
+    exit_ms: list[float] = field(default_factory=list)
     by_node: dict[str, list[float]] = field(default_factory=dict)
     ref_gap_cycles: list[float] = field(default_factory=list)
     missed: list[str] = field(default_factory=list)
@@ -148,6 +153,26 @@ def variant(cfg: Any, standby: bool, directory: Path) -> Path:
         nc["standby"] = bool(standby and cfg.nodes[name].restart)
     return write_config(raw, directory / f"restart-{'standby' if standby else 'cold'}.toml",
                         f"{Path(cfg.path).resolve()} with standby = {str(standby).lower()}")
+
+
+def _pidfd(pid: int) -> int | None:
+    """A pidfd of ``pid`` (Linux 5.3+), None where there is none."""
+    try:
+        return os.pidfd_open(pid)
+    except (OSError, AttributeError):
+        return None
+
+
+def _exit_s(fd: int | None, t_kill: float, timeout_s: float = 5.0) -> float | None:
+    """Seconds from ``t_kill`` until the process behind ``fd`` has exited (its pidfd readable:
+    every thread gone, its memory freed); None without a pidfd or when it takes longer."""
+    if fd is None:
+        return None
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout_s)
+        return time.time() - t_kill if ready else None
+    finally:
+        os.close(fd)
 
 
 def _wait(pred, timeout_s: float) -> bool:
@@ -191,8 +216,12 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
             st = sess.status()
             pid, master = st["nodes"][node]["pid"], st.get("time_master")
             time.sleep(0.3)  # a few cycles of the whole rig before the kill
+            fd = _pidfd(pid)
             t_kill = time.time()
             os.kill(pid, signal.SIGKILL)
+            exit_s = _exit_s(fd, t_kill)
+            if exit_s is not None:
+                mode.exit_ms.append(exit_s * 1e3)
             end = time.monotonic() + 30.0
             back = None
             while back is None and time.monotonic() < end:
@@ -235,7 +264,8 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict
     with tempfile.TemporaryDirectory(prefix="rigbench-restart-") as d:
         for standby in (False, True):
             m = run_mode(cfg, variant(cfg, standby, Path(d)), standby, kills, nodes, prog)
-            res[m.name] = {"restart_ms": pct(m.restart_ms), "ref_gap_cycles": pct(m.ref_gap_cycles),
+            res[m.name] = {"restart_ms": pct(m.restart_ms), "exit_ms": pct(m.exit_ms),
+                           "ref_gap_cycles": pct(m.ref_gap_cycles),
                            "by_node": {n: pct(v) for n, v in m.by_node.items()}, "missed": m.missed,
                            "run_dir_kept": m.run_dir,
                            "samples_ms": [round(x, 1) for x in m.restart_ms]}
@@ -255,6 +285,11 @@ def report(res: dict[str, Any]) -> str:
                      f"{(g['max'] if g['n'] else float('nan')):20.2f}  {len(res[mode]['missed'])}"
                      f"   goal max <= {goal:g} ms: {'met' if r['max'] is not None and r['max'] <= goal and not res[mode]['missed'] else 'NOT met'}")
     lines.append(f"ratio p50 cold / standby: {res['ratio_p50_cold_to_standby']}")
+    for mode in ("cold", "standby"):
+        e = res[mode]["exit_ms"]
+        if e["n"]:
+            lines.append(f"{mode}: SIGKILL to the process's exit (its teardown, before which nothing can replace "
+                         f"it) p50 {e['p50']:.1f} ms, max {e['max']:.1f} ms")
     for mode in ("cold", "standby"):
         for m in res[mode]["missed"]:
             lines.append(f"{mode}: {m}")

@@ -31,6 +31,7 @@ def test_restart_bench_times_cold_and_standby_restarts(tmp_path):
         assert r["missed"] == [], (mode, r)
         assert r["restart_ms"]["n"] == 2 and set(r["by_node"]) == {"core", "daq1"}
         assert all(0.0 < x < 30_000.0 for x in r["samples_ms"])
+        assert r["exit_ms"]["n"] == 2 and 0.0 < r["exit_ms"]["max"] < min(r["samples_ms"]), r["exit_ms"]
         assert r["ref_gap_cycles"]["n"] >= 1  # core, the time master, was killed (daq1 may have been since)
         assert 0.0 < r["ref_gap_cycles"]["max"] < 50.0
     # a cold start includes the configured 0.5 s backoff; a standby is told at once
