@@ -19,10 +19,19 @@ _STOPPING = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class Signals:
-    """Signal handling of a long-running command, restored when it is done (see the module doc)."""
+    """Signal handling of a long-running command, restored when it is done (see the module doc).
 
-    def __init__(self):
+    ``reraise=True``: an interrupt that came in the block is raised again as KeyboardInterrupt when
+    the block ends without one. Python drops an exception raised inside a finalizer ("Exception
+    ignored in: <function Popen.__del__ ...>"), so a Ctrl-C that lands while the garbage
+    collector runs one would otherwise be lost, and the command would exit 0 as if it had run to
+    its end (seen in CI: `rig run` interrupted while its rig went down)."""
+
+    def __init__(self, reraise: bool = False):
         self._saved: dict = {}
+        self.reraise = reraise
+        #: an interrupt (SIGINT, SIGTERM, SIGHUP) came while the block ran
+        self.interrupted = False
 
     def _set(self, sig, handler) -> None:
         if threading.current_thread() is not threading.main_thread():
@@ -35,10 +44,11 @@ class Signals:
 
     def __enter__(self) -> Signals:
         def _raise(signum, frame):
+            self.interrupted = True
             raise KeyboardInterrupt
 
-        self._set(signal.SIGTERM, _raise)
-        self._set(signal.SIGHUP, _raise)
+        for sig in _STOPPING:  # (SIGINT as Python's own handler does it, noted)
+            self._set(sig, _raise)
         return self
 
     def quiet(self) -> None:
@@ -50,10 +60,12 @@ class Signals:
         for sig in _STOPPING:
             self._set(sig, lambda signum, frame: got.append(signum))
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type=None, *exc) -> None:
         for sig, old in self._saved.items():
             signal.signal(sig, old)
         self._saved.clear()
+        if self.reraise and self.interrupted and exc_type is None:
+            raise KeyboardInterrupt
 
 
 @contextmanager

@@ -90,7 +90,7 @@ def _agree_line(runs: dict, a: str, b: str) -> list[str]:
 def main(args) -> int:
     from rig.signals import Signals
 
-    with Signals():  # SIGTERM and SIGHUP stop the demo like Ctrl-C: each rig goes down, nothing is left
+    with Signals(reraise=True):  # SIGTERM and SIGHUP stop the demo like Ctrl-C: each rig goes down, nothing is left
         return _main(args)
 
 

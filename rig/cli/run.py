@@ -104,7 +104,7 @@ def print_result(res: scn.Result, out=sys.stdout) -> None:
 def main(args) -> int:
     from rig.signals import Signals
 
-    with Signals():  # SIGTERM and SIGHUP stop the run like Ctrl-C: the rig goes down, nothing is left
+    with Signals(reraise=True):  # SIGTERM and SIGHUP stop the run like Ctrl-C: the rig goes down, nothing is left
         return _main(args)
 
 

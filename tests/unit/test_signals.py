@@ -37,3 +37,24 @@ def test_deferred_interrupts_finish_the_block_then_raise(sig):
 def test_deferred_interrupts_without_a_signal_raise_nothing():
     with deferred_interrupts():
         pass
+
+
+class _InterruptedFinalizer:
+    """An object whose finalizer is where a Ctrl-C lands (as on a Popen collected at that moment)."""
+
+    def __del__(self):
+        signal.raise_signal(signal.SIGINT)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # (the dropped one: the point)
+def test_an_interrupt_swallowed_by_a_finalizer_is_raised_when_the_block_ends():
+    with pytest.raises(KeyboardInterrupt):
+        with Signals(reraise=True) as sig:
+            obj = _InterruptedFinalizer()
+            del obj  # the KeyboardInterrupt raised in __del__ is dropped by Python ("Exception ignored")
+            assert sig.interrupted
+    # without reraise the block runs to its end as if nothing had come: what `rig run` did
+    with Signals() as sig:
+        obj = _InterruptedFinalizer()
+        del obj
+    assert sig.interrupted
