@@ -39,15 +39,12 @@ from rig.errors import UsageError
 
 
 # --------------------------------------------------------------------------- what to listen for
-def dead_frames_s(cfg: Any) -> dict[str, float]:
+def dead_frames_s(cfg: Any, sched: Any) -> dict[str, float]:
     """node -> how long after a SIGKILL a frame the node handed to its bus before it died can
     still appear on the bus: a scheduled node's frames go out within their window (the widest of
     its windows), any other node's within one of its step periods (a frame waiting behind the
     others of its batch). A frame stamped within that of the kill is not the new process's: it
-    would time a restart at 0 ms."""
-    from rig.schedule import build_schedule
-
-    sched = build_schedule(cfg)
+    would time a restart at 0 ms. ``sched``: ``cfg``'s schedule (None without one)."""
     out = {n: 1.0 / nc.rate_hz for n, nc in cfg.nodes.items()}
     if sched is not None:
         for n in out:
@@ -193,10 +190,10 @@ def _ready(sess: RigSession, node: str, standby: bool) -> bool:
 
 def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[str], prog: Progress) -> Mode:
     ids = node_frames(cfg)
-    hold = dead_frames_s(cfg)
     from rig.schedule import build_schedule
 
     sched = build_schedule(cfg)
+    hold = dead_frames_s(cfg, sched)
     ref_id = (sched.bus, sched.ref.frame_id) if sched is not None else None
     mode = Mode("standby" if standby else "cold")
     sess = RigSession(config, f"bench{os.getpid()}-{mode.name}")

@@ -120,10 +120,14 @@ class TxPlan:
 
     def drop(self, now: float, cc: int, why: str) -> None:
         """Give up the next Tx trigger at ``now``: its slot is lost (``why`` goes to the log)."""
-        tr = self.triggers.pop(0)
+        self._lose(self.triggers.pop(0), now, cc, "%s", why)
+
+    def _lose(self, tr: TxTrigger, now: float, cc: int, why: str, *args: object) -> None:
+        """Trigger ``tr`` (taken off the list) was not served: count its slot lost and log it
+        (rate-limited; ``why % args`` is the reason in brackets)."""
         w = tr.window
         self.metrics.lost(tr.t, w.name, now - tr.t, cc=cc, enable_s=w.tx_enable_s)
-        self.limit("lost", now, "%s: slot %s lost (%s)", self.name, w.name, why)
+        self.limit("lost", now, f"%s: slot %s lost ({why})", self.name, w.name, *args)
         self._prepared = None
 
     def slot_fresh(self, w: Window, cc: int) -> bool:
@@ -206,10 +210,8 @@ class TxPlan:
             self.metrics.count("silenced_slots")
             return False
         if now - tr.t > w.tx_enable_s + 1e-9:
-            self.metrics.lost(tr.t, w.name, now - tr.t, cc=cc, enable_s=w.tx_enable_s)
-            self.limit("lost", now, "%s: slot %s lost (Tx trigger served %.0f us late, Tx enable %.0f us)",
-                       self.name, w.name, (now - tr.t) * 1e6, w.tx_enable_s * 1e6)
-            self._prepared = None
+            self._lose(tr, now, cc, "Tx trigger served %.0f us late, Tx enable %.0f us",
+                       (now - tr.t) * 1e6, w.tx_enable_s * 1e6)
             return False
         prep = self._prepared
         self._prepared = None

@@ -310,7 +310,7 @@ def test_the_restart_bench_does_not_count_a_dead_nodes_last_frames_as_its_restar
 
     cfg = load_config("config/rig.toml")
     sched = build_schedule(cfg)
-    hold = dead_frames_s(cfg)
+    hold = dead_frames_s(cfg, sched)
     for node in ("core", "daq1", "daq2", "act_wf", "act_a8", "act_a125"):
         assert hold[node] == max(w.width_s for w in sched.windows_of_node(node)) > 0, node
     assert hold["core"] == pytest.approx(1.7e-3) and hold["act_a125"] == pytest.approx(1e-3)
