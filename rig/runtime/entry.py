@@ -17,7 +17,8 @@ import can
 
 from rig.errors import RigError, UsageError
 from rig.metrics import WriterProcess
-from rig.runtime.osrt import background, deferred_realtime, request_cpu_latency, set_realtime, set_timer_slack
+from rig.runtime.osrt import (background, deferred_realtime, request_cpu_latency, set_realtime, set_timer_slack,
+                              startup_account)
 from rig.runtime.realtime import RealTimeRunner
 from rig.runtime.shell import NodeShell
 from rig.schedule import build_schedule
@@ -163,6 +164,15 @@ def _await_takeover(node: str, rt_prio: int) -> float:
     return took_over
 
 
+def _started() -> str:
+    """The cold start's account for the "running" line: its CPU, and how long it waited for one."""
+    a = startup_account()
+    if a is None:
+        return ""
+    return (f", started in {a['wall_s']:.2f} s: {a['cpu_s']:.2f} s of CPU, "
+            f"{a['wait_s']:.2f} s waiting for a CPU")
+
+
 def _run_profiled(runner: RealTimeRunner, duration: float | None, node: str) -> None:
     """Run the loop, sampled by :mod:`rig.cpuprofile` when ``$RIG_CPU_PROFILE`` is set."""
     from rig import cpuprofile
@@ -229,7 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rt = _settle(runner, rt_prio, cfg.supervisor.cpu_latency_us)
         _renice(args.node, nc.nice)
         _handle_signals(runner, shell, rd)
-        since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else ""
+        since = f", {(time.perf_counter() - took_over) * 1e3:.0f} ms after the takeover" if took_over else _started()
         log.info("%s: running (node id %d, %g Hz, buses %s%s%s%s)", args.node, nc.node_id, nc.rate_hz,
                  ", ".join(nc.buses), f", scheduled on {tt}" if tt else "", rt, since)
         _run_profiled(runner, args.duration, args.node)

@@ -103,6 +103,33 @@ def background(on: bool) -> bool:
         return False
 
 
+def startup_account() -> dict[str, float] | None:
+    """What this process's start-up cost until now, from the kernel's own accounts: ``wall_s``
+    since the exec, ``cpu_s`` (user and system, every thread) and ``wait_s``, the time its main
+    thread was runnable but waiting for a CPU (``/proc/self/schedstat``'s run delay). A start
+    whose wall time is mostly ``wait_s`` was held up by what else ran, not by its own work. None
+    where /proc does not give them.
+
+    >>> a = startup_account()                                          # doctest: +SKIP
+    >>> sorted(a)                                                      # doctest: +SKIP
+    ['cpu_s', 'wait_s', 'wall_s']
+    """
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            stat = f.read()
+        with open("/proc/uptime", "rb") as f:
+            uptime = float(f.read().split()[0])
+        with open("/proc/self/schedstat", "rb") as f:
+            run_delay_ns = int(f.read().split()[1])
+        # the fields after the command's closing parenthesis; starttime is field 22 of stat(5)
+        start_ticks = int(stat[stat.rindex(b")") + 2:].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+    t = os.times()
+    return {"wall_s": max(uptime - start_ticks / os.sysconf("SC_CLK_TCK"), 0.0),
+            "cpu_s": t.user + t.system, "wait_s": run_delay_ns * 1e-9}
+
+
 #: Linux's PM QoS device: while a process holds it open with a value written, no CPU enters an
 #: idle state whose exit latency is above that many microseconds.
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"

@@ -100,3 +100,34 @@ def test_set_realtime_gives_every_thread_of_the_process_the_priority():
         pytest.skip("SCHED_FIFO not permitted here")
     assert len(out["threads"]) >= 2
     assert all(v == [os.SCHED_FIFO, 3] for v in out["threads"].values()), out
+
+
+_BURN = ("import os, json, time\n"
+         "os.sched_setaffinity(0, {{{cpu}}})\n"
+         "t0 = time.process_time()\n"
+         "while time.process_time() - t0 < 0.4:\n"
+         "    pass\n"
+         "from rig.runtime.osrt import startup_account\n"
+         "print(json.dumps(startup_account()))\n")
+
+
+@needs_normal
+def test_startup_account_tells_cpu_work_from_waiting_for_a_cpu():
+    """The "running" line's start-up account: two processes that each burn 0.4 s of CPU on one
+    shared CPU must each show that CPU time and, since they took turns, time spent waiting."""
+    import subprocess
+
+    cpu = sorted(os.sched_getaffinity(0))[0]
+    procs = [subprocess.Popen([sys.executable, "-c", _BURN.format(cpu=cpu)], stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    got = []
+    for p in procs:
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 0
+        got.append(json.loads(out))
+    for a in got:
+        assert set(a) == {"wall_s", "cpu_s", "wait_s"}
+        assert 0.35 <= a["cpu_s"] <= 2.0, a
+        assert 0.0 <= a["wait_s"] <= a["wall_s"] + 0.05, a
+        assert a["wall_s"] >= a["cpu_s"] - 0.05, a  # one thread: no more CPU than wall time
+    assert max(a["wait_s"] for a in got) >= 0.1, got  # one of them waited for the other
