@@ -161,6 +161,9 @@ class Proc:
     reason: str = ""
     #: A broker that a client had started before ours could bind: watched by pid, not owned.
     adopted_pid: int | None = None
+    #: The exit of ``popen`` is recorded (:meth:`record_exit`). Its returncode cannot say so:
+    #: :meth:`alive` polls too, and the poll that sees the exit sets it before the reaper looks.
+    exit_recorded: bool = False
 
     @property
     def name(self) -> str:
@@ -217,6 +220,7 @@ class Proc:
         """``popen`` is now this process (just started, or a warm standby told to take over at
         wall time ``now``): it starts afresh."""
         self.popen = popen
+        self.exit_recorded = False
         self.started_wall = now
         self.started_mono = time.monotonic()
         self.state = "starting" if self.spec.heartbeat or isinstance(self.spec, BrokerProcess) else "running"
@@ -238,6 +242,7 @@ class Proc:
         info["reason"] = how
         info["last_log_line"] = line
         self.last_exit = info
+        self.exit_recorded = True
         self.kill_at = None
         self.suspended = False
         ev = ExitEvent(rc, how, line, self.stopping)

@@ -282,9 +282,9 @@ class Supervisor:
                     p.adopted_pid = None
                     self.process_exited(p, 0, now, how="adopted broker exited")
                 continue
-            if p.popen is None or p.popen.returncode is not None:
+            if p.popen is None or p.exit_recorded:
                 continue
-            rc = p.popen.poll()
+            rc = p.popen.poll()  # (or the returncode of an exit that an alive() check saw first)
             if rc is None:
                 continue
             self.process_exited(p, rc, now)

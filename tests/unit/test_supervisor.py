@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -20,7 +23,7 @@ from rig.processes import (
     rig_processes,
     write_effective_config,
 )
-from rig.rundir import acquire_pid_file
+from rig.rundir import acquire_pid_file, pid_alive
 from rig.supervisor import (
     AlreadyUp,
     Proc,
@@ -206,3 +209,39 @@ def test_restart_policy_alone_with_time_as_input(tmp_path):
     q.reason = p.reason
     policy.after_crash(q, ExitEvent(-signal.SIGKILL, "killed by SIGKILL", "x", "watchdog"), 0.0)
     assert (q.state, q.reason) == ("restarting", "heartbeat 9.0 s old (watchdog_s = 3)")
+
+
+@pytest.mark.parametrize("first_poller", ["watchdog", "alive"])
+def test_a_death_another_check_polled_first_is_still_handled_by_the_reaper(tmp_path, first_poller):
+    """``Proc.alive()`` polls the Popen, and a poll that sees the exit reaps the child and sets its
+    returncode. A node that died between ``_reap``'s poll and the watchdog's ``alive()`` in the same
+    loop pass was then skipped by every later ``_reap`` (returncode already set): its death was never
+    recorded, its state stayed "running" (pid None) and it was never restarted."""
+    cfg = load_config(config(tmp_path))
+    sup = Supervisor(cfg, "unit")
+    p = proc_for(sup, "act_a8")
+    sup.procs = {p.name: p}
+    popen = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        p.took_over(popen, time.time())
+        p.state, p.ever_ran = "running", True
+        sup._reap(time.monotonic())  # the loop's reaper: alive
+        assert p.state == "running" and p.last_exit is None
+        popen.kill()  # it dies now, after the reaper's poll of it
+        deadline = time.monotonic() + 10.0
+        while pid_alive(popen.pid) and time.monotonic() < deadline:  # until it is a zombie
+            time.sleep(0.01)
+        if first_poller == "watchdog":  # later in the same pass, the watchdog polls it first
+            sup._watchdog(time.monotonic())
+        else:
+            assert not p.alive()
+        assert popen.returncode == -signal.SIGKILL  # reaped by that poll
+        sup._reap(time.monotonic())  # the next pass
+        assert p.state == "restarting", (p.state, p.last_exit)
+        assert p.last_exit["signal"] == "SIGKILL"
+        sup._reap(time.monotonic())  # and only once
+        assert p.crash_times and len(p.crash_times) == 1
+    finally:
+        if popen.returncode is None:
+            popen.kill()
+            popen.wait()
