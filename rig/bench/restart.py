@@ -119,6 +119,15 @@ class Listener:
             ts = [t for t in self.frames.get(ident, ()) if t0 <= t <= t1]
         return max((b - a for a, b in zip(ts, ts[1:])), default=0.0)
 
+    def across(self, t: float, ident: tuple[str, int]) -> float | None:
+        """The pause between the last frame ``ident`` stamped at or before ``t`` and the first one
+        after it (None: not both seen)."""
+        with self._lock:
+            ts = list(self.frames.get(ident, ()))
+        before = [x for x in ts if x <= t]
+        after = next((x for x in ts if x > t), None)
+        return after - before[-1] if before and after is not None else None
+
     def close(self) -> None:
         self._stop = True
         for t in self._threads:
@@ -138,14 +147,20 @@ class Mode:
     exit_ms: list[float] = field(default_factory=list)
     by_node: dict[str, list[float]] = field(default_factory=dict)
     ref_gap_cycles: list[float] = field(default_factory=list)
+    #: a kill of the time master: its last REF before the kill to the first REF after it (the backup's)
+    takeover_cycles: list[float] = field(default_factory=list)
     missed: list[str] = field(default_factory=list)
     #: the run directory, kept when a kill went wrong (its logs say why)
     run_dir: str | None = None
 
 
-def variant(cfg: Any, standby: bool, directory: Path) -> Path:
+def variant(cfg: Any, standby: bool, directory: Path, kills: int = 0) -> Path:
+    """The configuration of one mode; ``kills``: the crash-loop limit is raised to let that many
+    kills of one node be restarted (the bench times restarts, not the supervisor's limit)."""
     raw = raw_with_paths(cfg)
     raw.setdefault("rig", {})["run_root"] = bench_run_root(cfg)
+    sup = raw.setdefault("supervisor", {})
+    sup["max_restarts"] = max(int(cfg.supervisor.max_restarts), kills + 1)
     for name, nc in raw.get("nodes", {}).items():
         nc["standby"] = bool(standby and cfg.nodes[name].restart)
     return write_config(raw, directory / f"restart-{'standby' if standby else 'cold'}.toml",
@@ -210,6 +225,10 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
                 mode.missed.append(f"{node}: not running{' with a ready standby' if standby else ''} within 90 s")
                 prog.update(f"[{i + 1}/{kills}] {node}: {mode.missed[-1]}", force=True)
                 continue
+            if sched is not None and sched.masters and node == sched.masters[0]:
+                # the primary master, restarted, takes the role back within a few cycles: kill it as
+                # the master, so that each of its kills times the backup's takeover
+                _wait(lambda n=node: sess.status().get("time_master") == n, 15)
             st = sess.status()
             pid, master = st["nodes"][node]["pid"], st.get("time_master")
             time.sleep(0.3)  # a few cycles of the whole rig before the kill
@@ -233,6 +252,9 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
                 if node == master and ref_id is not None:
                     gap = listener.longest_gap(t_kill - 0.1, back + 0.2, ref_id)
                     mode.ref_gap_cycles.append(gap / sched.cycle_s)
+                    took = listener.across(t_kill, ref_id)
+                    if took is not None:
+                        mode.takeover_cycles.append(took / sched.cycle_s)
             prog.update(f"[{i + 1}/{kills}] {node}: {'not back in 30 s' if back is None else f'{ms:.0f} ms'}", force=True)
         prog.done(f"{len(mode.restart_ms)} of {kills} back")
     finally:
@@ -247,7 +269,10 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
 
 
 # --------------------------------------------------------------------------- the benchmark
-def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict[str, Any]:
+def run(kills: int = 20, config: str | None = None, quiet: bool = False,
+        only: Sequence[str] = ()) -> dict[str, Any]:
+    """Both modes' figures; ``only``: kill just these nodes (in turn), e.g. the time master 20 times
+    for its backup's takeover."""
     from rig.config import load_config
 
     if kills < 1:
@@ -256,16 +281,26 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False) -> dict
     nodes = [n for n, nc in cfg.nodes.items() if nc.restart and nc.autostart and n in node_frames(cfg)]
     if not nodes:
         raise UsageError(f"rig bench restart: {cfg.path}: no restartable node that sends anything")
+    for n in only:
+        if n not in nodes:
+            raise UsageError(f"rig bench restart: --node {n}: not a restartable node that sends anything in "
+                             f"{cfg.path} (expected one of {', '.join(nodes)})")
+    if only:
+        nodes = list(dict.fromkeys(only))
     prog = Progress(quiet=quiet, prefix="restart ")
     res: dict[str, Any] = {"config": str(Path(cfg.path).resolve()), "kills": kills, "nodes": nodes}
+    modes_gaps: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory(prefix="rigbench-restart-") as d:
         for standby in (False, True):
-            m = run_mode(cfg, variant(cfg, standby, Path(d)), standby, kills, nodes, prog)
+            m = run_mode(cfg, variant(cfg, standby, Path(d), kills), standby, kills, nodes, prog)
+            modes_gaps[m.name] = list(m.takeover_cycles)
             res[m.name] = {"restart_ms": pct(m.restart_ms), "exit_ms": pct(m.exit_ms),
-                           "ref_gap_cycles": pct(m.ref_gap_cycles),
+                           "ref_gap_cycles": pct(m.ref_gap_cycles), "takeover_cycles": pct(m.takeover_cycles),
                            "by_node": {n: pct(v) for n, v in m.by_node.items()}, "missed": m.missed,
                            "run_dir_kept": m.run_dir,
                            "samples_ms": [round(x, 1) for x in m.restart_ms]}
+    for mode in ("cold", "standby"):
+        res[mode]["takeovers_within_2_cycles"] = sum(1 for g in modes_gaps[mode] if g <= 2.0)
     c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
     res["ratio_p50_cold_to_standby"] = ratio(c, s, 1)
     return res
@@ -282,6 +317,12 @@ def report(res: dict[str, Any]) -> str:
                      f"{(g['max'] if g['n'] else float('nan')):20.2f}  {len(res[mode]['missed'])}"
                      f"   goal max <= {goal:g} ms: {'met' if r['max'] is not None and r['max'] <= goal and not res[mode]['missed'] else 'NOT met'}")
     lines.append(f"ratio p50 cold / standby: {res['ratio_p50_cold_to_standby']}")
+    for mode in ("cold", "standby"):
+        t = res[mode]["takeover_cycles"]
+        if t["n"]:
+            lines.append(f"{mode}: the backup master's takeover (the dead master's last REF to the next REF) within "
+                         f"2 basic cycles in {res[mode]['takeovers_within_2_cycles']} of {t['n']} (max {t['max']:.2f} "
+                         f"cycles; the REF gap column also spans the restarted master's return)")
     for mode in ("cold", "standby"):
         e = res[mode]["exit_ms"]
         if e["n"]:

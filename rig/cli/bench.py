@@ -5,7 +5,7 @@
     rig bench [--quick] [--json FILE] [--soak SECONDS] [--config FILE] [--cycles MS,MS,...] [--markdown FILE]
     rig bench bus [--quick] [--json FILE]
     rig bench schedule [--quick] [--json FILE] [--config FILE]
-    rig bench restart [--kills N] [--json FILE] [--config FILE]
+    rig bench restart [--kills N] [--node NAME] [--json FILE] [--config FILE]
 
 The bare ``rig bench`` runs everything (:mod:`rig.bench`): the schedule check's bus-limited
 minimum basic cycle, the lockstep harness's speed, the broker's latency and throughput (the
@@ -83,13 +83,16 @@ def _restart_args(p) -> None:
     p.add_argument("--kills", type=int, default=20, help="SIGKILLs per mode, to the nodes in turn (default 20)")
     p.add_argument("--json", metavar="FILE", help="also write the figures to FILE as JSON")
     p.add_argument("--config", metavar="FILE", help="configuration of the rig (default: $RIG_CONFIG or config/rig.toml)")
+    p.add_argument("--node", metavar="NAME", action="append", default=[],
+                   help="kill only this node (repeatable; default: every restartable node), e.g. --node core "
+                        "for the backup master's takeover")
 
 
 def _restart_run(args) -> int:
     from rig.bench import restart
 
     out = _json_path(args, "rig bench restart")
-    res = restart.run(args.kills, args.config)
+    res = restart.run(args.kills, args.config, only=args.node)
     print(restart.report(res))
     if out is not None:
         out.write_text(json.dumps(res, indent=1) + "\n")
