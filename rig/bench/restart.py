@@ -289,18 +289,15 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False,
         nodes = list(dict.fromkeys(only))
     prog = Progress(quiet=quiet, prefix="restart ")
     res: dict[str, Any] = {"config": str(Path(cfg.path).resolve()), "kills": kills, "nodes": nodes}
-    modes_gaps: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory(prefix="rigbench-restart-") as d:
         for standby in (False, True):
             m = run_mode(cfg, variant(cfg, standby, Path(d), kills), standby, kills, nodes, prog)
-            modes_gaps[m.name] = list(m.takeover_cycles)
             res[m.name] = {"restart_ms": pct(m.restart_ms), "exit_ms": pct(m.exit_ms),
                            "ref_gap_cycles": pct(m.ref_gap_cycles), "takeover_cycles": pct(m.takeover_cycles),
                            "by_node": {n: pct(v) for n, v in m.by_node.items()}, "missed": m.missed,
                            "run_dir_kept": m.run_dir,
-                           "samples_ms": [round(x, 1) for x in m.restart_ms]}
-    for mode in ("cold", "standby"):
-        res[mode]["takeovers_within_2_cycles"] = sum(1 for g in modes_gaps[mode] if g <= 2.0)
+                           "samples_ms": [round(x, 1) for x in m.restart_ms],
+                           "takeovers_within_2_cycles": sum(1 for g in m.takeover_cycles if g <= 2.0)}
     c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
     res["ratio_p50_cold_to_standby"] = ratio(c, s, 1)
     return res
