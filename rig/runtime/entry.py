@@ -154,12 +154,16 @@ def _await_takeover(node: str, rt_prio: int) -> float:
     gc.freeze()
     # (nothing is logged while it waits: the node's log is shared with the node it stands in
     # for, whose last line must stay its own; the supervisor's log says it is ready)
+    # Built, it waits at the node's own priority: blocked, that costs nothing, and the word to
+    # take over wakes it at once. Under SCHED_IDLE that wake-up waited behind every process that
+    # wanted a CPU, a real-time rig's normal-priority tools included (1-15 ms after the word on
+    # a 2-CPU machine with the rig up).
+    realtime = bool(rt_prio) and set_realtime(rt_prio)
     if not await_takeover(node):
         return _RELEASED
     took_over = time.perf_counter()
-    background(False)
-    if rt_prio:  # what is left to do takes milliseconds: at the node's priority, not behind the tools
-        set_realtime(rt_prio)
+    if not realtime:
+        background(False)
     log.info("%s: standby pid %d takes over", node, os.getpid())
     return took_over
 

@@ -85,6 +85,7 @@ def test_killing_any_node_is_detected_and_restarted(tmp_path, standby):
     r = rig("up", "--config", str(cfg), "--bus", "rigbus")
     assert r.returncode == 0, r.stdout + r.stderr
     spares: list[int] = []
+    prio = {n: int(nc.get("rt_priority", 0)) for n, nc in tomllib.loads(cfg.read_text())["nodes"].items()}
     try:
         st = status()
         nodes = list(st["nodes"])
@@ -96,6 +97,12 @@ def test_killing_any_node_is_detected_and_restarted(tmp_path, standby):
                          f"{name}'s warm standby ready")
             before = status()["nodes"][name]
             assert before["state"] == "running", (name, before)
+            if standby and prio.get(name) and os.sched_getscheduler(before["pid"]) == os.SCHED_FIFO:
+                # built, the standby waits (blocked) at its node's own priority, so that the word to
+                # take over wakes it at once, not behind every process that wants a CPU
+                sb = before["standby"]["pid"]
+                assert (os.sched_getscheduler(sb), os.sched_getparam(sb).sched_priority) == \
+                    (os.SCHED_FIFO, prio[name]), (name, sb)
             os.kill(before["pid"], signal.SIGKILL)
             st = wait_for(lambda s, name=name, before=before: s["nodes"][name]["restarts"] == before["restarts"] + 1
                           and s["nodes"][name]["state"] == "running", 120, f"{name} restarted")
