@@ -235,8 +235,13 @@ class Schedule:
     @property
     def handover_s(self) -> float:
         """Cycle time at which a returning higher-priority master sends its first REF: the end
-        of the last window, at the start of the free tail of the cycle."""
-        return max(w.end_s for w in self.windows)
+        of the last exclusive window. What comes after (the arbitrating windows and the free
+        tail) is the backup's margin to hear it before its own next REF: with the free tail
+        alone (600 us in the shipped schedule), a handover REF a few hundred microseconds late
+        was still on its way when the backup sent its own, and that cycle had two REFs. The
+        events waiting for that cycle's arbitrating window go in the next one's."""
+        timed = [w.end_s for w in self.windows if w.kind != "arbitrating"]
+        return max(timed or [w.end_s for w in self.windows])
 
     def takeover_s(self, rank: int) -> float:
         """Time after the start of the last REF at which the master of ``rank`` takes over."""
@@ -732,7 +737,7 @@ def render(cfg: RigConfig, sched: Schedule | None) -> str:
                          _fmt_us(w.tx_enable_s), _fmt_us(frames), _fmt_us(slack), msgs])
         tail = s.cycle_s - max(w.end_s for w in s.windows)
         rows.append(["(free)", "idle", "-", _fmt_us(s.cycle_s - tail), _fmt_us(s.cycle_s), _fmt_us(tail), "-", "-", "-",
-                     "handover of a returning master" if len(s.masters) > 1 else "-"])
+                     f"a returning master's handover REF comes at {_fmt_us(s.handover_s)} us" if len(s.masters) > 1 else "-"])
         lines += _table(rows, {3, 4, 5, 6, 7, 8})
         lines.append("")
         lines.append("matrix (x: sent in that basic cycle):")

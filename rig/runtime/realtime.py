@@ -558,6 +558,13 @@ class RealTimeRunner:
                 return
         while clock() < t_next:
             pass
+        if tt is not None and tt in self.buses and shell.sends_ref_at(t_next):
+            # a last look before a REF of ours: a higher-priority master's REF that came during
+            # the spin (a returning master's handover REF, planned only the free tail of the cycle
+            # ahead of ours) makes this node yield instead of sending a second REF for the cycle
+            if tt in self._queues:
+                time.sleep(0)  # (its reader thread needs the GIL to pass the frame on)
+            self._drain(tt)
         t_go = clock()
         shell.metrics.spin.add(t_go, t_go - t_spin)
         shell.run(t_go, emit=self._emit)

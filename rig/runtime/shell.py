@@ -212,6 +212,10 @@ class NodeShell:
         """The time master has sent this cycle's REF and not yet seen it on the bus."""
         return self.cycle is not None and self.cycle.awaiting_own_ref
 
+    def sends_ref_at(self, t: float) -> bool:
+        """Whether this node's next REF (as the time master, or taking the role back) is due at ``t``."""
+        return self.cycle is not None and self.cycle.next_ref_action() == t
+
     def echo_wait_s(self, t: float) -> float:
         """How long past the Tx trigger at ``t`` the master may wait for its own REF to come back
         (the window's Tx enable; 0 when ``t`` is not a Tx trigger)."""

@@ -316,6 +316,54 @@ def test_real_time_runner_on_the_virtual_bus(cfg, tmp_path):
     assert m["slot_offset_us"]["n"] >= 40 and m["tet_us"]["max"] is not None
 
 
+def test_a_master_takes_a_last_look_before_its_ref_and_yields_to_a_ref_that_came_during_its_spin(cfg, tmp_path):
+    """m2, the backup, is the time master; m1's handover REF reaches the bus while m2 spins up to
+    its own REF. m2 must see it before it sends (one REF per cycle), and yield: without the last
+    look it sent its REF 0.5 ms behind m1's in every handover of a cold-restarted core."""
+    chan = f"rt-{os.getpid()}-{time.monotonic_ns()}"
+    node = ToyNode("m2", cfg)
+    node.name = "m2"
+    sh = NodeShell(node, cfg, key=KEY, t0=time.time(), echo={"tt": True}, realtime=True)
+    buses = {b: can.Bus(interface="virtual", channel=f"{chan}/{b}", receive_own_messages=(b == "tt"),
+                        can_filters=sh.filters(b)) for b in ("tt",)}
+    spy = can.Bus(interface="virtual", channel=f"{chan}/tt")
+    m1 = can.Bus(interface="virtual", channel=f"{chan}/tt")
+    ref = Ref(sh, master_id=1)
+    runner = RealTimeRunner(sh, buses, metrics_path=tmp_path / "m" / "m2.json")
+    clock, injected = runner.clock, []
+
+    def clock_m1_speaks_in_the_spin() -> float:
+        now = clock()
+        cy = sh.cycle
+        if (not injected and cy.is_master and cy.cycles_seen >= 10 and cy.ref_due is not None
+                and 0 < cy.ref_due - now < 100e-6 and sys._getframe(1).f_code.co_name == "_serve_precise"):
+            msg = ref.at(now - 200e-6, gap=1)  # its frame ended just now
+            msg.timestamp = now
+            m1.send(msg)
+            injected.append(now)
+        return now
+
+    runner.clock = clock_m1_speaks_in_the_spin
+    th = threading.Thread(target=runner.run, kwargs={"duration_s": 0.6})
+    try:
+        th.start()
+        th.join(10)
+    finally:
+        runner.close()
+        for b in (*buses.values(), m1):
+            b.shutdown()
+    frames = []
+    while (m := spy.recv(0)) is not None:
+        frames.append(m)
+    spy.shutdown()
+    assert injected, "m2 never spun up to a REF as the master (a loaded machine?)"
+    refs = [(m.timestamp, m.data[1] >> 4) for m in frames if m.arbitration_id == 0x10]
+    t_m1 = next(t for t, mid in refs if mid == 1)
+    second = [t for t, mid in refs if mid == 2 and t_m1 < t < t_m1 + 0.005]
+    assert second == [], f"m2 sent a REF {1e3 * (second[0] - t_m1):.2f} ms after m1's, in the same cycle"
+    assert counts(sh, time.time())["yields"] == 1
+
+
 def _run_runtime(tmp_path, *args, timeout=60):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]))
     return subprocess.run([sys.executable, "-c", RUNTIME_LAUNCHER, *args], capture_output=True, text=True,
