@@ -651,7 +651,9 @@ class Supervisor:
                     time.sleep(0.02)
                 p.adopted_pid = None
                 p.state = "stopped"
-            elif p.popen is not None and p.popen.returncode is None:
+            elif p.popen is not None and not p.exit_recorded:
+                # (not Popen.returncode: the grace wait's alive() polls reaped the processes that
+                # stopped in it, and their exits must be recorded too; wait() gives their code)
                 try:
                     rc = p.popen.wait(timeout=5.0)
                 except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored

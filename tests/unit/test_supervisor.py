@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -241,6 +242,30 @@ def test_a_death_another_check_polled_first_is_still_handled_by_the_reaper(tmp_p
         assert p.last_exit["signal"] == "SIGKILL"
         sup._reap(time.monotonic())  # and only once
         assert p.crash_times and len(p.crash_times) == 1
+    finally:
+        if popen.returncode is None:
+            popen.kill()
+            popen.wait()
+
+
+def test_a_node_that_stops_within_the_grace_time_is_recorded_stopped(tmp_path, caplog):
+    """``rig down``: a node that ends on its SIGINT during the grace wait was reaped by that wait's
+    ``alive()`` polls, and the shutdown skipped it (returncode already set): no "stopped" line, and
+    its state stayed "running"."""
+    cfg = load_config(config(tmp_path))
+    sup = Supervisor(cfg, "unit")
+    p = proc_for(sup, "act_a8")
+    sup.procs = {p.name: p}
+    popen = subprocess.Popen([sys.executable, "-c", "import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    pass"])
+    try:
+        time.sleep(0.5)  # (its SIGINT handler in place)
+        p.took_over(popen, time.time())
+        p.state, p.ever_ran = "running", True
+        with caplog.at_level(logging.INFO, logger="rig.supervisor"):
+            sup._stop_group([p])
+        assert popen.returncode == 0
+        assert p.state == "stopped" and p.last_exit is not None and p.last_exit["code"] == 0, (p.state, p.last_exit)
+        assert any("act_a8 stopped" in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
     finally:
         if popen.returncode is None:
             popen.kill()
