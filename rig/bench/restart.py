@@ -13,13 +13,21 @@ it, in basic cycles (the backup master's takeover). Each kill also times the dyi
 exit (SIGKILL until its pidfd is readable: its threads gone, its memory freed), which comes
 before anything can take its place.
 
+Where each restart's time went comes from the log lines of the supervisor and the node (their
+timestamps, to the millisecond, on the clock the kill is stamped with): the death seen by the
+supervisor (the dead process's teardown, then the supervisor's wake-up), the restart (a fresh
+process started, or the standby told and taking over), the node's ``running`` line (its buses
+open), and the first frame (the integration REF, then its slot).
+
 Before each kill the benchmark waits until the node sends again and, with standbys, until its
 standby is ready, so every kill finds the rig whole.
 """
 
 from __future__ import annotations
 
+import datetime
 import os
+import re
 import select
 import signal
 import tempfile
@@ -136,6 +144,50 @@ class Listener:
             bus.shutdown()
 
 
+# --------------------------------------------------------------------------- where the time went
+#: the phases of a restart, in order, as :func:`restart_phases` names them
+PHASES = ("seen", "started", "running")
+_STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
+
+
+def _stamp(line: str) -> float | None:
+    m = _STAMP.match(line)
+    if m is None:
+        return None
+    return datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def _first(path: Path, t: float, test) -> float | None:
+    """The timestamp of the first line of ``path`` stamped at or after ``t`` that ``test`` accepts."""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        ts = _stamp(line)
+        if ts is not None and ts >= t and test(line):
+            return ts
+    return None
+
+
+def restart_phases(log_dir: Path, node: str, t_kill: float) -> dict[str, float] | None:
+    """Seconds from ``t_kill`` (wall clock) to each phase of ``node``'s restart, from the logs in
+    ``log_dir``: ``seen`` (the supervisor's line on the death), ``started`` (its line on the new
+    process: a fresh start or the standby's takeover), ``running`` (the node's running line).
+    None until all three are logged. The lines are stamped to the millisecond, so a phase can
+    read up to 1 ms before the one it follows."""
+    t0 = t_kill - 0.001  # (the kill's own millisecond)
+    sup = log_dir / "supervisor.log"
+    seen = _first(sup, t0, lambda ln: f" {node} killed by " in ln or f" {node} exited with code " in ln)
+    if seen is None:
+        return None
+    started = _first(sup, seen - 0.001, lambda ln: f" started {node} pid " in ln)
+    running = _first(log_dir / f"{node}.log", seen - 0.001, lambda ln: f"{node}: running (" in ln)
+    if started is None or running is None:
+        return None
+    return {"seen": seen - t_kill, "started": started - t_kill, "running": running - t_kill}
+
+
 # --------------------------------------------------------------------------- one mode
 @dataclass
 class Mode:
@@ -149,6 +201,8 @@ class Mode:
     ref_gap_cycles: list[float] = field(default_factory=list)
     #: a kill of the time master: its last REF before the kill to the first REF after it (the backup's)
     takeover_cycles: list[float] = field(default_factory=list)
+    #: ms from the kill to each of :data:`PHASES` (from the logs), and to the first frame
+    phases_ms: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in (*PHASES, "frame")})
     missed: list[str] = field(default_factory=list)
     #: the run directory, kept when a kill went wrong (its logs say why)
     run_dir: str | None = None
@@ -249,6 +303,14 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
                 ms = (back - t_kill) * 1e3
                 mode.restart_ms.append(ms)
                 mode.by_node.setdefault(node, []).append(ms)
+                logs = sess.run_dir / "logs"
+                # (a node's log lines pass through its writer process: its running line may lag)
+                _wait(lambda d=logs, n=node, t=t_kill: restart_phases(d, n, t) is not None, 2.0)
+                ph = restart_phases(logs, node, t_kill)
+                if ph is not None:
+                    for k, v in ph.items():
+                        mode.phases_ms[k].append(v * 1e3)
+                    mode.phases_ms["frame"].append(ms)
                 if node == master and ref_id is not None:
                     gap = listener.longest_gap(t_kill - 0.1, back + 0.2, ref_id)
                     mode.ref_gap_cycles.append(gap / sched.cycle_s)
@@ -297,7 +359,8 @@ def run(kills: int = 20, config: str | None = None, quiet: bool = False,
                            "by_node": {n: pct(v) for n, v in m.by_node.items()}, "missed": m.missed,
                            "run_dir_kept": m.run_dir,
                            "samples_ms": [round(x, 1) for x in m.restart_ms],
-                           "takeovers_within_2_cycles": sum(1 for g in m.takeover_cycles if g <= 2.0)}
+                           "takeovers_within_2_cycles": sum(1 for g in m.takeover_cycles if g <= 2.0),
+                           "phases_ms": {k: pct(v) for k, v in m.phases_ms.items()}}
     c, s = res["cold"]["restart_ms"]["p50"], res["standby"]["restart_ms"]["p50"]
     res["ratio_p50_cold_to_standby"] = ratio(c, s, 1)
     return res
@@ -320,6 +383,15 @@ def report(res: dict[str, Any]) -> str:
             lines.append(f"{mode}: the backup master's takeover (the dead master's last REF to the next REF) within "
                          f"2 basic cycles in {res[mode]['takeovers_within_2_cycles']} of {t['n']} (max {t['max']:.2f} "
                          f"cycles; the REF gap column also spans the restarted master's return)")
+    for mode in ("cold", "standby"):
+        ph = res[mode].get("phases_ms") or {}
+        if (ph.get("frame") or {}).get("n"):
+            def pm(k: str, ph: dict[str, Any] = ph) -> str:
+                return f"{ph[k]['p50']:.1f} / {ph[k]['max']:.1f}"
+            how = "a fresh process started" if mode == "cold" else "its standby told to take over"
+            lines.append(f"{mode}: where the time went, from the kill (p50 / max ms, {ph['frame']['n']} kills): "
+                         f"the death seen by the supervisor {pm('seen')}; restarted ({how}) {pm('started')}; "
+                         f"running {pm('running')}; first frame in its slot {pm('frame')}")
     for mode in ("cold", "standby"):
         e = res[mode]["exit_ms"]
         if e["n"]:

@@ -35,6 +35,15 @@ def test_restart_bench_times_cold_and_standby_restarts(tmp_path):
         assert r["ref_gap_cycles"]["n"] >= 1  # core, the time master, was killed (daq1 may have been since)
         assert 0.0 < r["ref_gap_cycles"]["max"] < 50.0
         assert 0 <= r["takeovers_within_2_cycles"] <= r["takeover_cycles"]["n"] <= r["ref_gap_cycles"]["n"]
+        # where the time went, from the logs: in order (to their millisecond), ending at the first frame
+        ph = r["phases_ms"]
+        assert all(ph[k]["n"] == 2 for k in ("seen", "started", "running", "frame")), (mode, ph)
+        for a, b in (("seen", "started"), ("started", "running"), ("running", "frame")):
+            assert ph[a]["max"] <= ph[b]["max"] + 1.0 and ph[a]["p50"] <= ph[b]["p50"] + 1.0, (mode, a, b, ph)
+        assert ph["seen"]["p50"] >= -1.0 and ph["frame"]["max"] == pytest.approx(r["restart_ms"]["max"], abs=0.2)
+    # a standby is told at once; a fresh process waits for the configured 0.5 s backoff first
+    assert res["standby"]["phases_ms"]["started"]["max"] < 500.0 <= res["cold"]["phases_ms"]["started"]["p50"]
+    assert "where the time went" in p.stdout
     # a cold start includes the configured 0.5 s backoff; a standby is told at once
     assert min(res["cold"]["samples_ms"]) >= 500.0
     assert "ratio p50 cold / standby" in p.stdout and "standby" in p.stdout
