@@ -169,8 +169,17 @@ def test_replay_onto_the_bus_keeps_timing(tmp_path, suffix):
     finally:
         dump.stop()
     got = [(float(line.split(")")[0][1:]), line.split()[1], line.split()[2]) for line in lines]
-    assert [g[1:] for g in got] == [("dcs" if i % 2 == 0 else "harness", f"{0x400 + i % 4:03X}#{i:02X}")
-                                    for i in range(40)]
+    want = [("dcs" if i % 2 == 0 else "harness", f"{0x400 + i % 4:03X}#{i:02X}") for i in range(40)]
+    # every frame once, and each bus's frames in their order
+    assert sorted(g[1:] for g in got) == sorted(want), got
+    for bus in ("dcs", "harness"):
+        assert [g[1:] for g in got if g[1] == bus] == [w for w in want if w[0] == bus], (bus, got)
+    # across the two buses too, but for two frames the replay sent together (catching up after a
+    # stall of its own): the dump reads each bus's socket as it comes, and the dcs bus emulates
+    # its frames' time on the wire, the harness bus does not
+    for a, b in zip(got, got[1:]):
+        if int(b[2].split("#")[1], 16) < int(a[2].split("#")[1], 16):
+            assert abs(b[0] - a[0]) < 2e-3, ("out of order, and not sent together", a, b, got)
     # generous sanity bounds (timing is for benchmarks): the recorded 25 ms spacing is kept
     spacing = sorted(b[0] - a[0] for a, b in zip(got, got[1:]))
     assert sum(spacing) == pytest.approx(0.025 * 39, abs=0.2)
