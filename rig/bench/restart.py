@@ -157,13 +157,16 @@ def _stamp(line: str) -> float | None:
     return datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
 
-def _first(path: Path, t: float, test) -> float | None:
-    """The timestamp of the first line of ``path`` stamped at or after ``t`` that ``test`` accepts."""
+def _lines(path: Path) -> list[str]:
     try:
-        text = path.read_text(errors="replace")
+        return path.read_text(errors="replace").splitlines()
     except OSError:
-        return None
-    for line in text.splitlines():
+        return []
+
+
+def _first(lines: Sequence[str], t: float, test) -> float | None:
+    """The timestamp of the first of ``lines`` stamped at or after ``t`` that ``test`` accepts."""
+    for line in lines:
         ts = _stamp(line)
         if ts is not None and ts >= t and test(line):
             return ts
@@ -177,12 +180,12 @@ def restart_phases(log_dir: Path, node: str, t_kill: float) -> dict[str, float] 
     None until all three are logged. The lines are stamped to the millisecond, so a phase can
     read up to 1 ms before the one it follows."""
     t0 = t_kill - 0.001  # (the kill's own millisecond)
-    sup = log_dir / "supervisor.log"
+    sup = _lines(log_dir / "supervisor.log")
     seen = _first(sup, t0, lambda ln: f" {node} killed by " in ln or f" {node} exited with code " in ln)
     if seen is None:
         return None
     started = _first(sup, seen - 0.001, lambda ln: f" started {node} pid " in ln)
-    running = _first(log_dir / f"{node}.log", seen - 0.001, lambda ln: f"{node}: running (" in ln)
+    running = _first(_lines(log_dir / f"{node}.log"), seen - 0.001, lambda ln: f"{node}: running (" in ln)
     if started is None or running is None:
         return None
     return {"seen": seen - t_kill, "started": started - t_kill, "running": running - t_kill}
@@ -241,13 +244,14 @@ def _exit_s(fd: int | None, t_kill: float, timeout_s: float = 5.0) -> float | No
         os.close(fd)
 
 
-def _wait(pred, timeout_s: float) -> bool:
+def _wait(pred, timeout_s: float) -> Any:
+    """Poll ``pred`` until it gives a true value, and return that value (False after ``timeout_s``)."""
     end = time.monotonic() + timeout_s
-    while not pred():
+    while not (value := pred()):
         if time.monotonic() > end:
             return False
         time.sleep(0.05)
-    return True
+    return value
 
 
 def _ready(sess: RigSession, node: str, standby: bool) -> bool:
@@ -305,9 +309,8 @@ def run_mode(cfg: Any, config: Path, standby: bool, kills: int, nodes: Sequence[
                 mode.by_node.setdefault(node, []).append(ms)
                 logs = sess.run_dir / "logs"
                 # (a node's log lines pass through its writer process: its running line may lag)
-                _wait(lambda d=logs, n=node, t=t_kill: restart_phases(d, n, t) is not None, 2.0)
-                ph = restart_phases(logs, node, t_kill)
-                if ph is not None:
+                ph = _wait(lambda d=logs, n=node, t=t_kill: restart_phases(d, n, t), 2.0)
+                if ph:
                     for k, v in ph.items():
                         mode.phases_ms[k].append(v * 1e3)
                     mode.phases_ms["frame"].append(ms)
