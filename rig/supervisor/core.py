@@ -309,7 +309,7 @@ class Supervisor:
         line = self.policy.after_crash(p, ev, now)
         if p.state == "restarting" and self.standbys.ready(p.name):
             p.next_start = now  # a warm standby is waiting: no backoff (the crash is still counted)
-            log.warning("%s", f"{p.name} {p.reason}; its warm standby takes over now")
+            log.warning("%s %s; its warm standby takes over now", p.name, p.reason)
             # at once, not at this pass's _restart_due after the watchdog's checks: the
             # supervisor runs below every node, and each step of its pass can wait for a CPU
             p.restarts += 1

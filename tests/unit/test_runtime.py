@@ -283,29 +283,42 @@ def test_rolling_window_and_atomic_metrics_file(tmp_path):
 # --------------------------------------------------------------------------- real time, virtual bus
 
 
-def test_real_time_runner_on_the_virtual_bus(cfg, tmp_path):
-    """m1 alone: it takes the master role and keeps a 10 ms REF on absolute deadlines (sanity
-    bounds only: timing is measured by the benchmark)."""
+def on_virtual_bus(cfg, name: str, tmp_path, bus_names=("tt", "io")):
+    """Node ``name`` of the toy rig in real time on python-can's virtual bus: ``(shell, runner,
+    chan)``; ``chan`` prefixes the buses' channels (``f"{chan}/tt"``)."""
     chan = f"rt-{os.getpid()}-{time.monotonic_ns()}"
-    node = ToyNode("m1", cfg)
-    node.name = "m1"
+    node = ToyNode(name, cfg)
+    node.name = name
     sh = NodeShell(node, cfg, key=KEY, t0=time.time(), echo={"tt": True}, realtime=True)
     buses = {b: can.Bus(interface="virtual", channel=f"{chan}/{b}", receive_own_messages=(b == "tt"),
-                        can_filters=sh.filters(b)) for b in ("tt", "io")}
-    spy = can.Bus(interface="virtual", channel=f"{chan}/tt")
-    runner = RealTimeRunner(sh, buses, metrics_path=tmp_path / "m" / "m1.json")
-    th = threading.Thread(target=runner.run, kwargs={"duration_s": 1.0})
+                        can_filters=sh.filters(b)) for b in bus_names}
+    return sh, RealTimeRunner(sh, buses, metrics_path=tmp_path / "m" / f"{name}.json"), chan
+
+
+def run_then_read(runner, duration_s: float, spy, *others) -> list[can.Message]:
+    """Run ``runner`` for ``duration_s`` in a thread, shut its buses and ``others`` down, and
+    return what ``spy`` received (then shut down too)."""
+    th = threading.Thread(target=runner.run, kwargs={"duration_s": duration_s})
     try:
         th.start()
         th.join(10)
     finally:
         runner.close()
-        for b in buses.values():
+        for b in (*runner.buses.values(), *others):
             b.shutdown()
     frames = []
     while (m := spy.recv(0)) is not None:
         frames.append(m)
     spy.shutdown()
+    return frames
+
+
+def test_real_time_runner_on_the_virtual_bus(cfg, tmp_path):
+    """m1 alone: it takes the master role and keeps a 10 ms REF on absolute deadlines (sanity
+    bounds only: timing is measured by the benchmark)."""
+    sh, runner, chan = on_virtual_bus(cfg, "m1", tmp_path)
+    spy = can.Bus(interface="virtual", channel=f"{chan}/tt")
+    frames = run_then_read(runner, 1.0, spy)
     ref_t = [m.timestamp for m in frames if m.arbitration_id == 0x10]
     assert 30 <= len(ref_t) <= 101  # sanity only: the machine may be loaded
     periods = [b - a for a, b in zip(ref_t, ref_t[1:])]
@@ -320,16 +333,10 @@ def test_a_master_takes_a_last_look_before_its_ref_and_yields_to_a_ref_that_came
     """m2, the backup, is the time master; m1's handover REF reaches the bus while m2 spins up to
     its own REF. m2 must see it before it sends (one REF per cycle), and yield: without the last
     look it sent its REF 0.5 ms behind m1's in every handover of a cold-restarted core."""
-    chan = f"rt-{os.getpid()}-{time.monotonic_ns()}"
-    node = ToyNode("m2", cfg)
-    node.name = "m2"
-    sh = NodeShell(node, cfg, key=KEY, t0=time.time(), echo={"tt": True}, realtime=True)
-    buses = {b: can.Bus(interface="virtual", channel=f"{chan}/{b}", receive_own_messages=(b == "tt"),
-                        can_filters=sh.filters(b)) for b in ("tt",)}
+    sh, runner, chan = on_virtual_bus(cfg, "m2", tmp_path, ("tt",))
     spy = can.Bus(interface="virtual", channel=f"{chan}/tt")
     m1 = can.Bus(interface="virtual", channel=f"{chan}/tt")
     ref = Ref(sh, master_id=1)
-    runner = RealTimeRunner(sh, buses, metrics_path=tmp_path / "m" / "m2.json")
     clock, injected = runner.clock, []
 
     def clock_m1_speaks_in_the_spin() -> float:
@@ -344,18 +351,7 @@ def test_a_master_takes_a_last_look_before_its_ref_and_yields_to_a_ref_that_came
         return now
 
     runner.clock = clock_m1_speaks_in_the_spin
-    th = threading.Thread(target=runner.run, kwargs={"duration_s": 0.6})
-    try:
-        th.start()
-        th.join(10)
-    finally:
-        runner.close()
-        for b in (*buses.values(), m1):
-            b.shutdown()
-    frames = []
-    while (m := spy.recv(0)) is not None:
-        frames.append(m)
-    spy.shutdown()
+    frames = run_then_read(runner, 0.6, spy, m1)
     assert injected, "m2 never spun up to a REF as the master (a loaded machine?)"
     refs = [(m.timestamp, m.data[1] >> 4) for m in frames if m.arbitration_id == 0x10]
     t_m1 = next(t for t, mid in refs if mid == 1)

@@ -212,20 +212,26 @@ def test_restart_policy_alone_with_time_as_input(tmp_path):
     assert (q.state, q.reason) == ("restarting", "heartbeat 9.0 s old (watchdog_s = 3)")
 
 
+def supervised(tmp_path, code: str):
+    """A supervisor of one node, act_a8, whose running process is ``python -c code``:
+    ``(supervisor, proc, popen)``."""
+    sup = Supervisor(load_config(config(tmp_path)), "unit")
+    p = proc_for(sup, "act_a8")
+    sup.procs = {p.name: p}
+    popen = subprocess.Popen([sys.executable, "-c", code])
+    p.took_over(popen, time.time())
+    p.state, p.ever_ran = "running", True
+    return sup, p, popen
+
+
 @pytest.mark.parametrize("first_poller", ["watchdog", "alive"])
 def test_a_death_another_check_polled_first_is_still_handled_by_the_reaper(tmp_path, first_poller):
     """``Proc.alive()`` polls the Popen, and a poll that sees the exit reaps the child and sets its
     returncode. A node that died between ``_reap``'s poll and the watchdog's ``alive()`` in the same
     loop pass was then skipped by every later ``_reap`` (returncode already set): its death was never
     recorded, its state stayed "running" (pid None) and it was never restarted."""
-    cfg = load_config(config(tmp_path))
-    sup = Supervisor(cfg, "unit")
-    p = proc_for(sup, "act_a8")
-    sup.procs = {p.name: p}
-    popen = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    sup, p, popen = supervised(tmp_path, "import time; time.sleep(60)")
     try:
-        p.took_over(popen, time.time())
-        p.state, p.ever_ran = "running", True
         sup._reap(time.monotonic())  # the loop's reaper: alive
         assert p.state == "running" and p.last_exit is None
         popen.kill()  # it dies now, after the reaper's poll of it
@@ -252,15 +258,9 @@ def test_a_node_that_stops_within_the_grace_time_is_recorded_stopped(tmp_path, c
     """``rig down``: a node that ends on its SIGINT during the grace wait was reaped by that wait's
     ``alive()`` polls, and the shutdown skipped it (returncode already set): no "stopped" line, and
     its state stayed "running"."""
-    cfg = load_config(config(tmp_path))
-    sup = Supervisor(cfg, "unit")
-    p = proc_for(sup, "act_a8")
-    sup.procs = {p.name: p}
-    popen = subprocess.Popen([sys.executable, "-c", "import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    pass"])
+    sup, p, popen = supervised(tmp_path, "import time\ntry:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n    pass")
     try:
         time.sleep(0.5)  # (its SIGINT handler in place)
-        p.took_over(popen, time.time())
-        p.state, p.ever_ran = "running", True
         with caplog.at_level(logging.INFO, logger="rig.supervisor"):
             sup._stop_group([p])
         assert popen.returncode == 0
