@@ -1,10 +1,11 @@
 """``rig vcan vm | prepare | up | down``: real SocketCAN, in a small VM or on this kernel.
 
-``rig vcan vm [--timeout S] [--mem MB] [--cpus N] [--rw DIR] [-e NAME[=VALUE]] -- CMD...``
+``rig vcan vm [--timeout S] [--boot-timeout S] [--boot-attempts N] [--mem MB] [--cpus N] [--rw DIR] [-e NAME[=VALUE]] -- CMD...``
     Boot a QEMU VM (stock Debian kernel, TCG) with vcan0 and vcan1 up and run CMD in it, in the
-    same working directory with the host's files (read-only, with a RAM overlay). Exit code:
-    CMD's own; 124 on a timeout; 125 when the guest gives none; 2 when the VM cannot be
-    prepared (one ``error:`` line, e.g. a missing package).
+    same working directory with the host's files (read-only, with a RAM overlay). A boot that
+    has not started CMD within the boot timeout is tried again. Exit code: CMD's own; 124 on a
+    timeout; 125 when the guest gives none; 2 when the VM cannot be prepared (one ``error:``
+    line, e.g. a missing package).
 ``rig vcan prepare``
     Download the kernel (once, about 71 MB) and build the initramfs, without booting.
 ``rig vcan up [IFACE...] [--txqueuelen N]`` / ``rig vcan down [IFACE...]``
@@ -33,6 +34,10 @@ def add_subparser(sub) -> None:
         "Exit code: CMD's own, 124 on a timeout, 125 when the guest gives none, 2 when the VM cannot be prepared.",
     )
     v.add_argument("--timeout", type=float, default=vm.DEFAULT_TIMEOUT_S, metavar="S", help="wall-clock limit in seconds, boot included (default %(default)g)")
+    v.add_argument("--boot-timeout", type=float, default=vm.DEFAULT_BOOT_TIMEOUT_S, metavar="S",
+                   help="boot again when the guest has not started CMD after S seconds (default %(default)g)")
+    v.add_argument("--boot-attempts", type=int, default=vm.DEFAULT_BOOT_ATTEMPTS, metavar="N",
+                   help="boots in all before giving up (default %(default)d)")
     v.add_argument("--mem", type=int, default=vm.DEFAULT_MEM_MB, metavar="MB", help="guest memory (default %(default)d)")
     v.add_argument("--cpus", type=int, default=vm.DEFAULT_CPUS, metavar="N", help="guest CPUs (default %(default)d)")
     v.add_argument("--rw", action="append", default=[], metavar="DIR", help="mount host directory DIR read-write in the guest (repeatable)")
@@ -76,6 +81,8 @@ def run_vm(args) -> int:
         cwd=os.getcwd(),
         env=vm.guest_env(os.environ, _extra_env(args.env)),
         timeout_s=args.timeout,
+        boot_timeout_s=args.boot_timeout,
+        boot_attempts=args.boot_attempts,
         mem_mb=args.mem,
         cpus=args.cpus,
         rw_dirs=list(args.rw),

@@ -10,7 +10,11 @@ What the init script (:data:`INIT_SCRIPT`) does, as PID 1 of the guest:
    overlay) with ``insmod``;
 2. mounts the host's ``/`` read-only over 9p (tag ``hostroot``) under a tmpfs overlay at
    ``/newroot``, and the exchange directory (tag ``exchange``) read-write;
-3. sources ``vm.conf`` from the exchange directory (kernel version, host paths);
+3. sources ``vm.conf`` from the exchange directory (kernel version, host paths), and from then
+   on appends each stage it reaches (``mounted``, ``root``, ``command``, with the guest's
+   uptime) to ``stages`` there and rewrites ``alive`` every :data:`HEARTBEAT_S` seconds, so the
+   host can tell a boot that stalled from a command that runs long, and a guest that stopped
+   running from one that is busy;
 4. in ``/newroot``: mounts proc, sys, devtmpfs, devpts, a tmpfs on /dev/shm (multiprocessing
    needs it), binds the exchange directory and each ``--rw`` directory at its host path, and binds
    the guest kernel's module tree at ``/lib/modules/<version>``;
@@ -51,6 +55,8 @@ VCAN_INTERFACES = ("vcan0", "vcan1")
 VCAN_TXQUEUELEN = 1000
 #: net.core.rmem_max in the guest, so SO_RCVBUF may be raised to this many bytes.
 RMEM_MAX_BYTES = 16 * 1024 * 1024
+#: Seconds between the guest's heartbeats (``alive`` in the exchange directory, see rig.vcan.vm).
+HEARTBEAT_S = 5
 #: 9p message size (bytes); large messages make the read-only host root much faster.
 MSIZE_BYTES = 512000
 
@@ -78,6 +84,10 @@ mkdir -p /lower /upper /newroot /exchange
 mount -t 9p -o "$P9,ro,cache=loose" hostroot /lower || fail "cannot mount the host root over 9p"
 mount -t 9p -o "$P9" exchange /exchange || fail "cannot mount the exchange directory over 9p"
 [ -r /exchange/vm.conf ] || fail "no vm.conf in the exchange directory"
+# the host watches these (rig.vcan.vm): how far the boot came, and that the guest still runs
+stage() { echo "$1 $(cut -d' ' -f1 /proc/uptime)" >>/exchange/stages; }
+stage mounted
+( while :; do cut -d' ' -f1 /proc/uptime >/exchange/alive; sleep @BEAT@; done ) &
 . /exchange/vm.conf
 mount -t tmpfs -o mode=0755 tmpfs /upper
 mkdir -p /upper/data /upper/work
@@ -99,6 +109,7 @@ fi
 # the guest kernel's modules at /lib/modules/VERSION of the guest root (the host has other ones)
 chroot /newroot /bin/sh -c 'mkdir -p "/lib/modules/$1" && mount --bind "$2" "/lib/modules/$1"' sh "$RIG_VM_KVER" "$RIG_VM_KMODULES" \
     || fail "cannot bind the guest kernel's modules"
+stage root
 echo /sbin/rig-modprobe >/proc/sys/kernel/modprobe
 chroot /newroot /usr/bin/env PATH=/usr/sbin:/usr/bin:/sbin:/bin modprobe -a @CAN_MODULES@ || fail "modprobe @CAN_MODULES@ failed"
 hostname rig-vm
@@ -109,6 +120,7 @@ for i in @VCAN@; do
 done
 echo @RMEM@ >/proc/sys/net/core/rmem_max
 echo @RMEM@ >/proc/sys/net/core/wmem_max
+stage command
 chroot /newroot /usr/bin/env -i /bin/sh "$RIG_VM_EXCHANGE/run.sh" </dev/null
 echo "$?" >/exchange/rc
 echo 0 >/proc/sys/kernel/printk
@@ -132,6 +144,7 @@ def init_script() -> str:
         .replace("@VCAN@", " ".join(VCAN_INTERFACES))
         .replace("@TXQ@", str(VCAN_TXQUEUELEN))
         .replace("@RMEM@", str(RMEM_MAX_BYTES))
+        .replace("@BEAT@", str(HEARTBEAT_S))
     )
 
 

@@ -19,6 +19,11 @@ code   meaning
 2      (from the CLI) the VM could not be prepared: one ``error: ...`` line
 =====  ====================================================================
 
+A boot that has not started the command within ``boot_timeout_s`` is killed and tried again (up
+to ``boot_attempts`` boots); a ``vm: ...`` line then says how far it came. The guest tells the
+host its stages and a heartbeat through the exchange directory (see :mod:`rig.vcan.initramfs`),
+so a timeout also says whether the command had started and whether the guest was still running.
+
 Only TCG is used (``-accel tcg,thread=multi``): KVM on these machines runs only specially built
 kernels, and a stock kernel hangs under it after the BIOS. Python is about 15x slower in the
 guest than on the host; boot plus power-off takes about 5.5 s.
@@ -39,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rig.errors import UsageError
+from rig.vcan import initramfs
 from rig.vcan.initramfs import ensure_initramfs
 from rig.vcan.kernel import Kernel, cache_root, ensure_kernel, ensure_vmlinux
 from rig.vcan.tools import require_tool
@@ -47,6 +53,13 @@ EXIT_TIMEOUT = 124
 EXIT_NO_STATUS = 125
 
 DEFAULT_TIMEOUT_S = 600.0
+#: The guest must reach its command this many seconds after QEMU starts, or it is booted again
+#: (here it takes 5-10 s; a TCG guest that stalls in its boot stays stalled).
+DEFAULT_BOOT_TIMEOUT_S = 120.0
+#: Boots in all before giving up on a guest that does not reach its command.
+DEFAULT_BOOT_ATTEMPTS = 3
+#: How often the runner looks at QEMU and the exchange directory (seconds).
+POLL_S = 0.25
 DEFAULT_MEM_MB = 512
 DEFAULT_CPUS = 2
 
@@ -95,7 +108,12 @@ class VmSpec:
     env : dict[str, str]
         The command's whole environment.
     timeout_s : float
-        Wall-clock limit for the VM, boot included.
+        Wall-clock limit for the VM, boot included (all boots together).
+    boot_timeout_s : float
+        A boot that has not started the command after this many seconds is killed and tried
+        again, up to ``boot_attempts`` boots in all, while ``timeout_s`` leaves time for one.
+    boot_attempts : int
+        Boots in all.
     mem_mb : int
         Guest memory.
     cpus : int
@@ -108,6 +126,8 @@ class VmSpec:
     cwd: str
     env: dict[str, str]
     timeout_s: float = DEFAULT_TIMEOUT_S
+    boot_timeout_s: float = DEFAULT_BOOT_TIMEOUT_S
+    boot_attempts: int = DEFAULT_BOOT_ATTEMPTS
     mem_mb: int = DEFAULT_MEM_MB
     cpus: int = DEFAULT_CPUS
     rw_dirs: list[str] = field(default_factory=list)
@@ -204,19 +224,35 @@ def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmS
     return argv
 
 
+def _write_all(dst, chunk: bytes) -> None:
+    """Write ``chunk`` to ``dst`` whole, waiting while a non-blocking ``dst`` is full."""
+    while chunk:
+        try:
+            dst.write(chunk)
+            dst.flush()
+            return
+        except BlockingIOError as e:
+            chunk = chunk[e.characters_written:]
+            time.sleep(0.01)
+
+
 def _stream(src, dst) -> None:
-    """Copy the console to ``dst`` as it comes, without the serial line's carriage returns."""
+    """Copy the console to ``dst`` as it comes, without the serial line's carriage returns.
+
+    It reads QEMU's output to the end whatever becomes of ``dst``: a console that nobody drains
+    would stop the guest at its next write.
+    """
+    broken = False
     while True:
         chunk = os.read(src.fileno(), 65536)
         if not chunk:
             return
         chunk = chunk.replace(b"\r", b"")
-        if chunk:
+        if chunk and not broken:
             try:
-                dst.write(chunk)
-                dst.flush()
-            except (BrokenPipeError, ValueError):
-                pass
+                _write_all(dst, chunk)
+            except (OSError, ValueError):
+                broken = True
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -226,6 +262,65 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+@dataclass
+class GuestState:
+    """What the guest has told the host through the exchange directory (see rig.vcan.initramfs)."""
+
+    #: stages reached, in order, with the guest's uptime (s) at each
+    stages: list[tuple[str, float]]
+    #: seconds since the guest last rewrote ``alive`` (None: it never did)
+    silent_s: float | None
+
+    @property
+    def last_stage(self) -> str | None:
+        return self.stages[-1][0] if self.stages else None
+
+    @property
+    def started(self) -> bool:
+        """The guest has started the command."""
+        return self.last_stage == "command"
+
+    def describe(self) -> str:
+        """Where the guest got to, in words."""
+        if not self.stages:
+            return "the guest never reached its init's mounts (the kernel's boot stalled or the 9p mounts failed)"
+        where = ", ".join(f"{name} at {t:.1f} s" for name, t in self.stages)
+        if self.silent_s is None:
+            return f"the guest reached: {where}"
+        beat = initramfs.HEARTBEAT_S
+        alive = ("it was still running" if self.silent_s <= 4 * beat
+                 else "it had stopped running (no process of ordinary priority got a CPU: a real-time task held them, or the guest hung)")
+        return f"the guest reached: {where}; its last heartbeat was {self.silent_s:.0f} s before ({alive})"
+
+
+def guest_state(exchange: Path, now: float | None = None) -> GuestState:
+    """Read ``stages`` and ``alive`` from the exchange directory (``now``: a ``time.time()``)."""
+    stages = []
+    try:
+        text = (exchange / "stages").read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 2:
+            try:
+                stages.append((parts[0], float(parts[1])))
+            except ValueError:
+                pass
+    try:
+        mtime = (exchange / "alive").stat().st_mtime
+    except OSError:
+        silent = None
+    else:
+        silent = max(0.0, (time.time() if now is None else now) - mtime)
+    return GuestState(stages, silent)
+
+
+def _clear_guest_files(exchange: Path) -> None:
+    for name in ("stages", "alive", "rc"):
+        (exchange / name).unlink(missing_ok=True)
+
+
 def prepare(*, log=None) -> tuple[Kernel, Path, Path]:
     """Download and index the kernel and build the initramfs, as needed: (kernel, initrd, boot image)."""
     require_tool("qemu-system-x86_64", "to boot the VM")
@@ -233,6 +328,36 @@ def prepare(*, log=None) -> tuple[Kernel, Path, Path]:
     kernel = ensure_kernel(cache=cache, log=log)
     initrd = ensure_initramfs(kernel, cache)
     return kernel, initrd, ensure_vmlinux(kernel) or kernel.vmlinuz
+
+
+def _boot_once(argv: list[str], out, exchange: Path, spec: VmSpec, *, deadline: float) -> int | str:
+    """Run QEMU once: its exit code, or ``"stalled"`` (no command within the boot timeout) or
+    ``"timeout"`` (the overall deadline passed); QEMU is killed in both."""
+    t_boot = time.monotonic()
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
+    pump = threading.Thread(target=_stream, args=(proc.stdout, out), daemon=True)
+    pump.start()
+    started = False
+    try:
+        while True:
+            now = time.monotonic()
+            code = proc.poll()
+            if code is not None:
+                return code
+            if now >= deadline:
+                return "timeout"
+            if not started:
+                started = guest_state(exchange).started
+                if not started and now - t_boot >= spec.boot_timeout_s:
+                    return "stalled"
+            try:
+                proc.wait(min(POLL_S, max(0.0, deadline - now)))
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        _stop(proc)
+        pump.join(5.0)
+        proc.stdout.close()
 
 
 def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
@@ -255,6 +380,10 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
         raise UsageError(f"--mem: expected at least 128 MB (512 recommended), got {spec.mem_mb}")
     if spec.cpus < 1:
         raise UsageError(f"--cpus: expected at least 1, got {spec.cpus}")
+    if spec.boot_timeout_s <= 0:
+        raise UsageError(f"--boot-timeout: expected a positive number of seconds, got {spec.boot_timeout_s:g}")
+    if spec.boot_attempts < 1:
+        raise UsageError(f"--boot-attempts: expected at least 1, got {spec.boot_attempts}")
     if not os.path.isabs(spec.cwd):
         raise UsageError(f"working directory {spec.cwd!r}: expected an absolute path")
     rw = []
@@ -274,28 +403,35 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
         (exchange / "rw.list").write_text("".join(f"rw{i} {d}\n" for i, d in enumerate(spec.rw_dirs)))
         argv = qemu_argv(qemu, kernel, initrd, exchange, spec, boot_image=boot_image)
         t0 = time.monotonic()
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
-        pump = threading.Thread(target=_stream, args=(proc.stdout, out), daemon=True)
-        pump.start()
-        timed_out = False
-        try:
-            proc.wait(spec.timeout_s)
-        except subprocess.TimeoutExpired:
-            timed_out = True
-        finally:
-            _stop(proc)
-            pump.join(5.0)
-            proc.stdout.close()
-        elapsed_s = time.monotonic() - t0
-        if timed_out:
-            say(f"timeout: the VM did not finish within {spec.timeout_s:g} s and was killed (exit {EXIT_TIMEOUT})")
-            return EXIT_TIMEOUT
-        rc_file = exchange / "rc"
-        text = rc_file.read_text().strip() if rc_file.is_file() else ""
-        if text.isdigit():
-            return int(text)
-        why = f"QEMU exited with code {proc.returncode}" if proc.returncode else "the guest powered off"
-        say(f"the guest gave no exit code ({why} after {elapsed_s:.1f} s; see the vm: lines above) (exit {EXIT_NO_STATUS})")
-        return EXIT_NO_STATUS
+        attempt = 0
+        while True:
+            attempt += 1
+            _clear_guest_files(exchange)
+            t_boot = time.monotonic()
+            outcome = _boot_once(argv, out, exchange, spec, deadline=t0 + spec.timeout_s)
+            state = guest_state(exchange)
+            if outcome == "stalled":
+                left_s = t0 + spec.timeout_s - time.monotonic()
+                last = attempt == spec.boot_attempts or left_s < 2 * spec.boot_timeout_s
+                say(f"boot {attempt}: the guest did not start the command within {spec.boot_timeout_s:g} s "
+                    f"({state.describe()}); " + ("giving up" if last else "booting again"))
+                if last:
+                    say(f"the guest gave no exit code (no boot of {attempt} reached the command) (exit {EXIT_NO_STATUS})")
+                    return EXIT_NO_STATUS
+                continue
+            if outcome == "timeout":
+                ran = ""
+                if state.started:
+                    ran = f"; the command ran about {time.monotonic() - t_boot - state.stages[-1][1]:.0f} s"
+                say(f"timeout: the VM did not finish within {spec.timeout_s:g} s and was killed (exit {EXIT_TIMEOUT}){ran}; {state.describe()}")
+                return EXIT_TIMEOUT
+            rc_file = exchange / "rc"
+            text = rc_file.read_text().strip() if rc_file.is_file() else ""
+            if text.isdigit():
+                return int(text)
+            why = f"QEMU exited with code {outcome}" if outcome else "the guest powered off"
+            say(f"the guest gave no exit code ({why} after {time.monotonic() - t_boot:.1f} s; see the vm: lines above; "
+                f"{state.describe()}) (exit {EXIT_NO_STATUS})")
+            return EXIT_NO_STATUS
     finally:
         shutil.rmtree(exchange, ignore_errors=True)

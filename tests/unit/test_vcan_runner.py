@@ -172,3 +172,70 @@ def test_extract_vmlinux_of_the_cached_kernel():
     path = kmod.ensure_vmlinux(k)
     assert path is not None and path.read_bytes()[:4] == b"\x7fELF"
     assert path.stat().st_size > k.vmlinuz.stat().st_size
+
+
+def _guest_stage_function(exchange: Path) -> str:
+    """The init script's own ``stage`` function, writing to ``exchange`` instead of /exchange."""
+    from rig.vcan.initramfs import init_script
+
+    line = next(ln for ln in init_script().splitlines() if ln.startswith("stage() {"))
+    return line.replace("/exchange/", f"{exchange}/")
+
+
+def test_the_host_reads_the_stages_the_guest_init_writes(tmp_path):
+    assert vm.guest_state(tmp_path).describe().startswith("the guest never reached its init's mounts")
+    sh = _guest_stage_function(tmp_path) + "\nstage mounted\nstage root\n"
+    subprocess.run(["/bin/sh", "-c", sh], check=True)
+    st = vm.guest_state(tmp_path)
+    assert [name for name, _ in st.stages] == ["mounted", "root"] and not st.started
+    assert st.stages[0][1] <= st.stages[1][1] and st.silent_s is None
+    subprocess.run(["/bin/sh", "-c", _guest_stage_function(tmp_path) + "\nstage command\n"], check=True)
+    assert vm.guest_state(tmp_path).started
+
+
+def test_a_silent_heartbeat_says_the_guest_stopped_running(tmp_path):
+    (tmp_path / "stages").write_text("mounted 1.5\nroot 2.0\ncommand 3.25\ngarbage\n")
+    (tmp_path / "alive").write_text("100.0\n")
+    now = (tmp_path / "alive").stat().st_mtime
+    fresh = vm.guest_state(tmp_path, now=now + 3).describe()
+    assert "command at 3.2 s" in fresh and "it was still running" in fresh
+    stale = vm.guest_state(tmp_path, now=now + 600).describe()
+    assert "last heartbeat was 600 s before (it had stopped running" in stale
+
+
+def test_the_console_reaches_a_non_blocking_output_whole(tmp_path):
+    # a CI log collector may hand the runner a non-blocking stdout: a full pipe must not drop or stop the console
+    import threading
+    import time
+
+    src_r, src_w = os.pipe()
+    dst_r, dst_w = os.pipe()
+    os.set_blocking(dst_w, False)
+    payload = (b"line\r\n" * 40000)  # 240 kB, far more than a pipe holds
+    got = bytearray()
+
+    def slow_reader():
+        time.sleep(0.3)  # let the pipe fill first
+        while chunk := os.read(dst_r, 4096):
+            got.extend(chunk)
+
+    reader = threading.Thread(target=slow_reader)
+    reader.start()
+    with open(src_r, "rb", buffering=0) as src, open(dst_w, "wb") as dst:
+        feeder = threading.Thread(target=lambda: (os.write(src_w, payload), os.close(src_w)))
+        feeder.start()
+        vm._stream(src, dst)
+        feeder.join()
+    reader.join(10)
+    os.close(dst_r)
+    assert bytes(got) == payload.replace(b"\r", b"")
+
+
+def test_vm_cli_refuses_bad_boot_options(capsys):
+    for argv, message in [
+        (["vcan", "vm", "--boot-timeout", "0", "--", "true"], "error: --boot-timeout: expected a positive number of seconds, got 0"),
+        (["vcan", "vm", "--boot-attempts", "0", "--", "true"], "error: --boot-attempts: expected at least 1, got 0"),
+    ]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == message

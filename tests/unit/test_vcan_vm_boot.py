@@ -61,6 +61,25 @@ def test_timeout_kills_the_vm_and_gives_124(tmp_path):
     assert any("did not finish within 3 s" in ln for ln in lines)
 
 
+def test_a_timeout_says_the_command_had_started_and_the_guest_still_ran(tmp_path):
+    spec = vm.VmSpec(command=["sleep", "600"], cwd=str(tmp_path), env=vm.guest_env(os.environ), timeout_s=40.0)
+    lines = []
+    assert vm.run_in_vm(spec, out=io.BytesIO(), log=lines.append) == vm.EXIT_TIMEOUT
+    (line,) = [ln for ln in lines if ln.startswith("timeout:")]
+    assert "the command ran about" in line and "command at" in line and "it was still running" in line, line
+
+
+def test_a_boot_that_does_not_reach_the_command_is_tried_again_then_given_up(tmp_path):
+    # no guest reaches its command within 1 s of QEMU's start (a boot takes 5-10 s): two boots, then 125
+    spec = vm.VmSpec(command=["true"], cwd=str(tmp_path), env=vm.guest_env(os.environ), timeout_s=60.0,
+                     boot_timeout_s=1.0, boot_attempts=2)
+    lines = []
+    assert vm.run_in_vm(spec, out=io.BytesIO(), log=lines.append) == vm.EXIT_NO_STATUS
+    assert lines[0].startswith("boot 1: the guest did not start the command within 1 s (") and lines[0].endswith("booting again"), lines
+    assert lines[1].startswith("boot 2: ") and lines[1].endswith("giving up"), lines
+    assert "no boot of 2 reached the command" in lines[2], lines
+
+
 def test_guest_without_exit_code_gives_125(tmp_path):
     # the command powers the guest off itself (magic SysRq "o"), so /init never writes the rc file
     spec = vm.VmSpec(command=["sh", "-c", "echo o >/proc/sysrq-trigger; sleep 60"], cwd=str(tmp_path), env=vm.guest_env(os.environ), timeout_s=180)
