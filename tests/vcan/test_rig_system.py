@@ -218,17 +218,23 @@ def test_whole_rig_on_vcan_closes_the_loop(rig_cmd, project_root, tmp_path):
         assert len(seen_hs) >= 2, f"harness traffic on vcan1: saw only {sorted(seen_hs)}"
         # the loop first holds the design point (pi_t within 0.5 % of it): the nodes come up one
         # by one over tens of seconds in the VM, and the engine drifts until the core runs
+        # DAQ_GASPATH comes every 200 ms of the slowed rig, 40 frames in 8 s: a window with fewer
+        # than 10 (daq2 lost most of its slots to the emulated CPUs for a while) gives no mean,
+        # and three such windows in a row fail
         design = float(tomllib.loads(cfg.read_text())["plant"]["engine"]["pi_t_design"])
-        base, means, deadline = None, [], time.monotonic() + 240.0
+        base, means, counts, deadline = None, [], [], time.monotonic() + 240.0
         while time.monotonic() < deadline:
             window = pi_t_samples(dcs, gaspath, 8.0)
-            assert len(window) >= 10, f"DAQ_GASPATH on vcan0: {len(window)} frames in 8 s"
+            counts.append(len(window))
+            assert len(counts) < 3 or max(counts[-3:]) >= 10, f"DAQ_GASPATH on vcan0: {counts[-3:]} frames in three 8 s windows in a row"
+            if len(window) < 10:
+                continue
             means.append(statistics.mean(window))
             if abs(means[-1] / design - 1.0) < 0.005:
                 base = means[-1]
                 break
         assert base is not None, (f"pi_t not within 0.5 % of its design value {design:g} within 240 s of full "
-                                  f"membership: 8 s means {[round(m, 4) for m in means]}")
+                                  f"membership: 8 s means {[round(m, 4) for m in means]} (frames per window {counts})")
         cmd = run(rig_cmd("cmd", "setpoint", "--pi-t", "+1.85%", "--timeout", "30"), timeout_s=120.0)
         assert cmd.returncode == 0, f"rig cmd setpoint refused or failed: {cmd.stdout.strip()} {cmd.stderr.strip()}"
         target = design * (1 + STEP_FRACTION)  # the setpoint is +1.85 % of design
