@@ -569,8 +569,12 @@ def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(
 
     wait_process_gone(pid)  # the profile is written as the process exits, after its socket is gone
     stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
-    assert sum(stacks.values()) >= 5, (n, stacks)
-    assert all(any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks), stacks
+    # the broker's work is under Broker.run; a sample may fall in main() just before it or in the
+    # sampler's own stop after it (the timer ticks on CPU time, wherever the process is)
+    inside = sum(k for s, k in stacks.items() if any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s))
+    outside = {s[-1]: k for s, k in stacks.items() if not any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s)}
+    assert inside >= 5, (n, stacks)
+    assert inside >= 0.9 * sum(stacks.values()), (inside, outside)
 
 
 def test_the_broker_hands_its_statistics_file_to_a_helper_that_ends_with_it():
