@@ -225,14 +225,21 @@ def qemu_argv(qemu: str, kernel: Kernel, initrd: Path, exchange: Path, spec: VmS
 
 
 def _write_all(dst, chunk: bytes) -> None:
-    """Write ``chunk`` to ``dst`` whole, waiting while a non-blocking ``dst`` is full."""
-    while chunk:
+    """Write ``chunk`` to ``dst`` whole and flush it, waiting while a non-blocking ``dst`` is full."""
+    view = memoryview(chunk)
+    while view:
         try:
-            dst.write(chunk)
+            n = dst.write(view)
+        except BlockingIOError as e:  # (a buffered file: what it took is in e.characters_written)
+            n = e.characters_written
+        if n is None or n < len(view):  # (a raw file says None, or takes a part, when it is full)
+            time.sleep(0.01)
+        view = view[n or 0:]
+    while True:
+        try:
             dst.flush()
             return
-        except BlockingIOError as e:
-            chunk = chunk[e.characters_written:]
+        except BlockingIOError:  # the buffer holds the rest: flush again when there is room
             time.sleep(0.01)
 
 

@@ -203,7 +203,8 @@ def test_a_silent_heartbeat_says_the_guest_stopped_running(tmp_path):
     assert "last heartbeat was 600 s before (it had stopped running" in stale
 
 
-def test_the_console_reaches_a_non_blocking_output_whole(tmp_path):
+@pytest.mark.parametrize("buffering", [-1, 0], ids=["buffered", "raw"])
+def test_the_console_reaches_a_non_blocking_output_whole(tmp_path, buffering):
     # a CI log collector may hand the runner a non-blocking stdout: a full pipe must not drop or stop the console
     import threading
     import time
@@ -221,7 +222,7 @@ def test_the_console_reaches_a_non_blocking_output_whole(tmp_path):
 
     reader = threading.Thread(target=slow_reader)
     reader.start()
-    with open(src_r, "rb", buffering=0) as src, open(dst_w, "wb") as dst:
+    with open(src_r, "rb", buffering=0) as src, open(dst_w, "wb", buffering=buffering) as dst:
         feeder = threading.Thread(target=lambda: (os.write(src_w, payload), os.close(src_w)))
         feeder.start()
         vm._stream(src, dst)
