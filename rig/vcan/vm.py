@@ -111,7 +111,8 @@ class VmSpec:
         Wall-clock limit for the VM, boot included (all boots together).
     boot_timeout_s : float
         A boot that has not started the command after this many seconds is killed and tried
-        again, up to ``boot_attempts`` boots in all, while ``timeout_s`` leaves time for one.
+        again, up to ``boot_attempts`` boots in all, while at least this long of ``timeout_s``
+        is left.
     boot_attempts : int
         Boots in all.
     mem_mb : int
@@ -243,6 +244,15 @@ def _write_all(dst, chunk: bytes) -> None:
             time.sleep(0.01)
 
 
+def _say(msg: str) -> None:
+    """A ``vm: ...`` line on stderr (whole, also where stderr is a non-blocking pipe)."""
+    try:
+        sys.stderr.flush()  # (what was printed before goes first)
+    except OSError:
+        pass
+    _write_all(sys.stderr.buffer, f"vm: {msg}\n".encode())
+
+
 def _stream(src, dst) -> None:
     """Copy the console to ``dst`` as it comes, without the serial line's carriage returns.
 
@@ -251,7 +261,10 @@ def _stream(src, dst) -> None:
     """
     broken = False
     while True:
-        chunk = os.read(src.fileno(), 65536)
+        try:
+            chunk = os.read(src.fileno(), 65536)
+        except (OSError, ValueError):  # (closed under it: the boot is over)
+            return
         if not chunk:
             return
         chunk = chunk.replace(b"\r", b"")
@@ -337,34 +350,52 @@ def prepare(*, log=None) -> tuple[Kernel, Path, Path]:
     return kernel, initrd, ensure_vmlinux(kernel) or kernel.vmlinuz
 
 
-def _boot_once(argv: list[str], out, exchange: Path, spec: VmSpec, *, deadline: float) -> int | str:
-    """Run QEMU once: its exit code, or ``"stalled"`` (no command within the boot timeout) or
-    ``"timeout"`` (the overall deadline passed); QEMU is killed in both."""
+@dataclass
+class Boot:
+    """How one boot ended: QEMU's exit code, or ``"stalled"`` (no command within the boot
+    timeout) or ``"timeout"`` (the overall deadline passed); what the guest had said by then, and
+    how long the boot had run (s)."""
+
+    outcome: int | str
+    state: GuestState
+    ran_s: float
+
+
+def _boot_once(argv: list[str], out, exchange: Path, spec: VmSpec, *, deadline: float) -> Boot:
+    """Run QEMU once, until it exits, stalls in its boot or the deadline passes (it is killed then)."""
     t_boot = time.monotonic()
     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, start_new_session=True)
     pump = threading.Thread(target=_stream, args=(proc.stdout, out), daemon=True)
     pump.start()
     started = False
+    outcome: int | str
     try:
         while True:
             now = time.monotonic()
             code = proc.poll()
             if code is not None:
-                return code
+                outcome = code
+                break
             if now >= deadline:
-                return "timeout"
+                outcome = "timeout"
+                break
             if not started:
                 started = guest_state(exchange).started
                 if not started and now - t_boot >= spec.boot_timeout_s:
-                    return "stalled"
+                    outcome = "stalled"
+                    break
             try:
                 proc.wait(min(POLL_S, max(0.0, deadline - now)))
             except subprocess.TimeoutExpired:
                 pass
+        # (read when the runner decides, before the kill and the console's last lines)
+        state, ran_s = guest_state(exchange), time.monotonic() - t_boot
     finally:
         _stop(proc)
-        pump.join(5.0)
+        # QEMU is gone, so the console reaches its end; unless the output itself is stuck
+        pump.join(30.0)
         proc.stdout.close()
+    return Boot(outcome, state, ran_s)
 
 
 def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
@@ -379,7 +410,7 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
     log : callable, optional
         Progress and error lines of the runner (default ``vm: ...`` on stderr).
     """
-    say = log or (lambda msg: print(f"vm: {msg}", file=sys.stderr, flush=True))
+    say = log or _say
     out = out if out is not None else sys.stdout.buffer
     if spec.timeout_s <= 0:
         raise UsageError(f"--timeout: expected a positive number of seconds, got {spec.timeout_s:g}")
@@ -414,12 +445,11 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
         while True:
             attempt += 1
             _clear_guest_files(exchange)
-            t_boot = time.monotonic()
-            outcome = _boot_once(argv, out, exchange, spec, deadline=t0 + spec.timeout_s)
-            state = guest_state(exchange)
+            boot = _boot_once(argv, out, exchange, spec, deadline=t0 + spec.timeout_s)
+            outcome, state = boot.outcome, boot.state
             if outcome == "stalled":
                 left_s = t0 + spec.timeout_s - time.monotonic()
-                last = attempt == spec.boot_attempts or left_s < 2 * spec.boot_timeout_s
+                last = attempt == spec.boot_attempts or left_s < spec.boot_timeout_s
                 say(f"boot {attempt}: the guest did not start the command within {spec.boot_timeout_s:g} s "
                     f"({state.describe()}); " + ("giving up" if last else "booting again"))
                 if last:
@@ -429,7 +459,8 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
             if outcome == "timeout":
                 ran = ""
                 if state.started:
-                    ran = f"; the command ran about {time.monotonic() - t_boot - state.stages[-1][1]:.0f} s"
+                    # (the guest's uptime starts a little after QEMU does: "about")
+                    ran = f"; the command ran about {boot.ran_s - state.stages[-1][1]:.0f} s"
                 say(f"timeout: the VM did not finish within {spec.timeout_s:g} s and was killed (exit {EXIT_TIMEOUT}){ran}; {state.describe()}")
                 return EXIT_TIMEOUT
             rc_file = exchange / "rc"
@@ -437,7 +468,7 @@ def run_in_vm(spec: VmSpec, *, out=None, log=None) -> int:
             if text.isdigit():
                 return int(text)
             why = f"QEMU exited with code {outcome}" if outcome else "the guest powered off"
-            say(f"the guest gave no exit code ({why} after {time.monotonic() - t_boot:.1f} s; see the vm: lines above; "
+            say(f"the guest gave no exit code ({why} after {boot.ran_s:.1f} s; see the vm: lines above; "
                 f"{state.describe()}) (exit {EXIT_NO_STATUS})")
             return EXIT_NO_STATUS
     finally:

@@ -240,3 +240,20 @@ def test_vm_cli_refuses_bad_boot_options(capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err == message
+
+
+def test_the_runners_own_lines_reach_a_non_blocking_stderr_whole(tmp_path):
+    # stdout and stderr are often one pipe in CI: O_NONBLOCK set on it for the console holds for both
+    code = ("import os, sys\n"
+            "from rig.vcan import vm\n"
+            "os.set_blocking(2, False)\n"
+            "for i in range(300):\n"
+            "    vm._say(f'line {i} ' + 'x' * 500)\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, cwd=Path(__file__).resolve().parents[2])
+    import time
+
+    time.sleep(1.0)  # the pipe (64 kB) fills long before the 150 kB are written
+    err = p.stderr.read().decode()
+    assert p.wait(30) == 0, err[-2000:]
+    lines = err.splitlines()
+    assert len(lines) == 300 and lines[-1].startswith("vm: line 299 "), lines[-3:]
