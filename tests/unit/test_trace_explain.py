@@ -300,3 +300,63 @@ def test_a_window_after_a_cpu_s_record_ended_is_unknown():
     tl.covered[1] = 100.0009  # the buffer of cpu1 was full from here on
     f = explain(tl).lost[0]
     assert f.cause == "unknown"
+
+
+# --------------------------------------------------------------------------- the hypervisor's steal
+#: daq1 is on cpu0 from 100.000100 to 100.002900 (BUSY), and the kernel's accounts of its run time
+#: (ticks at 100.000900 and 100.002100, the last when it leaves) fall short: 100 us of 800 us are
+#: missing in the first, 1000 us of 1200 us in the second (the window's), none in the third.
+RUNTIMES = """\
+         python3-1001  [000] d.h1.   100.000900: sched_stat_runtime: comm=python3 pid=1001 runtime=700000 [ns]
+         python3-1001  [000] d.h1.   100.002100: sched_stat_runtime: comm=python3 pid=1001 runtime=200000 [ns]
+         python3-1001  [000] d..2.   100.002900: sched_stat_runtime: comm=python3 pid=1001 runtime=800000 [ns]
+         python3-1003  [001] d.h1.   100.001000: sched_stat_runtime: comm=python3 pid=1003 runtime=850000 [ns]
+"""
+
+
+def _merged(text: str, extra: str) -> str:
+    """``text`` with the event lines of ``extra`` in time order (as the kernel's trace file has them)."""
+    lines = text.splitlines(keepends=True) + extra.splitlines(keepends=True)
+    return "".join(sorted(lines, key=lambda ln: float(ln.split(": ", 1)[0].split()[-1])))
+
+
+def test_run_time_accounts_show_where_the_hypervisor_took_the_cpu():
+    tl = timeline(_merged(BUSY.format(probe=""), RUNTIMES))
+    got = [(s.cpu, round(s.start, 6), round(s.end, 6), s.pid, round(s.stolen * 1e6)) for c in (0, 1) for s in tl.steals[c]]
+    # cpu0: the account from the switch on (100.000100) to the first tick, and from tick to tick;
+    # the last one is whole. cpu1: its broker's account at 100.001000 covers 850 us of 850 us
+    assert got == [(0, 100.0001, 100.0009, 1001, 100), (0, 100.0009, 100.0021, 1001, 1000)]
+    assert tl.stolen_at(0, 100.0015) == pytest.approx(1000 / 1200)
+    assert tl.stolen_at(0, 100.0025) == 0.0 and tl.stolen_s(0) == pytest.approx(1100e-6)
+
+
+def test_a_slot_lost_while_the_hypervisor_took_the_running_node_s_cpu_is_host_steal():
+    f = one_lost(_merged(BUSY.format(probe=""), RUNTIMES))
+    assert (f.cause, f.culprit) == ("host", "steal")
+    # the window [100.001000, 100.001520] lies in the account that lost 1000 of 1200 us
+    assert f.blame_us == pytest.approx({"host:steal": 520 * 1000 / 1200, "self:daq1": 520 * 200 / 1200})
+    assert f.state_us == pytest.approx({"running": 520.0})
+    ex = explain(timeline(_merged(BUSY.format(probe=""), RUNTIMES)))
+    assert ex.steal == {"cpu0": {"trace_ms": 1.1, "proc_stat_ms": None}, "cpu1": {"trace_ms": 0.0, "proc_stat_ms": None}}
+    assert any(n.startswith("the hypervisor took CPU time from the running tasks") and "cpu0 1.1 ms in 2 accounts" in n
+               for n in ex.notes), ex.notes
+    assert "host: steal" in render(ex)
+
+
+def test_without_run_time_accounts_a_busy_node_stays_self():
+    # (the same trace without the kernel's accounts: nothing shows the hypervisor)
+    f = one_lost(BUSY.format(probe=""))
+    assert (f.cause, f.culprit) == ("self", "daq1")
+    assert explain(timeline(BUSY.format(probe=""))).steal["cpu0"]["trace_ms"] is None
+
+
+def test_an_account_of_a_task_the_trace_did_not_see_come_on_is_not_read_as_steal():
+    # daq1's first account on cpu0 comes before the trace saw it switched in: where it began is
+    # unknown, so it tells nothing; the accounts after the next switch are read again
+    text = START + """\
+         python3-1001  [000] d.h1.   100.000900: sched_stat_runtime: comm=python3 pid=1001 runtime=100000 [ns]
+         python3-1001  [000] d..2.   100.001000: sched_switch: prev_comm=python3 prev_pid=1001 prev_prio=79 prev_state=R+ ==> next_comm=python3 next_pid=1002 next_prio=74
+         python3-1002  [000] d.h1.   100.001500: sched_stat_runtime: comm=python3 pid=1002 runtime=200000 [ns]
+""" + STOP
+    tl = timeline(text)
+    assert [(round(s.start, 6), round(s.stolen * 1e6)) for s in tl.steals[0]] == [(100.001, 300)]
