@@ -5,10 +5,9 @@
     rig trace [--name RIG] [--config FILE] [--seconds S] [-o FILE.json] [--png FILE.png] [--explain] [--json]
 
 Records the scheduler's ``sched_switch``, ``sched_wakeup`` and (where the kernel has it)
-``sched_stat_runtime`` on every CPU (a tracefs instance of its own, removed at the end), each
-node's marks (REF, Tx trigger, send, step, lost slot, late step; :mod:`rig.runtime.tracemark`)
-and a host probe per CPU (SCHED_FIFO 99, 1 kHz, marks its wake-ups more than 100 us late) for S
-seconds (default 5; Ctrl-C ends it early). Root is needed.
+``sched_stat_runtime`` on every CPU (a tracefs instance of its own, removed at the end), each node's marks (REF, Tx trigger, send, step, lost slot, late
+step; :mod:`rig.runtime.tracemark`) and a host probe per CPU (SCHED_FIFO 99, 1 kHz, marks its
+wake-ups more than 100 us late) for S seconds (default 5; Ctrl-C ends it early). Root is needed.
 
 ``-o FILE.json`` writes the Chrome Trace Event Format, which ui.perfetto.dev and chrome://tracing
 open: a track per CPU (who ran), per rig process (when it ran, where), per node (steps, slots,
