@@ -4,8 +4,8 @@
 
     rig trace [--name RIG] [--config FILE] [--seconds S] [-o FILE.json] [--png FILE.png] [--explain] [--json]
 
-Records the scheduler's ``sched_switch``, ``sched_wakeup`` and (where the kernel has it)
-``sched_stat_runtime`` on every CPU (a tracefs instance of its own, removed at the end), each node's marks (REF, Tx trigger, send, step, lost slot, late
+Records the scheduler's ``sched_switch`` and ``sched_wakeup`` on every CPU (a tracefs instance
+of its own, removed at the end), each node's marks (REF, Tx trigger, send, step, lost slot, late
 step; :mod:`rig.runtime.tracemark`) and a host probe per CPU (SCHED_FIFO 99, 1 kHz, marks its
 wake-ups more than 100 us late) for S seconds (default 5; Ctrl-C ends it early). Root is needed.
 
@@ -14,16 +14,12 @@ open: a track per CPU (who ran), per rig process (when it ran, where), per node 
 lost slots, late steps, REFs), and the bus's Tx enable windows. ``--png FILE.png`` draws the
 basic cycle of the worst lost slot. ``--explain`` prints one line per lost slot: what held each
 CPU in its Tx enable window, and the cause: ``rig`` (another process of the rig, named),
-``other`` (a process outside the rig, named), ``host`` (the machine took the CPU: ``host``, a
-probe saw it; ``steal``, the kernel's account of the running task's run time fell short of the
-time it held the CPU, the paravirtual steal clock),
+``other`` (a process outside the rig, named), ``host`` (a probe saw the machine take the CPU),
 ``kernel`` (``rt-throttling``: the node was left runnable on an idle CPU), ``self`` (the node was
 busy, or not waiting for a CPU); the late steps per node and cause; a
 summary (the rule: :mod:`rig.trace.explain`). ``--json`` prints that as one JSON object:
 ``{"seconds", "lost_slots": [{"node", "window", "cycle", "t", "late_us", "cause", "occupants":
-[{"cpu", "name", "pid", "us"}]}], "late_steps", "summary": {"lost", "by_cause"}, "steal": {"cpuN":
-{"trace_ms", "proc_stat_ms"}}}``: ``steal`` is what the hypervisor took from each CPU while
-recording, from the run time accounts and as ``/proc/stat`` counted it.
+[{"cpu", "name", "pid", "us"}]}], "late_steps", "summary": {"lost", "by_cause"}}``.
 
 No tracefs, not root, or a rig that is not up: one ``error:`` line, exit 2 (``$RIG_TRACEFS``
 names another tracefs mount).

@@ -27,11 +27,6 @@ microsecond of the window is given to one reason, from the node's own state at t
   it for more than 200 us, gives it to ``host``, else to its occupant: the node's own other thread or child ``self``, another process
   of the rig ``rig`` (named), ``rig trace``'s probes or a process outside the rig ``other``
   (named);
-- whatever the state, a share of a moment in which the kernel's steal clock says the hypervisor
-  took the CPU from the task on it (a :class:`rig.trace.timeline.Steal`: that task's run time fell
-  short of the wall time) is ``host: steal``, in proportion to what was taken in that account
-  (the guest's trace shows the task on the CPU all along: the node itself when it was running,
-  else the occupant it waited for);
 - a moment after a CPU's record ended (its buffer was full and dropped the rest) is ``unknown``.
 
 The **cause** is the reason with the most time in the window (the dominant occupant, not the
@@ -133,8 +128,6 @@ class Explanation:
     notes: list[str] = field(default_factory=list)
     #: the recording's start on the trace's clock (CLOCK_MONOTONIC, s): each finding's ``t`` counts from it
     t0_s: float = 0.0
-    #: per CPU, what the hypervisor took while recording (:func:`steal_figures`)
-    steal: dict[str, dict[str, float | None]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         def by(fs: list[Finding], key) -> dict[str, int]:
@@ -149,7 +142,7 @@ class Explanation:
     def as_json(self) -> dict[str, Any]:
         return {"seconds": self.seconds, "t0_s": self.t0_s, "lost_slots": [f.as_json() for f in self.lost],
                 "late_steps": [f.as_json() for f in self.late_steps], "summary": self.summary(),
-                "steal": self.steal, "notes": list(self.notes)}
+                "notes": list(self.notes)}
 
     def worst(self) -> Finding | None:
         """The lost slot served latest (None without one)."""
@@ -179,8 +172,6 @@ def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: f
             pts.update((st.start, st.end))
         for x, _ in tl.probe_held(c, a, b):
             pts.add(x)
-        for st in tl.steals_in(c, a, b):
-            pts.update((st.start, st.end))
         if tl.covered.get(c, b) < b:
             pts.add(tl.covered[c])
     if tid is not None:
@@ -189,29 +180,21 @@ def _points(tl: Timeline, tid: int | None, cpus: tuple[int, ...], a: float, b: f
     return sorted(p for p in pts if a <= p <= b)
 
 
-def _waiting_reason(tl: Timeline, node: str, tid: int | None, cpus: tuple[int, ...], m: float) -> list[tuple[str, float]]:
-    """The reasons of a moment ``m`` when the node waited for a CPU, with their shares of it (the
-    CPUs share it equally, each with ``host:steal`` for the part the hypervisor took; or one
-    ``self``)."""
+def _waiting_reason(tl: Timeline, node: str, tid: int | None, cpus: tuple[int, ...], m: float) -> list[str]:
+    """The reasons of a moment ``m`` when the node waited for a CPU (one per CPU, or one ``self``)."""
     occ = [(c, tl.occupant_at(c, m)) for c in cpus]
     if any(o is not None and o.pid == 0 for _, o in occ):
-        return [("self:" + node, 1.0)]
+        return ["self:" + node]
     out = []
-    share = 1.0 / len(occ)
     for c, o in occ:
         if tl.host_at(c, m):
-            out.append(("host:host", share))
-            continue
-        if o is None:
-            why = "unknown:?"
+            out.append("host:host")
+        elif o is None:
+            out.append("unknown:?")
         elif o.pid == tid or tl.process_of(o.pid) == node:
-            why = "self:" + node
+            out.append("self:" + node)
         else:
-            why = ("rig:" if tl.kind_of(o.pid) == "rig" else "other:") + tl.name_of(o.pid, o.comm)
-        f = tl.stolen_at(c, m)  # (the occupant did not have all of that time either)
-        if f > 0:
-            out.append(("host:steal", share * f))
-        out.append((why, share * (1.0 - f)))
+            out.append(("rig:" if tl.kind_of(o.pid) == "rig" else "other:") + tl.name_of(o.pid, o.comm))
     return out
 
 
@@ -242,22 +225,16 @@ def blame(tl: Timeline, node: str, a: float, b: float, tid: int | None = None) -
             reasons["self:" + node] += d
             continue
         if sp is not None and state in (RUNNING, SLEEPING):
-            if tl.host_at(sp.cpu, m):
-                reasons["host:host"] += d
-                continue
-            f = tl.stolen_at(sp.cpu, m) if state == RUNNING else 0.0
-            if f > 0:  # on the CPU, as the guest saw it, but the hypervisor ran something else
-                reasons["host:steal"] += d * f
-            reasons["self:" + node] += d * (1.0 - f)
+            reasons["host:host" if tl.host_at(sp.cpu, m) else "self:" + node] += d
             continue
         if throttling and sp is not None and m - sp.start > THROTTLED_AFTER_S:
             o = tl.occupant_at(sp.cpu, m)
             if o is not None and o.pid == 0:
                 reasons["kernel:rt-throttling"] += d
                 continue
-        for r, w in _waiting_reason(tl, node, tid, cpus, m):
-            if w > 0:
-                reasons[r] += d * w
+        got = _waiting_reason(tl, node, tid, cpus, m)
+        for r in got:
+            reasons[r] += d / len(got)
     return dict(reasons), dict(states)
 
 
@@ -299,44 +276,7 @@ def explain(tl: Timeline) -> Explanation:
             late.append(_finding(tl, "late_step", name, ls.due, ls.start, ls.late_us, ls.pid))
     lost.sort(key=lambda f: f.start)
     late.sort(key=lambda f: f.start)
-    return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes) + steal_notes(tl), tl.t0, steal_figures(tl))
-
-
-def steal_figures(tl: Timeline) -> dict[str, dict[str, float | None]]:
-    """Per CPU, the time the hypervisor took while recording: from the running tasks' accounts
-    (``trace_ms``, None when the kernel gave none) and as ``/proc/stat`` counted it
-    (``proc_stat_ms``, None when not read; in its 10 ms ticks)."""
-    accounts = bool(tl.rec.parsed.runtimes)
-    out = {}
-    for c in tl.rec.cpus:
-        counted = tl.rec.proc_steal_s.get(c)
-        out[f"cpu{c}"] = {"trace_ms": round(tl.stolen_s(c) * 1e3, 1) if accounts else None,
-                          "proc_stat_ms": round(counted * 1e3, 1) if counted is not None else None}
-    return out
-
-
-def steal_notes(tl: Timeline) -> list[str]:
-    """What the hypervisor took from the running tasks, per CPU (none when it took nothing, or
-    when the kernel did not say)."""
-    counted = {c: v for c, v in tl.rec.proc_steal_s.items() if v}
-    also = ""
-    if counted:
-        also = ("; /proc/stat counted " + ", ".join(f"cpu{c} {v * 1e3:.0f} ms" for c, v in sorted(counted.items()))
-                + " of steal in the same time")
-    if not tl.rec.parsed.runtimes:
-        return ["/proc/stat counted " + also[len("; /proc/stat counted "):]] if also else []
-    parts = []
-    for c in tl.rec.cpus:
-        xs = tl.steals.get(c, [])
-        if xs:
-            big = max(xs, key=lambda x: x.stolen)
-            parts.append(f"cpu{c} {tl.stolen_s(c) * 1e3:.1f} ms in {len(xs)} accounts "
-                         f"(the most {big.stolen * 1e3:.2f} ms of {(big.end - big.start) * 1e3:.2f} ms, from "
-                         f"{tl.name_of(big.pid)} at {big.start - tl.t0:.3f} s)")
-    if not parts:
-        return [f"the hypervisor took no CPU time from a running task (sched_stat_runtime){also}"] if also else []
-    return ["the hypervisor took CPU time from the running tasks (the kernel's steal clock, "
-            "sched_stat_runtime): " + "; ".join(parts) + also]
+    return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes), tl.t0)
 
 
 # --------------------------------------------------------------------------- text
@@ -391,5 +331,4 @@ def render(ex: Explanation) -> str:
     return "\n".join(out)
 
 
-__all__ = ["CAUSES", "Explanation", "Finding", "Occupant", "blame", "explain", "lost_line", "occupants", "render",
-           "steal_figures", "steal_notes"]
+__all__ = ["CAUSES", "Explanation", "Finding", "Occupant", "blame", "explain", "lost_line", "occupants", "render"]

@@ -1,4 +1,4 @@
-"""The kernel's trace text, line by line, into events: switches, wake-ups, run times and marks.
+"""The kernel's trace text, line by line, into events: switches, wake-ups and marks.
 
 tracefs prints one event a line (the ``trace`` file of an instance)::
 
@@ -7,7 +7,6 @@ tracefs prints one event a line (the ``trace`` file of an instance)::
           prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120
       <idle>-0      [000] dNh4. 123.456800: sched_wakeup: comm=python3 pid=1234 prio=79 target_cpu=000
       python3-1234  [001] ...1. 123.456900: tracing_mark_write: rig node=daq1 ev=slot now=...
-      python3-1234  [001] d.h1. 123.457000: sched_stat_runtime: comm=python3 pid=1234 runtime=98765 [ns]
 
 (the sched_switch line is one line in the file). ``prio`` is the kernel's priority: 0..99 for the
 real-time classes (``99 - rtprio``: SCHED_FIFO 99 prints 0, FIFO 20 prints 79), 100..139 for
@@ -32,7 +31,6 @@ _SWITCH_RE = re.compile(
     r"prev_comm=(?P<pc>.*?) prev_pid=(?P<pp>-?\d+) prev_prio=(?P<ppr>-?\d+) prev_state=(?P<ps>\S+) "
     r"==> next_comm=(?P<nc>.*?) next_pid=(?P<np>-?\d+) next_prio=(?P<npr>-?\d+)")
 _WAKEUP_RE = re.compile(r"comm=(?P<c>.*?) pid=(?P<p>-?\d+) prio=(?P<pr>-?\d+)(?: success=\d)? target_cpu=(?P<t>\d+)")
-_RUNTIME_RE = re.compile(r"pid=(?P<p>-?\d+) runtime=(?P<r>\d+)")
 _LOST_RE = re.compile(r"^ *CPU:(?P<cpu>\d+) \[LOST (?P<n>\d+) EVENTS\]", re.M)
 _PROBE_RE = re.compile(r"rig probe cpu=(?P<cpu>\d+) planned=(?P<planned>\d+\.\d+) late_us=(?P<late>\d+)")
 _TRACER_RE = re.compile(r"rig trace ev=(?P<ev>\w+)")
@@ -74,19 +72,6 @@ class Wakeup:
     pid: int
     prio: int
     target_cpu: int
-
-
-@dataclass(frozen=True, slots=True)
-class Runtime:
-    """``sched_stat_runtime`` on ``cpu`` at ``ts``: task ``pid`` ran ``runtime_ns`` since the
-    kernel last accounted it there. The kernel counts it on the task's clock, which leaves out
-    the time the hypervisor ran something else on the vCPU (paravirtual steal time, when the
-    kernel accounts it: ``CONFIG_PARAVIRT_TIME_ACCOUNTING``); the trace's timestamps do not."""
-
-    ts: float
-    cpu: int
-    pid: int
-    runtime_ns: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +118,6 @@ class Parsed:
 
     switches: list[Switch] = field(default_factory=list)
     wakeups: list[Wakeup] = field(default_factory=list)
-    runtimes: list[Runtime] = field(default_factory=list)
     marks: list[Mark] = field(default_factory=list)
     probes: list[ProbeMark] = field(default_factory=list)
     tracer: list[TracerMark] = field(default_factory=list)
@@ -149,8 +133,6 @@ class Parsed:
             self.switches.append(ev)
         elif isinstance(ev, Wakeup):
             self.wakeups.append(ev)
-        elif isinstance(ev, Runtime):
-            self.runtimes.append(ev)
         elif isinstance(ev, Mark):
             self.marks.append(ev)
         elif isinstance(ev, ProbeMark):
@@ -196,7 +178,7 @@ def _switch(ts: float, cpu: int, body: str) -> Switch | None:
     return Switch(ts, cpu, s["pc"], int(s["pp"]), int(s["ppr"]), s["ps"], s["nc"], int(s["np"]), int(s["npr"]))
 
 
-def _event(ts: float, cpu: int, pid: int, event: str, body: str) -> Switch | Wakeup | Runtime | Mark | ProbeMark | TracerMark | None:
+def _event(ts: float, cpu: int, pid: int, event: str, body: str) -> Switch | Wakeup | Mark | ProbeMark | TracerMark | None:
     if event == "sched_switch":
         return _switch(ts, cpu, body)
     if event == "sched_wakeup":
@@ -204,15 +186,12 @@ def _event(ts: float, cpu: int, pid: int, event: str, body: str) -> Switch | Wak
         if w is None:
             return None
         return Wakeup(ts, cpu, w["c"], int(w["p"]), int(w["pr"]), int(w["t"]))
-    if event == "sched_stat_runtime":
-        r = _RUNTIME_RE.search(body)
-        return Runtime(ts, cpu, int(r["p"]), int(r["r"])) if r is not None else None
     if event == "tracing_mark_write":
         return _mark(ts, cpu, pid, body)
     return None
 
 
-def parse_line(line: str) -> Switch | Wakeup | Runtime | Mark | ProbeMark | TracerMark | None:
+def parse_line(line: str) -> Switch | Wakeup | Mark | ProbeMark | TracerMark | None:
     """One line of the trace as an event; None for a header, comment, other event or a line
     this module cannot read."""
     m = _LINE_RE.match(line)
@@ -229,7 +208,7 @@ def parse_text(text: str) -> Parsed:
         ts, cpu = float(m["ts"]), int(m["cpu"])
         ev = _event(ts, cpu, int(m["pid"]), event, m["body"])
         if ev is None:
-            if event in ("sched_switch", "sched_wakeup", "sched_stat_runtime") or m["body"].startswith("rig "):
+            if event in ("sched_switch", "sched_wakeup") or m["body"].startswith("rig "):
                 out.unreadable += 1
             continue
         out.add(ev)
@@ -240,4 +219,4 @@ def parse_text(text: str) -> Parsed:
     return out
 
 
-__all__ = ["Mark", "Parsed", "ProbeMark", "Runtime", "Switch", "TracerMark", "Wakeup", "parse_line", "parse_text"]
+__all__ = ["Mark", "Parsed", "ProbeMark", "Switch", "TracerMark", "Wakeup", "parse_line", "parse_text"]

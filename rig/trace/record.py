@@ -246,8 +246,6 @@ class _Capture:
     watch: _Watch
     lost_before: dict[str, int]
     lost_after: dict[str, int]
-    #: the optional events the kernel had (:data:`rig.trace.tracefs.OPTIONAL_EVENTS`)
-    optional: tuple[str, ...] = ()
 
 
 def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], seconds: float, probes: bool,
@@ -279,23 +277,7 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
         _lower_priority()
         if say is not None:
             say("rig trace: reading the buffers ...")
-        return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after, tuple(inst.optional))
-
-
-def proc_steal_s() -> dict[int, float]:
-    """Per CPU, the steal time the kernel has counted since boot (``/proc/stat``, seconds; empty
-    when it cannot be read)."""
-    out: dict[int, float] = {}
-    try:
-        tick = os.sysconf("SC_CLK_TCK")
-        text = Path("/proc/stat").read_text()
-    except (OSError, ValueError):
-        return out
-    for line in text.splitlines():
-        w = line.split()
-        if len(w) > 8 and w[0].startswith("cpu") and w[0][3:].isdigit():
-            out[int(w[0][3:])] = int(w[8]) / tick
-    return out
+        return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after)
 
 
 def _rt_throttling() -> bool | None:
@@ -331,9 +313,6 @@ def _notes(cap: _Capture, parsed: Parsed, seconds: float) -> list[str]:
     for m in parsed.marks:
         if m.ev == "lost":
             lost_marks[m.node] = lost_marks.get(m.node, 0) + 1
-    if "sched/sched_stat_runtime" not in cap.optional:
-        notes.append("this kernel has no sched_stat_runtime event: time the hypervisor took from a running task is "
-                     "seen only where a host probe woke late")
     return notes + _unmarked(cap.lost_before, cap.lost_after, lost_marks)
 
 
@@ -367,9 +346,7 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
         watch.add(n, pid)
     infos = {n: NodeInfo(n, pid, watch.affinity.get(pid, ())) for n, pid in nodes.items()}
     throttled = [_rt_throttling()]
-    steal0 = proc_steal_s()
     cap = _capture(rd, root, watch, cpus, seconds, probes, probe_hz, tick, say)
-    steal1 = proc_steal_s()
     throttled.append(_rt_throttling())
     if say is not None:
         say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
@@ -383,9 +360,8 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     return Recording(rd.rig, round(cap.waited, 3), cpus, parsed, tasks, infos, dropped=dropped,
                      notes=notes, processes=rig_processes(procs, sup),
                      affinity=dict(watch.affinity),
-                     rt_throttling=None if None in throttled else any(throttled),
-                     proc_steal_s={c: round(steal1[c] - steal0[c], 3) for c in cpus if c in steal0 and c in steal1})
+                     rt_throttling=None if None in throttled else any(throttled))
 
 
-__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "proc_steal_s", "record", "rig_processes", "rig_tasks",
+__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",
            "signal_nodes"]

@@ -18,10 +18,6 @@ the nodes and the CPUs they may run on); :class:`Timeline` derives from it:
   priority or above held it for most of that time. A probe woken on time that ran late waited
   for a guest task to give the CPU up (on a kernel without preemption, ``preempt=none``, a task
   inside a system call keeps the CPU until it yields): that delay is the task's, not the host's;
-- ``steals[cpu]``: where the hypervisor took the CPU from the task on it (:class:`Steal`): the
-  kernel's account of the task's run time (``sched_stat_runtime``, on a clock that leaves out
-  paravirtual steal time) fell short of the wall time it covers. The guest's trace shows the task
-  on the CPU all along; only its run time tells;
 - a probe that *held* its CPU longer than :data:`PROBE_HOLD_S` after it came on (its work per
   wake-up is a few microseconds of Python: read the clock, maybe write a mark) did not run its
   work in that time: the machine took the CPU while the guest's trace shows the probe on it
@@ -35,7 +31,7 @@ import statistics
 from dataclasses import dataclass, field
 from collections.abc import Iterable, Mapping
 
-from rig.trace.parse import Mark, Parsed, Runtime, Switch, Wakeup
+from rig.trace.parse import Mark, Parsed, Switch, Wakeup
 
 #: The kernel priority the probes run at (SCHED_FIFO 99 prints as 0).
 PROBE_PRIO = 0
@@ -46,9 +42,6 @@ PROBE_WAKE_SLACK_S = 20e-6
 #: A probe on its CPU longer than this after it came on was held up by the machine (a probe's
 #: wake-up takes ~5-30 us of its CPU; at SCHED_FIFO 99 no guest task can take the CPU from it).
 PROBE_HOLD_S = 200e-6
-#: An account of a task's run time this much shorter than the wall time it covers is the host's
-#: (the kernel reads its clocks and the trace stamps the event a few microseconds apart).
-STEAL_MIN_S = 20e-6
 RUNNING, WAITING, SLEEPING, STOPPED = "running", "waiting", "sleeping", "stopped"
 
 
@@ -93,8 +86,6 @@ class Recording:
     #: the kernel's RT throttling was on during the recording (``sched_rt_runtime_us`` >= 0 at its
     #: start or end; None: not known)
     rt_throttling: bool | None = None
-    #: per CPU, the steal time ``/proc/stat`` counted while recording (s; in its ticks, 10 ms)
-    proc_steal_s: Mapping[int, float] = field(default_factory=dict)
 
     def node_cpus(self, node: str, pid: int | None) -> tuple[int, ...]:
         """The CPUs node process ``pid`` may run on (all the recording's CPUs when unknown)."""
@@ -194,56 +185,6 @@ class Stall:
     late_us: int
     guest_us: float
     host: bool
-
-
-@dataclass(frozen=True, slots=True)
-class Steal:
-    """From ``start`` to ``end`` task ``pid`` held ``cpu`` as the guest's trace shows it, but the
-    kernel counted it only ``end - start - stolen`` of run time (``sched_stat_runtime``): the
-    hypervisor ran something else on the vCPU for ``stolen`` seconds somewhere in there (the
-    kernel's paravirtual steal clock; where in the interval is not known)."""
-
-    cpu: int
-    start: float
-    end: float
-    pid: int
-    stolen: float
-
-    @property
-    def fraction(self) -> float:
-        """The share of the interval that was taken."""
-        return min(1.0, self.stolen / (self.end - self.start)) if self.end > self.start else 0.0
-
-
-def steal_spans(switches: Iterable[Switch], runtimes: Iterable[Runtime], cpus: Iterable[int],
-                min_s: float = STEAL_MIN_S) -> dict[int, list[Steal]]:
-    """Per CPU, the intervals in which the running task got less run time than wall time.
-
-    A task's run time is accounted from when it comes on the CPU (its ``sched_switch``), at each
-    scheduler tick and when it leaves (each a ``sched_stat_runtime``): each account covers the
-    time since the one before, or since the switch. An interval that begins before the CPU's first
-    switch, or after an account of another task, is not known and is skipped.
-    """
-    out: dict[int, list[Steal]] = {c: [] for c in cpus}
-    cur: dict[int, int] = {}
-    since: dict[int, float] = {}
-    # (at one instant the leaving task's last account comes first: the kernel makes it before the switch)
-    evs = sorted([(e.ts, 1, e) for e in switches] + [(r.ts, 0, r) for r in runtimes], key=lambda x: (x[0], x[1]))
-    for ts, kind, e in evs:
-        c = e.cpu
-        if kind == 1:  # a switch: the next task's account starts now
-            cur[c] = e.next_pid
-            since[c] = ts
-            continue
-        if cur.get(c) != e.pid or c not in since:
-            since.pop(c, None)
-            continue
-        wall = ts - since[c]
-        stolen = wall - e.runtime_ns * 1e-9
-        if stolen >= min_s and wall > 0:
-            out.setdefault(c, []).append(Steal(c, since[c], ts, e.pid, stolen))
-        since[c] = ts
-    return out
 
 
 # --------------------------------------------------------------------------- builders
@@ -377,9 +318,6 @@ class Timeline:
         self._state_starts = {t: [s.start for s in lst] for t, lst in self.states.items()}
         self.nodes = node_tracks(p.marks)
         self.stalls = self._stalls()
-        #: CPU -> the intervals in which the hypervisor took time from the running task
-        self.steals = steal_spans(p.switches, p.runtimes, rec.cpus)
-        self._steal_starts = {c: [x.start for x in lst] for c, lst in self.steals.items()}
         #: the probes' pids (named ``rig-trace probe cpuN`` in the recording's tasks)
         self.probe_pids = {pid for pid, t in rec.tasks.items() if t.kind == "tracer" and " probe cpu" in t.name}
         self.probe_pids |= {pm.pid for pm in p.probes}
@@ -448,20 +386,6 @@ class Timeline:
         o = self.occupant_at(cpu, t)
         return o is not None and o.pid in self.probe_pids and t - o.start > PROBE_HOLD_S
 
-    def steals_in(self, cpu: int, a: float, b: float) -> list[Steal]:
-        """The steal intervals of ``cpu`` that overlap [a, b]."""
-        return _spans_in(self.steals.get(cpu) or [], self._steal_starts.get(cpu, []), a, b)
-
-    def stolen_at(self, cpu: int, t: float) -> float:
-        """The share of ``cpu``'s time around ``t`` that the hypervisor took from the task on it
-        (0..1: the share of the steal interval that holds ``t``; 0 outside one)."""
-        x = _span_at(self.steals.get(cpu) or [], self._steal_starts.get(cpu, []), t)
-        return x.fraction if x is not None else 0.0
-
-    def stolen_s(self, cpu: int) -> float:
-        """Seconds the hypervisor took from the running tasks of ``cpu`` in the recording."""
-        return sum(x.stolen for x in self.steals.get(cpu, ()))
-
     def ref_starts(self) -> list[float]:
         """The REF starts (the cycles' starts) as the node that marked the most of them saw them."""
         best: list[float] = []
@@ -497,5 +421,5 @@ class Timeline:
         return out
 
 
-__all__ = ["LateStep", "NodeInfo", "NodeTrack", "Recording", "Ref", "Slice", "Slot", "Stall", "StateSpan", "Steal",
-           "Step", "Task", "Timeline", "cpu_slices", "node_tracks", "overlap", "steal_spans", "task_states"]
+__all__ = ["LateStep", "NodeInfo", "NodeTrack", "Recording", "Ref", "Slice", "Slot", "Stall", "StateSpan",
+           "Step", "Task", "Timeline", "cpu_slices", "node_tracks", "overlap", "task_states"]

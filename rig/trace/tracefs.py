@@ -6,8 +6,7 @@ another user of the top-level buffer. :class:`Instance` is a context manager: it
 instance, sets ``trace_clock`` to ``mono`` (CLOCK_MONOTONIC, the clock of ``time.monotonic``),
 sizes the buffers, turns off ``overwrite`` (a full buffer drops the newest events, which are
 counted, instead of the oldest, which would silently cut the beginning), enables only
-``sched/sched_switch``, ``sched/sched_wakeup`` and, where the kernel has it,
-``sched/sched_stat_runtime`` (the marker is always on), and removes the
+``sched/sched_switch`` and ``sched/sched_wakeup`` (the marker is always on), and removes the
 instance again on the way out, also on Ctrl-C and errors.
 
 tracefs is looked for at ``$RIG_TRACEFS`` when that is set (the tests point it at a path that
@@ -31,9 +30,6 @@ from rig.runtime.tracemark import TRACEFS_MOUNTS
 
 #: The events recorded (besides the marker, which an instance always has).
 EVENTS = ("sched/sched_switch", "sched/sched_wakeup")
-#: Recorded too where the kernel has them: the tasks' run times, on the clock that leaves out the
-#: time the hypervisor took (:class:`rig.trace.parse.Runtime`).
-OPTIONAL_EVENTS = ("sched/sched_stat_runtime",)
 #: Instances made by ``rig trace`` start with this.
 PREFIX = "rig-"
 _NAME_RE = re.compile(r"^rig-.+-(\d+)$")
@@ -136,8 +132,6 @@ class Instance:
         self.name = name
         self.path = self.root / "instances" / name
         self.buffer_kb = int(buffer_kb)
-        #: the :data:`OPTIONAL_EVENTS` this kernel has, enabled
-        self.optional: list[str] = []
         self._created = False
 
     @property
@@ -169,10 +163,6 @@ class Instance:
                 self._set("options/record-tgid", "0")  # the parser takes either form; one is enough
             for ev in EVENTS:
                 self._set(f"events/{ev}/enable", "1")
-            for ev in OPTIONAL_EVENTS:
-                if (self.path / "events" / ev / "enable").exists():
-                    self._set(f"events/{ev}/enable", "1")
-                    self.optional.append(ev)
         except BaseException:
             self.remove()
             raise
@@ -266,4 +256,4 @@ class Instance:
             time.sleep(0.05)
 
 
-__all__ = ["EVENTS", "OPTIONAL_EVENTS", "CpuStats", "Instance", "TraceError", "cpus_online", "remove_stale", "tracefs_root"]
+__all__ = ["EVENTS", "CpuStats", "Instance", "TraceError", "cpus_online", "remove_stale", "tracefs_root"]

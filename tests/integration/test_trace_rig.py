@@ -154,13 +154,6 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
     ex = json.loads(r.stdout)
     doc = json.loads(out.read_text())
     assert ex["seconds"] >= 2.9 and "lost" in ex["summary"] and "by_cause" in ex["summary"]
-    # what the hypervisor took, per CPU, from the run time accounts (where the kernel has them) and /proc/stat
-    from rig.trace.tracefs import cpus_online, tracefs_root
-
-    has_accounts = (tracefs_root() / "events" / "sched" / "sched_stat_runtime").is_dir()
-    assert set(ex["steal"]) == {f"cpu{c}" for c in cpus_online()}, ex["steal"]
-    for fig in ex["steal"].values():
-        assert (fig["trace_ms"] is not None) == has_accounts and fig["proc_stat_ms"] is not None, ex["steal"]
     _check_tracks(doc, json.loads(rig("status", "--json").stdout))
 
     t0 = doc["otherData"]["t0_s"]
@@ -181,12 +174,11 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
     assert len(burnt) >= 5, (len(iv["burn"]), ex["summary"])
     assert len(stopped) >= 3, (len(iv["stop"]), ex["summary"])
     # a window in which the machine itself took the CPU away (a probe at SCHED_FIFO 99 on it woke
-    # late: no guest task, the hog included, could have held it up; or the kernel's account of
-    # the hog's run time fell short of the time it held the CPU) is the host's, with that
+    # late: no guest task, the hog included, could have held it up) is the host's, with that
     # evidence in its blame; one in four at most, and every other one is the hog's
     hosted = [f for f in burnt if f["cause"] == "host"]
     for f in hosted:
-        assert f["culprit"] in ("host", "steal") and f["blame_us"].get("host:" + f["culprit"], 0) > 0, f
+        assert f["culprit"] == "host" and f["blame_us"].get("host:host", 0) > 0, f
     assert len(hosted) <= len(burnt) // 4, [(f["t"], f["blame_us"]) for f in hosted]
     burnt = [f for f in burnt if f["cause"] != "host"]
     for f in burnt:

@@ -139,15 +139,3 @@ def test_timeline_names_rig_tasks_and_covers_only_up_to_a_dropping_cpu_s_last_ev
     assert tl.kind_of(3000) == "other"
     assert tl.covered[1] == p.last_ts[1] and tl.covered[0] == tl.t1
     assert tl.occupant_at(0, 12185.6).pid == 18701
-
-
-def test_run_time_accounts_parse_in_the_kernels_old_and_new_forms():
-    from rig.trace.parse import Runtime, parse_line
-
-    new = "         python3-1001  [000] d.h1.   100.000900: sched_stat_runtime: comm=python3 pid=1001 runtime=700000 [ns]"
-    old = ("  kworker/1:2-88    [001] d..2.  55.500000: sched_stat_runtime: comm=kworker/1:2 pid=88 "
-           "runtime=12345 [ns] vruntime=999999 [ns]")
-    assert parse_line(new) == Runtime(100.0009, 0, 1001, 700000)
-    assert parse_line(old) == Runtime(55.5, 1, 88, 12345)
-    p = parse_text(new + "\n" + old + "\n" + "  x-1 [000] d..2. 1.0: sched_stat_runtime: garbled\n")
-    assert len(p.runtimes) == 2 and p.unreadable == 1
