@@ -19,7 +19,9 @@ CPU in its Tx enable window, and the cause: ``rig`` (another process of the rig,
 busy, or not waiting for a CPU); the late steps per node and cause; a
 summary (the rule: :mod:`rig.trace.explain`). ``--json`` prints that as one JSON object:
 ``{"seconds", "lost_slots": [{"node", "window", "cycle", "t", "late_us", "cause", "occupants":
-[{"cpu", "name", "pid", "us"}]}], "late_steps", "summary": {"lost", "by_cause"}}``.
+[{"cpu", "name", "pid", "us"}]}], "late_steps", "summary": {"lost", "by_cause"}, "steal_ms":
+{"cpuN": ms}}``; ``steal_ms`` is the steal time ``/proc/stat`` counted on each CPU while
+recording (a note says it too when there was any).
 
 No tracefs, not root, or a rig that is not up: one ``error:`` line, exit 2 (``$RIG_TRACEFS``
 names another tracefs mount).

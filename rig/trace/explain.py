@@ -128,6 +128,8 @@ class Explanation:
     notes: list[str] = field(default_factory=list)
     #: the recording's start on the trace's clock (CLOCK_MONOTONIC, s): each finding's ``t`` counts from it
     t0_s: float = 0.0
+    #: ``cpuN`` -> the steal time /proc/stat counted on it while recording, ms
+    steal_ms: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         def by(fs: list[Finding], key) -> dict[str, int]:
@@ -142,7 +144,7 @@ class Explanation:
     def as_json(self) -> dict[str, Any]:
         return {"seconds": self.seconds, "t0_s": self.t0_s, "lost_slots": [f.as_json() for f in self.lost],
                 "late_steps": [f.as_json() for f in self.late_steps], "summary": self.summary(),
-                "notes": list(self.notes)}
+                "steal_ms": dict(self.steal_ms), "notes": list(self.notes)}
 
     def worst(self) -> Finding | None:
         """The lost slot served latest (None without one)."""
@@ -276,7 +278,13 @@ def explain(tl: Timeline) -> Explanation:
             late.append(_finding(tl, "late_step", name, ls.due, ls.start, ls.late_us, ls.pid))
     lost.sort(key=lambda f: f.start)
     late.sort(key=lambda f: f.start)
-    return Explanation(tl.rec.seconds, lost, late, list(tl.rec.notes), tl.t0)
+    steal = {f"cpu{c}": round(v * 1e3, 1) for c, v in sorted(tl.rec.steal_s.items())}
+    notes = list(tl.rec.notes)
+    if any(steal.values()):
+        notes.append("/proc/stat counted steal while recording (the hypervisor ran something else while the vCPU "
+                     "wanted to run; where in time it does not say): "
+                     + ", ".join(f"{c} {v:g} ms" for c, v in steal.items()))
+    return Explanation(tl.rec.seconds, lost, late, notes, tl.t0, steal)
 
 
 # --------------------------------------------------------------------------- text

@@ -280,6 +280,23 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
         return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after)
 
 
+def proc_steal_s() -> dict[int, float]:
+    """Per CPU, the steal time the kernel has counted since boot (``/proc/stat``'s eighth field, in
+    seconds; empty when it cannot be read): time the hypervisor ran something else while the vCPU
+    wanted to run."""
+    out: dict[int, float] = {}
+    try:
+        tick = os.sysconf("SC_CLK_TCK")
+        text = Path("/proc/stat").read_text()
+    except (OSError, ValueError):
+        return out
+    for line in text.splitlines():
+        w = line.split()
+        if len(w) > 8 and w[0].startswith("cpu") and w[0][3:].isdigit():
+            out[int(w[0][3:])] = int(w[8]) / tick
+    return out
+
+
 def _rt_throttling() -> bool | None:
     """Whether the kernel's RT throttling is on now (``sched_rt_runtime_us`` >= 0), None unknown."""
     from rig.rtthrottle import SYSCTL
@@ -346,7 +363,9 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
         watch.add(n, pid)
     infos = {n: NodeInfo(n, pid, watch.affinity.get(pid, ())) for n, pid in nodes.items()}
     throttled = [_rt_throttling()]
+    steal0 = proc_steal_s()
     cap = _capture(rd, root, watch, cpus, seconds, probes, probe_hz, tick, say)
+    steal1 = proc_steal_s()
     throttled.append(_rt_throttling())
     if say is not None:
         say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
@@ -360,8 +379,9 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
     return Recording(rd.rig, round(cap.waited, 3), cpus, parsed, tasks, infos, dropped=dropped,
                      notes=notes, processes=rig_processes(procs, sup),
                      affinity=dict(watch.affinity),
-                     rt_throttling=None if None in throttled else any(throttled))
+                     rt_throttling=None if None in throttled else any(throttled),
+                     steal_s={c: round(steal1[c] - steal0[c], 3) for c in cpus if c in steal0 and c in steal1})
 
 
-__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "record", "rig_processes", "rig_tasks",
+__all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "proc_steal_s", "record", "rig_processes", "rig_tasks",
            "signal_nodes"]

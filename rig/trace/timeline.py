@@ -86,6 +86,9 @@ class Recording:
     #: the kernel's RT throttling was on during the recording (``sched_rt_runtime_us`` >= 0 at its
     #: start or end; None: not known)
     rt_throttling: bool | None = None
+    #: per CPU, the steal time ``/proc/stat`` counted while recording (s, in its 10 ms ticks): the
+    #: hypervisor's own count of the time it ran something else while the vCPU wanted to run
+    steal_s: Mapping[int, float] = field(default_factory=dict)
 
     def node_cpus(self, node: str, pid: int | None) -> tuple[int, ...]:
         """The CPUs node process ``pid`` may run on (all the recording's CPUs when unknown)."""

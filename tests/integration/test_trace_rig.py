@@ -154,6 +154,9 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
     ex = json.loads(r.stdout)
     doc = json.loads(out.read_text())
     assert ex["seconds"] >= 2.9 and "lost" in ex["summary"] and "by_cause" in ex["summary"]
+    from rig.trace.tracefs import cpus_online
+
+    assert set(ex["steal_ms"]) == {f"cpu{c}" for c in cpus_online()} and min(ex["steal_ms"].values()) >= 0, ex["steal_ms"]
     _check_tracks(doc, json.loads(rig("status", "--json").stdout))
 
     t0 = doc["otherData"]["t0_s"]

@@ -300,3 +300,16 @@ def test_a_window_after_a_cpu_s_record_ended_is_unknown():
     tl.covered[1] = 100.0009  # the buffer of cpu1 was full from here on
     f = explain(tl).lost[0]
     assert f.cause == "unknown"
+
+
+def test_the_steal_that_proc_stat_counted_while_recording_is_reported_not_blamed():
+    rec = Recording("t", 0.004, (0, 1), parse_text(BUSY.format(probe="")), TASKS, {"daq1": NodeInfo("daq1", 1001, (0, 1))},
+                    steal_s={0: 0.07, 1: 0.0})
+    ex = explain(Timeline(rec))
+    assert ex.steal_ms == {"cpu0": 70.0, "cpu1": 0.0} and ex.as_json()["steal_ms"] == {"cpu0": 70.0, "cpu1": 0.0}
+    assert any(n.startswith("/proc/stat counted steal while recording") and "cpu0 70 ms, cpu1 0 ms" in n for n in ex.notes)
+    # (a count for the whole recording says nothing of the lost slot's moment: daq1 was busy itself)
+    assert (ex.lost[0].cause, ex.lost[0].culprit) == ("self", "daq1")
+    quiet = explain(Timeline(Recording("t", 0.004, (0, 1), parse_text(BUSY.format(probe="")), TASKS,
+                                       {"daq1": NodeInfo("daq1", 1001, (0, 1))}, steal_s={0: 0.0, 1: 0.0})))
+    assert not [n for n in quiet.notes if "steal" in n]
