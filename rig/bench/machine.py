@@ -56,6 +56,17 @@ def machine_busy_s() -> float | None:
         return None
 
 
+def machine_steal_s() -> float | None:
+    """CPU seconds the hypervisor has taken from the machine's vCPUs (all of them: /proc/stat's
+    steal, time it ran something else while a vCPU wanted to run)."""
+    try:
+        with open("/proc/stat") as f:
+            parts = f.readline().split()
+        return int(parts[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:
     """Pids of SCHED_FIFO / SCHED_RR user processes on the machine (other work that preempts
     ours; kernel threads are left out, and so are the children of ``exclude``: a real-time

@@ -23,7 +23,8 @@ import numpy as np
 from rig.bench.figures import NO_SAMPLES, Samples, delta, merge_windows, pct, ratio, rounded, total, window_samples
 from rig.bench.latency import MonitorProcess, find_chain, latency_figures
 from rig.rtprio import realtime_env
-from rig.bench.machine import ProcCpu, bench_child, cpu_pct, machine_busy_s, proc_cpu_s, realtime_processes
+from rig.bench.machine import (ProcCpu, bench_child, cpu_pct, machine_busy_s, machine_steal_s, proc_cpu_s,
+                               realtime_processes)
 from rig.bench.progress import Progress
 from rig.bench.session import RigSession, Scheduled, restarts, scheduled
 from rig.errors import RigError
@@ -121,6 +122,8 @@ class Reading:
     brokers: dict[str, dict[str, Any] | None]
     status: dict[str, Any]
     foreign_rt: int
+    #: CPU seconds the hypervisor had taken from the vCPUs (/proc/stat steal; None: unknown)
+    steal_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -143,18 +146,18 @@ def _read_start(sess: RigSession, rp: RigPlan, procs: dict[str, int], ours: set[
     b0 = sess.broker_stats()
     foreign = len(realtime_processes(ours))
     c0 = {k: proc_cpu_s(p) for k, p in procs.items()}
-    busy0 = machine_busy_s()
-    return Reading(time.time(), busy0, c0, m0, b0, st0, foreign)
+    busy0, steal0 = machine_busy_s(), machine_steal_s()
+    return Reading(time.time(), busy0, c0, m0, b0, st0, foreign, steal0)
 
 
 def _read_end(sess: RigSession, rp: RigPlan, procs: dict[str, int], ours: set[int], start: Reading) -> Reading:
     t1 = time.time()
-    busy1 = machine_busy_s()
+    busy1, steal1 = machine_busy_s(), machine_steal_s()
     c1 = {k: proc_cpu_s(p) for k, p in procs.items()}
     foreign = max(start.foreign_rt, len(realtime_processes(ours)))
     m1 = sess.metrics(rp.nodes)
     b1 = sess.broker_stats()
-    return Reading(t1, busy1, c1, m1, b1, sess.status(), foreign)
+    return Reading(t1, busy1, c1, m1, b1, sess.status(), foreign, steal1)
 
 
 def _settle(settle_s: float, prog: Progress) -> None:
@@ -266,9 +269,12 @@ def _cpu_figures(w: MeasureWindow) -> dict[str, Any]:
         "foreign_realtime_processes": w.end.foreign_rt,
         "cpu_complete": len(known) == len(rig_cpu),
     }
+    s0, s1 = w.start.steal_s, w.end.steal_s
+    # the hypervisor's share of the machine's busy time: not the guest's work, nobody's here
+    out["cpu_pct_steal"] = rounded(100.0 * (s1 - s0) / w.elapsed_s) if s0 is not None and s1 is not None else None
     if out["cpu_pct_machine"] is not None and out["cpu_pct"]["total"] is not None:
         mine = out["cpu_pct"]["total"] + sum(v for v in out["cpu_pct_bench"].values() if v is not None)
-        out["cpu_pct_others"] = rounded(max(0.0, out["cpu_pct_machine"] - mine))
+        out["cpu_pct_others"] = rounded(max(0.0, out["cpu_pct_machine"] - (out["cpu_pct_steal"] or 0.0) - mine))
     else:
         out["cpu_pct_others"] = None
     return out

@@ -99,7 +99,8 @@ def _totals(res: dict[str, Any], g: dict[str, Any]) -> list[str]:
                   f"{_f(res['cpu_pct_bench'].get('monitor'))}, bare loop {_f(res['cpu_pct_bench'].get('bare_loop'))})"]
     lines.append(f"machine during the window: {_f(res.get('cpu_pct_machine'))} % of one core busy in all, "
                  f"{_f(res.get('cpu_pct_others'))} % by other work ({_f(res.get('foreign_realtime_processes'))} "
-                 f"other SCHED_FIFO/RR processes)")
+                 f"other SCHED_FIFO/RR processes), {_f(res.get('cpu_pct_steal'))} % taken by the hypervisor "
+                 f"(/proc/stat steal)")
     lines.append("bus load: " + ", ".join(f"{b} {_f(v, 2)} %" for b, v in res["bus_load_pct"].items())
                  + f" (schedule: {_f(res.get('schedule_load_pct'))} % worst case on the scheduled bus)")
     ov = g["plant_overruns_10min"]
@@ -198,7 +199,8 @@ def _md_rig_rows(res: dict[str, Any], met: Callable[[str], str]) -> list[Row]:
          met("cpu_total_pct")),
         ("machine busy during the window", f"{_f(res.get('cpu_pct_machine'))} % of one core in all, "
                                            f"{_f(res.get('cpu_pct_others'))} % by other work "
-                                           f"({_f(res.get('foreign_realtime_processes'))} other real-time processes)",
+                                           f"({_f(res.get('foreign_realtime_processes'))} other real-time processes), "
+                                           f"{_f(res.get('cpu_pct_steal'))} % taken by the hypervisor",
          "", ""),
         ("CPU per process", ", ".join(f"{k} {_f(v)}" for k, v in res["cpu_pct"].items() if k != "total") + " %", "", ""),
         ("bus load", ", ".join(f"{b} {_f(v, 2)} %" for b, v in res["bus_load_pct"].items()), "", ""),

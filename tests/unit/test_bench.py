@@ -196,6 +196,8 @@ def test_cpu_total_and_bench_processes(measured):
     cores = res["machine"]["cpus"] or res["machine"]["nproc"]
     assert 0 < cpu["total"] <= 100.0 * cores + 5.0
     assert 0 <= res["cpu_pct_machine"] <= 100.0 * cores + 5.0 and res["cpu_pct_others"] >= 0
+    # the hypervisor's steal, apart from other work (/proc/stat counts it in its busy time)
+    assert res["cpu_pct_steal"] is not None and 0 <= res["cpu_pct_steal"] <= res["cpu_pct_machine"] + 1.0
 
 
 def test_proc_cpu_reads_what_the_process_used():
