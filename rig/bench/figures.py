@@ -12,10 +12,14 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-GOAL_SLOT_P99_US = 300.0
-GOAL_RATIO_P99 = 2.0
+#: The goals the bench checks: the schedule issue's (slot offset p99 <= 150 us and <= 1.5x the bare
+#: loop's p99 in the same run, sensor-to-demand latency p99 <= 5 ms, the whole rig <= 35 % of one
+#: core; until 2026-12-22 the bench checked the earlier 300 us, 2x and 60 %) and the campaign
+#: issue's lockstep speed.
+GOAL_SLOT_P99_US = 150.0
+GOAL_RATIO_P99 = 1.5
 GOAL_LATENCY_P99_MS = 5.0
-GOAL_CPU_PCT = 60.0
+GOAL_CPU_PCT = 35.0
 GOAL_LOCKSTEP_X = 20.0
 #: The overrun goal is over this many seconds (10 min): only a soak this long checks it.
 GOAL_OVERRUN_WINDOW_S = 600.0
