@@ -34,9 +34,10 @@ It runs the configured rig (every node in its own process, on the configured bus
    each (5 s with ``--quick``); the search stops at the first cycle that loses a slot. The
    configured cycle counts as held when the measurement window of phase 4 lost none.
 
-Goals (issue 9): slot offset p99 <= 300 us with a ratio <= 2; latency p99 <= 5 ms; the whole
-rig <= 60 % of one core; lockstep >= 20x real time; 0 plant overruns in 10 min (checked only
-when the window lasts at least 600 s, i.e. in a soak).
+Goals (the schedule issue's; issue 9's were 300 us, 2x and 60 %): slot offset p99 <= 150 us with
+a ratio <= 1.5; latency p99 <= 5 ms; the whole rig <= 35 % of one core; lockstep >= 20x real
+time; 0 plant overruns in 10 min (checked only when the window lasts at least 600 s, i.e. in a
+soak).
 
 Samples a node keeps are bounded (its metrics rings hold the last 16384 samples of each kind):
 when the raw samples do not reach back to the start of the window (a long soak), the figures of

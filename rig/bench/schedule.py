@@ -21,9 +21,9 @@ error. The figures:
   REF start plus the window offset, which adds the bus's own latency;
 - lost slots, late steps, overruns, REF jitter, how late the OS woke the runtime before its
   final spin and how long it spun, and the CPU used by each process (the whole rig should stay
-  near 60 % of one core).
+  near 35 % of one core).
 
-Goal: p99 <= 300 us and a p99 ratio <= 2. ``--quick`` measures 10 s instead of 60 s. A status
+Goal: p99 <= 150 us and a p99 ratio <= 1.5 (:mod:`rig.bench.figures`, the schedule issue's). ``--quick`` measures 10 s instead of 60 s. A status
 line on stderr shows the progress.
 """
 
@@ -45,14 +45,15 @@ from typing import Any
 
 import numpy as np
 
-from rig.bench.figures import pct
+from rig.bench.figures import GOAL_RATIO_P99, GOAL_SLOT_P99_US, pct
 from rig.bench.machine import bench_child, proc_cpu_s
 from rig.rtprio import realtime_env
 from rig.node import Node, Tx
 from rig.rundir import RunDir
 
-GOAL_P99_US = 300.0
-GOAL_RATIO = 2.0
+#: the schedule bench's goals are the rig bench's (one set of goals for every bench)
+GOAL_P99_US = GOAL_SLOT_P99_US
+GOAL_RATIO = GOAL_RATIO_P99
 PERIOD_S = 0.010
 
 

@@ -246,6 +246,9 @@ class _Capture:
     watch: _Watch
     lost_before: dict[str, int]
     lost_after: dict[str, int]
+    #: /proc/stat's steal per CPU (s) as the recording started and stopped (:func:`proc_steal_s`)
+    steal_before: dict[int, float]
+    steal_after: dict[int, float]
 
 
 def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], seconds: float, probes: bool,
@@ -260,6 +263,7 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
                 watch.tasks[pid] = Task(f"{TRACER} probe cpu{c}", "tracer", TRACER)
             inst.start()
             inst.write_mark("rig trace ev=start")
+            steal0 = proc_steal_s()
             before = lost_counters(rd, names)
             try:
                 _write_trace_file(rd, inst.marker_path)
@@ -270,6 +274,7 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
                     (rd.path / TRACE_FILE).unlink()
                 watch.close()
             inst.write_mark("rig trace ev=stop")
+            steal1 = proc_steal_s()
             inst.stop()
             after = lost_counters(rd, names)
         # from here on the work is ours alone: let the rig's own helpers (the nodes' metric
@@ -277,7 +282,7 @@ def _capture(rd: RunDir, root: Path, watch: _Watch, cpus: tuple[int, ...], secon
         _lower_priority()
         if say is not None:
             say("rig trace: reading the buffers ...")
-        return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after)
+        return _Capture(inst.read_text(), inst.cpu_stats(), waited, watch, before, after, steal0, steal1)
 
 
 def proc_steal_s() -> dict[int, float]:
@@ -363,9 +368,7 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
         watch.add(n, pid)
     infos = {n: NodeInfo(n, pid, watch.affinity.get(pid, ())) for n, pid in nodes.items()}
     throttled = [_rt_throttling()]
-    steal0 = proc_steal_s()
     cap = _capture(rd, root, watch, cpus, seconds, probes, probe_hz, tick, say)
-    steal1 = proc_steal_s()
     throttled.append(_rt_throttling())
     if say is not None:
         say(f"rig trace: parsing {len(cap.text) >> 20} MB of trace ...")
@@ -380,7 +383,8 @@ def record(rd: RunDir, seconds: float = 5.0, *, probes: bool = True, probe_hz: f
                      notes=notes, processes=rig_processes(procs, sup),
                      affinity=dict(watch.affinity),
                      rt_throttling=None if None in throttled else any(throttled),
-                     steal_s={c: round(steal1[c] - steal0[c], 3) for c in cpus if c in steal0 and c in steal1})
+                     steal_s={c: round(max(0.0, cap.steal_after[c] - cap.steal_before[c]), 3) for c in cpus
+                              if c in cap.steal_before and c in cap.steal_after})
 
 
 __all__ = ["BUFFER_KB_PER_S", "Tick", "buffer_kb", "catches", "node_pids", "proc_steal_s", "record", "rig_processes", "rig_tasks",
