@@ -184,10 +184,20 @@ def test_rig_trace_explains_slots_lost_to_a_process_outside_the_rig_and_to_the_n
         assert f["culprit"] == "host" and f["blame_us"].get("host:host", 0) > 0, f
     assert len(hosted) <= len(burnt) // 4, [(f["t"], f["blame_us"]) for f in hosted]
     burnt = [f for f in burnt if f["cause"] != "host"]
+
+    def held(f, name):
+        return sum(o["us"] for o in f["occupants"] if o["cpu"] == HOG_CPU and o["name"] == name)
+
+    # a rig process above the hog (the dcs broker, say) may have held CPU 1 longer than the hog in
+    # a window that fell in a burn: that window is that process's, as its occupants show; one in
+    # four at most, and every other one is the hog's
+    above = [f for f in burnt if (f["cause"], f["culprit"]) != ("other", "hog-burn")]
+    for f in above:
+        assert f["cause"] == "rig" and held(f, f["culprit"]) > held(f, "hog-burn"), f
+    assert len(above) <= len(burnt) // 4, [(f["t"], f["blame_us"]) for f in above]
     for f in burnt:
-        assert (f["cause"], f["culprit"]) == ("other", "hog-burn"), f
-        hold = [o for o in f["occupants"] if o["cpu"] == HOG_CPU and o["name"] == "hog-burn"]
-        assert hold and hold[0]["us"] >= 0.5 * f["enable_us"], f
+        if f not in above:
+            assert held(f, "hog-burn") >= 0.5 * f["enable_us"], f
     for f in stopped:
         assert (f["cause"], f["culprit"]) == ("self", "daq1"), f
         assert f["node_state_us"].get("stopped", 0) >= 0.9 * f["enable_us"], f
