@@ -44,27 +44,33 @@ def cpu_pct(before: Mapping[str, ProcCpu | None], after: Mapping[str, ProcCpu | 
     return out
 
 
-def machine_busy_s() -> float | None:
-    """CPU seconds the whole machine has been busy (all cores: user, nice, system, irq, softirq,
-    steal), from /proc/stat."""
+def _all_cpus_s() -> list[float] | None:
+    """/proc/stat's first line (all cores): user, nice, system, idle, iowait, irq, softirq, steal,
+    in CPU seconds; None when it cannot be read."""
     try:
         with open("/proc/stat") as f:
             parts = f.readline().split()
-        user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in parts[1:9])
-        return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
+        tick = os.sysconf("SC_CLK_TCK")
+        return [int(x) / tick for x in parts[1:9]] if len(parts) >= 9 else None
+    except (OSError, ValueError):
         return None
+
+
+def machine_busy_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores: user, nice, system, irq, softirq,
+    steal), from /proc/stat."""
+    t = _all_cpus_s()
+    if t is None:
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = t
+    return user + nice + system + irq + softirq + steal
 
 
 def machine_steal_s() -> float | None:
     """CPU seconds the hypervisor has taken from the machine's vCPUs (all of them: /proc/stat's
     steal, time it ran something else while a vCPU wanted to run)."""
-    try:
-        with open("/proc/stat") as f:
-            parts = f.readline().split()
-        return int(parts[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
+    t = _all_cpus_s()
+    return t[7] if t is not None else None
 
 
 def realtime_processes(exclude: set[int] = frozenset()) -> list[int]:

@@ -571,8 +571,9 @@ def test_a_broker_started_with_rig_cpu_profile_writes_its_samples_when_it_exits(
     stacks = cpuprofile.read_folded(out / "bus-dcs.folded")
     # the broker's work is under Broker.run; a sample may fall in main() just before it or in the
     # sampler's own stop after it (the timer ticks on CPU time, wherever the process is)
-    inside = sum(k for s, k in stacks.items() if any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s))
-    outside = {s[-1]: k for s, k in stacks.items() if not any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s)}
+    under_run = {s: any(f.startswith("Broker.run (rig/bus/broker.py:") for f in s) for s in stacks}
+    inside = sum(k for s, k in stacks.items() if under_run[s])
+    outside = {s[-1]: k for s, k in stacks.items() if not under_run[s]}
     assert inside >= 5, (n, stacks)
     assert inside >= 0.9 * sum(stacks.values()), (inside, outside)
 

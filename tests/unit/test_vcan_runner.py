@@ -119,6 +119,8 @@ def test_missing_tool_names_its_package():
         (["vcan", "vm", "--"], "error: rig vcan vm: expected a command after --"),
         (["vcan", "vm", "--timeout", "0", "--", "true"], "error: --timeout: expected a positive number of seconds, got 0"),
         (["vcan", "vm", "--mem", "64", "--", "true"], "error: --mem: expected at least 128 MB (512 recommended), got 64"),
+        (["vcan", "vm", "--boot-timeout", "0", "--", "true"], "error: --boot-timeout: expected a positive number of seconds, got 0"),
+        (["vcan", "vm", "--boot-attempts", "0", "--", "true"], "error: --boot-attempts: expected at least 1, got 0"),
         (["vcan", "vm", "--rw", "/no/such/dir", "--", "true"], "error: --rw /no/such/dir: expected an existing directory"),
         (["vcan", "vm", "-e", "RIG_SURELY_UNSET_VAR", "--", "true"], "error: -e RIG_SURELY_UNSET_VAR: not set in this environment"),
         (["vcan", "vm", "-e", "9BAD=1", "--", "true"], "error: environment variable name '9BAD'"),
@@ -230,16 +232,6 @@ def test_the_console_reaches_a_non_blocking_output_whole(tmp_path, buffering):
     reader.join(10)
     os.close(dst_r)
     assert bytes(got) == payload.replace(b"\r", b"")
-
-
-def test_vm_cli_refuses_bad_boot_options(capsys):
-    for argv, message in [
-        (["vcan", "vm", "--boot-timeout", "0", "--", "true"], "error: --boot-timeout: expected a positive number of seconds, got 0"),
-        (["vcan", "vm", "--boot-attempts", "0", "--", "true"], "error: --boot-attempts: expected at least 1, got 0"),
-    ]:
-        assert main(argv) == 2
-        err = capsys.readouterr().err.strip()
-        assert err == message
 
 
 def test_the_runners_own_lines_reach_a_non_blocking_stderr_whole(tmp_path):
